@@ -1,0 +1,75 @@
+//! The library's error type: every failure a user can cause (bad input, impossible geometry, no adapter)
+//! is a value here, never a panic. The CLI wraps these in `anyhow` context.
+
+use std::path::PathBuf;
+
+/// Where in an input file something went wrong.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Location {
+    /// 1-based line of a text log.
+    Line(u64),
+    /// Byte offset into a binary file (or into the decompressed stream of a `.gz`).
+    Offset(u64),
+    /// No finer position is known (e.g. the file could not be opened).
+    File,
+}
+
+impl std::fmt::Display for Location {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Location::Line(l) => write!(f, "line {l}"),
+            Location::Offset(o) => write!(f, "byte offset {o}"),
+            Location::File => write!(f, "file"),
+        }
+    }
+}
+
+/// All errors of the fieldmap library.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// An input file is malformed: names the file, the line or byte offset, and the problem.
+    #[error("{}: {location}: {message}", path.display())]
+    Parse {
+        /// The offending file.
+        path: PathBuf,
+        /// Line (text logs) or byte offset (binary logs).
+        location: Location,
+        /// What is wrong, in words.
+        message: String,
+    },
+    /// An I/O error on a named file.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file being read or written.
+        path: PathBuf,
+        /// The underlying error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// A grid that cannot be built (zero or absurd size, non-finite bounds, too much memory).
+    #[error("invalid grid: {0}")]
+    Grid(String),
+    /// A parameter out of its domain.
+    #[error("invalid parameter: {0}")]
+    Param(String),
+    /// No GPU adapter could be found or the device could not be created.
+    #[error("no usable GPU adapter: {0}")]
+    NoAdapter(String),
+    /// A wgpu failure after the device existed (validation, buffer mapping, device lost).
+    #[error("GPU error: {0}")]
+    Gpu(String),
+}
+
+impl Error {
+    /// A parse error at a location of a file.
+    pub fn parse(path: impl Into<PathBuf>, location: Location, message: impl Into<String>) -> Self {
+        Error::Parse { path: path.into(), location, message: message.into() }
+    }
+    /// An I/O error on a file.
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Error::Io { path: path.into(), source }
+    }
+}
+
+/// The library's result type.
+pub type Result<T, E = Error> = std::result::Result<T, E>;

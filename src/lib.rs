@@ -1,0 +1,14 @@
+//! fieldmap: batch occupancy mapping of static and dynamic environments from logged range data,
+//! after H. Li, *Mapping in uncertain environments for mobile robots* (Évora, 2019).
+//!
+//! Data flow (DESIGN.md): log readers ([`log`]) stream [`scan::Scan`]s → [`evidence`] turns beams into
+//! per-cell counts on a backend (CPU reference in `kernels_ref`, or [`gpu`]) → a method
+//! ([`methods`]) turns evidence into named layers → writers ([`output`]) put them on disk atomically.
+
+pub mod error;
+pub mod grid;
+pub mod log;
+pub mod output;
+pub mod scan;
+
+pub use error::{Error, Result};
