@@ -1,4 +1,6 @@
 //! The one integration-test binary (one link instead of many): each module is one area.
 
+mod common;
 mod log_errors;
 mod output_formats;
+mod parity;

@@ -1,14 +1,16 @@
-pub fn add(left: u64, right: u64) -> u64 {
-    left + right
-}
+//! CPU reference of every fieldmap WGSL kernel.
+//!
+//! One file per kernel, with the stem of its shader: `src/<k>.rs` mirrors `shaders/<k>.wgsl` and
+//! exports `pub fn <k>`. These functions are the `--backend cpu` path and the oracles of the GPU
+//! parity tests, so they follow the shader's structure (one loop iteration per invocation) rather than
+//! idiomatic Rust. No wgpu dependency: reference tests run on machines with no adapter.
+//!
+//! Host-side preparation that both backends share (e.g. turning range readings into [`types::Beam`]
+//! records) lives here too, so both backends consume byte-identical inputs.
 
-#[cfg(test)]
-mod tests {
-    use super::*;
+pub mod beam_evidence;
+pub mod beams;
+pub mod rng;
+pub mod types;
 
-    #[test]
-    fn it_works() {
-        let result = add(2, 2);
-        assert_eq!(result, 4);
-    }
-}
+pub use beam_evidence::{beam_evidence, traverse};

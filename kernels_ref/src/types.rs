@@ -1,0 +1,63 @@
+//! `#[repr(C)]` structs shared with WGSL. Each must be kept in sync with its twin in
+//! `shaders/shared/*.wgsl`; a test in `tests/shaders.rs` checks the sizes naga reflects.
+
+use bytemuck::{Pod, Zeroable};
+
+/// A stand-in for +∞ in beam records: WGSL has no infinity literal and some drivers flush
+/// infinities under fast-math, so "never" is a large finite value no real `t` can reach.
+pub const T_FAR: f32 = 3.0e38;
+
+/// One beam prepared for exact grid traversal (Amanatides–Woo), in grid cell coordinates.
+///
+/// Keep in sync with `struct Beam` in `shaders/shared/beam.wgsl`.
+///
+/// The host computes the first boundary crossings and the per-cell increments in f64 and rounds them
+/// to f32 once; the traversal then only *adds* f32 values and *compares* them. WGSL and Vulkan require
+/// f32 addition to be correctly rounded and there is no multiply to fuse, so the GPU and this
+/// reference visit exactly the same cells and classify them the same way: counts agree bit for bit.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct Beam {
+    /// Column of the start cell (may lie outside the grid).
+    pub cell_x: i32,
+    /// Row of the start cell (may lie outside the grid).
+    pub cell_y: i32,
+    /// −1 or +1: the column step when crossing a vertical boundary.
+    pub step_x: i32,
+    /// −1 or +1: the row step when crossing a horizontal boundary.
+    pub step_y: i32,
+    /// Distance along the beam (m) to the first vertical boundary, or [`T_FAR`].
+    pub t_max_x: f32,
+    /// Distance along the beam (m) to the first horizontal boundary, or [`T_FAR`].
+    pub t_max_y: f32,
+    /// Distance along the beam between vertical boundaries (`r/|cos|`), 0 if never crossed.
+    pub t_delta_x: f32,
+    /// Distance along the beam between horizontal boundaries (`r/|sin|`), 0 if never crossed.
+    pub t_delta_y: f32,
+    /// Length of the traversed segment (m): `min(z + α/2, z_max)` for a hit, the free length otherwise.
+    pub t_end: f32,
+    /// `2z − α`: a cell whose entry + exit distances exceed this has its mid-parameter within α/2 of
+    /// the reading, so it is a *hit* (ALGORITHMS.md A.3–A.4); [`T_FAR`] for beams with no return.
+    pub t_hit2: f32,
+    /// Upper bound on the cells visited (`|Δcol| + |Δrow| + 2`): a guard against any float surprise.
+    pub n_cells: u32,
+    /// Lowest row the beam can touch, so a tile can skip beams that miss it.
+    pub row_min: i32,
+    /// Highest row the beam can touch.
+    pub row_max: i32,
+}
+
+/// Per-dispatch parameters of `beam_evidence`. Keep in sync with `struct EvidenceParams` in
+/// `shaders/beam_evidence.wgsl`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct EvidenceParams {
+    /// Grid width in cells.
+    pub width: u32,
+    /// First row of the tile (row band) whose counters are bound.
+    pub row0: u32,
+    /// Rows in the tile.
+    pub rows: u32,
+    /// Beams in the beam buffer.
+    pub n_beams: u32,
+}

@@ -1,0 +1,312 @@
+//! One function per subcommand. Library errors get `anyhow` context naming what was being done.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+use super::{BenchArgs, Cli, Command, ConvertArgs, DemoArgs, EvalArgs, EvidenceArgs, MapCommand, MapStaticArgs, SimStaticArgs, SimulateCommand};
+use crate::evidence::{Backend, BackendChoice, NoReturn, SensorConfig};
+use crate::log::ReadOptions;
+use crate::mapping::{StaticConfig, run_static, write_static_outputs};
+use crate::methods::static_map::{StaticMethod, ogm::OgmParams};
+use crate::{eval, output, sim};
+
+/// Run a parsed command line.
+pub fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Demo(a) => demo(a),
+        Command::Map(MapCommand::Static(a)) => map_static(a),
+        Command::Simulate(SimulateCommand::Static(a)) => simulate_static(a),
+        Command::Convert(a) => convert(a),
+        Command::Eval(a) => eval_cmd(a),
+            Command::Bench(a) => crate::bench::run(&a.input.unwrap_or_else(crate::bench::default_log), a.resolution, a.repeat),
+        Command::Info => info(),
+    }
+}
+
+/// A progress bar on stderr, hidden when quiet (indicatif also hides it when stderr is no terminal).
+pub(crate) fn progress(quiet: bool, what: &str) -> ProgressBar {
+    if quiet {
+        return ProgressBar::hidden();
+    }
+    let pb = ProgressBar::with_draw_target(Some(0), ProgressDrawTarget::stderr());
+    pb.set_style(
+        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} scans ({per_sec}, eta {eta})")
+            .expect("static template")
+            .progress_chars("=> "),
+    );
+    pb.set_message(what.to_string());
+    pb
+}
+
+fn resolve_backend(choice: BackendChoice, quiet: bool) -> Result<Backend> {
+    let (backend, note) = Backend::resolve(choice).context("--backend gpu")?;
+    if let Some(n) = note {
+        // Falling back is news even in quiet mode: the user asked for `auto`, not for the CPU.
+        eprintln!("note: {n}");
+    }
+    if !quiet {
+        eprintln!("backend: {} — {}", backend.name(), backend.device_name());
+    }
+    Ok(backend)
+}
+
+fn static_config(input: PathBuf, method: StaticMethod, e: &EvidenceArgs) -> Result<StaticConfig> {
+    let bounds = match &e.bounds {
+        Some(b) if b.len() == 4 => Some([b[0], b[1], b[2], b[3]]),
+        Some(b) => bail!("--bounds takes 4 numbers min_x,min_y,max_x,max_y, got {}", b.len()),
+        None => None,
+    };
+    for (name, v) in [("--max-range", e.max_range), ("--free-range", e.free_range), ("--usable-range", e.usable_range), ("--alpha", e.alpha)] {
+        if let Some(v) = v
+            && !(v.is_finite() && v > 0.0)
+        {
+            bail!("{name} must be a positive number of metres, got {v}");
+        }
+    }
+    if !(e.resolution.is_finite() && e.resolution > 0.0) {
+        bail!("--resolution must be a positive number of metres, got {}", e.resolution);
+    }
+    if e.holdout == Some(0) {
+        bail!("--holdout must be at least 1");
+    }
+    if !input.exists() {
+        bail!("{}: no such file", input.display());
+    }
+    Ok(StaticConfig {
+        input,
+        method,
+        resolution: e.resolution,
+        bounds,
+        margin: e.margin,
+        sensor: SensorConfig {
+            max_range: e.max_range,
+            max_range_is_free: e.max_range_free,
+            free_range: e.free_range,
+            usable_range: e.usable_range,
+            alpha: e.alpha,
+        },
+        read: ReadOptions { lenient: e.lenient },
+        holdout_every: e.holdout,
+        max_tile_cells: e.max_tile_cells,
+        ogm: OgmParams { p_occ: e.p_occ, p_free: e.p_free, ..OgmParams::default() },
+    })
+}
+
+fn map_static(a: MapStaticArgs) -> Result<()> {
+    let cfg = static_config(a.input, a.method, &a.evidence)?;
+    let backend = resolve_backend(a.evidence.backend, a.evidence.quiet)?;
+    let pb = progress(a.evidence.quiet, "mapping");
+    let mut run = run_static(&cfg, backend, &pb).with_context(|| format!("mapping {}", cfg.input.display()))?;
+    pb.finish_and_clear();
+    write_static_outputs(&a.out, &cfg, &mut run, serde_json::Value::Null)
+        .with_context(|| format!("writing outputs to {}", a.out.display()))?;
+    if !a.evidence.quiet {
+        let g = run.layers.geometry;
+        let t = &run.timings;
+        eprintln!(
+            "{}: {} scans ({} held out), {} beams → {}×{} cells at {} m ({} tile(s)); no return: {}",
+            cfg.input.display(),
+            run.accumulate.scans_used,
+            run.accumulate.scans_held_out,
+            run.accumulate.beams_used,
+            g.width,
+            g.height,
+            g.resolution,
+            run.accumulate.tiles,
+            run.survey.no_return.source
+        );
+        let skipped = &run.survey.stats;
+        if skipped.bad_records_skipped > 0 {
+            eprintln!("--lenient: skipped {} malformed record(s), e.g. {:?}", skipped.bad_records_skipped, skipped.bad_record_examples.first());
+        }
+        eprintln!(
+            "time: survey {:.3} s, setup {:.3} s, prepare {:.3} s, traverse {:.3} s, method {:.3} s, write {:.3} s → {}",
+            t.survey_s,
+            t.setup_s,
+            t.prepare_s,
+            t.traverse_s,
+            t.method_s,
+            t.write_s,
+            a.out.display()
+        );
+    }
+    Ok(())
+}
+
+fn simulate_static(a: SimStaticArgs) -> Result<()> {
+    let mut cfg = if a.ir { sim::SimConfig::ir_like() } else { sim::SimConfig::default() };
+    cfg.seed = a.seed;
+    if !a.ir {
+        cfg.beams = a.beams;
+    }
+    cfg.laps = a.laps;
+    if cfg.beams < 2 || cfg.laps == 0 {
+        bail!("--beams must be at least 2 and --laps at least 1");
+    }
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let (scene, scans) = sim::simulate_static(&cfg);
+    sim::write_carmen_robotlaser(&a.out.join("sim.log"), &scans)?;
+    sim::write_truth(&a.out, &scene)?;
+    if !a.quiet {
+        eprintln!("{} scans of {} beams → {}", scans.len(), cfg.beams, a.out.join("sim.log").display());
+    }
+    Ok(())
+}
+
+fn convert(a: ConvertArgs) -> Result<()> {
+    let stats = crate::log::convert_to_fmlog(&a.input, &a.output, &ReadOptions { lenient: a.lenient })
+        .with_context(|| format!("converting {} to {}", a.input.display(), a.output.display()))?;
+    eprintln!(
+        "{} scans → {} ({} odom, {} param, {} unknown message types, {} malformed skipped)",
+        stats.scans,
+        a.output.display(),
+        stats.odom,
+        stats.params,
+        stats.unknown.values().sum::<u64>(),
+        stats.bad_records_skipped
+    );
+    Ok(())
+}
+
+/// What `eval` needs from a map folder's report.json.
+fn map_report(dir: &Path) -> Result<serde_json::Value> {
+    let p = dir.join("report.json");
+    let text = std::fs::read_to_string(&p).with_context(|| format!("{}: a map folder holds report.json", p.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{}: not valid JSON", p.display()))
+}
+
+fn eval_cmd(a: EvalArgs) -> Result<()> {
+    let map = output::exr::read_exr(&a.map.join("map.exr")).with_context(|| format!("reading the map in {}", a.map.display()))?;
+    let prob = map.get("probability").context("map.exr has no probability channel")?;
+    let value = if let Some(truth_dir) = &a.truth {
+        let truth = sim::read_truth(truth_dir).with_context(|| format!("reading the truth in {}", truth_dir.display()))?;
+        if truth.geometry.width != map.geometry.width || truth.geometry.height != map.geometry.height {
+            bail!(
+                "the map is {}×{} cells but the truth is {}×{}: map with --bounds and --resolution of the truth",
+                map.geometry.width,
+                map.geometry.height,
+                truth.geometry.width,
+                truth.geometry.height
+            );
+        }
+        let observed = map.get("observed").context("map.exr has no observed channel")?;
+        let m = eval::eval_truth(
+            prob,
+            observed,
+            truth.get("occupancy").context("truth.exr has no occupancy channel")?,
+            truth.get("inside").context("truth.exr has no inside channel")?,
+            0.05,
+        );
+        println!("{}", serde_json::to_string_pretty(&m)?);
+        serde_json::to_value(&m)?
+    } else {
+        let log = a.heldout.as_ref().expect("clap requires --truth or --heldout");
+        let report = map_report(&a.map)?;
+        let every = a
+            .holdout
+            .or_else(|| report["parameters"]["holdout_every"].as_u64().map(|v| v as u32))
+            .context("no --holdout given and the map was not built with --holdout")?;
+        let sensor: SensorConfig = serde_json::from_value(report["sensor"]["config"].clone()).context("report.json: sensor.config")?;
+        let no_return: NoReturn = serde_json::from_value(report["sensor"]["no_return"].clone()).context("report.json: sensor.no_return")?;
+        let m = eval::eval_heldout(&map.geometry, prob, log, &ReadOptions::default(), &sensor, &no_return, every)
+            .with_context(|| format!("scoring on held-out scans of {}", log.display()))?;
+        println!("{}", serde_json::to_string_pretty(&m)?);
+        serde_json::to_value(&m)?
+    };
+    if let Some(p) = &a.json {
+        output::report::write_json(p, &value)?;
+    }
+    Ok(())
+}
+
+fn demo(a: DemoArgs) -> Result<()> {
+    let t_all = Instant::now();
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let sim_cfg = sim::SimConfig::default();
+    let (scene, scans) = sim::simulate_static(&sim_cfg);
+    let log = a.out.join("sim.log");
+    sim::write_carmen_robotlaser(&log, &scans)?;
+    sim::write_truth(&a.out, &scene)?;
+    let backend = resolve_backend(a.backend, a.quiet)?;
+    let g = scene.geometry;
+    let (mx, my) = g.max_corner();
+    let mut cfg = StaticConfig::new(&log);
+    cfg.resolution = g.resolution;
+    // The grid of the truth, shrunk by a hair so float rounding cannot add a row or column.
+    let eps = g.resolution * 1e-3;
+    cfg.bounds = Some([g.origin_x + eps, g.origin_y + eps, mx - eps, my - eps]);
+    // A lidar-like simulation: a no-return beam saw free space up to z_max (ALGORITHMS.md A.3).
+    cfg.sensor.max_range_is_free = true;
+    let pb = progress(a.quiet, "ogm");
+    let mut run = run_static(&cfg, backend, &pb)?;
+    pb.finish_and_clear();
+    anyhow::ensure!(run.layers.geometry.width == g.width && run.layers.geometry.height == g.height, "demo grid does not match the truth grid");
+    let truth_occ: Vec<f32> = scene.occupied.iter().map(|&o| o as u8 as f32).collect();
+    let inside: Vec<f32> = scene.inside.iter().map(|&o| o as u8 as f32).collect();
+    let observed = run.layers.get("observed").expect("ogm writes observed").to_vec();
+    let m = eval::eval_truth(run.layers.get("probability").expect("ogm writes probability"), &observed, &truth_occ, &inside, 0.05);
+    let half = vec![0.5f32; observed.len()];
+    let prior = eval::eval_truth(&half, &observed, &truth_occ, &inside, 0.05);
+    let time = run.timings.survey_s + run.timings.setup_s + run.timings.prepare_s + run.timings.traverse_s + run.timings.method_s;
+    let extra = serde_json::json!({ "demo": { "truth": m, "unknown_half": prior, "sim": format!("{sim_cfg:?}") } });
+    write_static_outputs(&a.out.join("ogm"), &cfg, &mut run, extra)?;
+    let f = |v: Option<f64>| v.map_or("   –  ".to_string(), |v| format!("{v:.4}"));
+    println!("fieldmap demo: simulated static scene ({} scans × {} beams, {}×{} cells at {} m), backend {} ({})", scans.len(), sim_cfg.beams, g.width, g.height, g.resolution, run.backend, run.device);
+    println!("{:<18} {:>10} {:>10} {:>10} {:>10} {:>9} {:>9}", "method", "MSE obs", "MSE unobs", "acc obs", "acc unobs", "cover obs", "time s");
+    for (name, m, t) in [("unknown = 0.5", &prior, 0.0), ("ogm", &m, time)] {
+        println!(
+            "{:<18} {:>10} {:>10} {:>10} {:>10} {:>9} {:>9.4}",
+            name,
+            f(m.mse_observed),
+            f(m.mse_unobserved),
+            f(m.accuracy_observed),
+            f(m.accuracy_unobserved),
+            f(m.coverage_observed),
+            t
+        );
+    }
+    println!(
+        "cells in the evaluation region: {} observed, {} unobserved; outputs in {} (total {:.2} s)",
+        m.cells_observed,
+        m.cells_unobserved,
+        a.out.display(),
+        t_all.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+fn info() -> Result<()> {
+    let adapters = crate::gpu::list_adapters();
+    if adapters.is_empty() {
+        println!("no GPU adapter found: {}", crate::gpu::NO_ADAPTER_FIX);
+    }
+    for (i, (info, limits, features)) in adapters.iter().enumerate() {
+        println!("adapter {i}: {}", crate::gpu::describe(info));
+        println!("  driver: {} {}", info.driver, info.driver_info);
+        println!(
+            "  limits: max_storage_buffer_binding_size {} MiB, max_buffer_size {} MiB, max_compute_workgroups_per_dimension {}, max_compute_invocations_per_workgroup {}, subgroup size {}..{}",
+            limits.max_storage_buffer_binding_size >> 20,
+            limits.max_buffer_size >> 20,
+            limits.max_compute_workgroups_per_dimension,
+            limits.max_compute_invocations_per_workgroup,
+            info.subgroup_min_size,
+            info.subgroup_max_size,
+        );
+        let f = |name: &str, flag: wgpu::Features| format!("{name}={}", if features.contains(flag) { "yes" } else { "no" });
+        println!(
+            "  features: {} {} {} {}",
+            f("SHADER_F64", wgpu::Features::SHADER_F64),
+            f("SHADER_INT64", wgpu::Features::SHADER_INT64),
+            f("SUBGROUP", wgpu::Features::SUBGROUP),
+            f("TIMESTAMP_QUERY", wgpu::Features::TIMESTAMP_QUERY)
+        );
+    }
+    match crate::gpu::Gpu::shared() {
+        Ok(g) => println!("fieldmap would use: {}", g.describe()),
+        Err(e) => println!("fieldmap cannot use a GPU: {e}"),
+    }
+    Ok(())
+}

@@ -1,0 +1,211 @@
+//! The command line (clap derive). Each subcommand's flags are validated into a library config
+//! ([`crate::mapping::StaticConfig`], …) before any work starts; `run` is one `match`.
+
+mod commands;
+
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand};
+
+use crate::evidence::BackendChoice;
+use crate::methods::static_map::StaticMethod;
+
+pub use commands::run;
+
+/// fieldmap: occupancy maps of static and dynamic environments from logged robot range data.
+#[derive(Debug, Parser)]
+#[command(name = "fieldmap", version, about, long_about = None)]
+pub struct Cli {
+    /// What to do.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// Subcommands (DESIGN.md's CLI verbs).
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Simulate the thesis-like scene, map it and score it against the truth (the quick start).
+    Demo(DemoArgs),
+    /// Build a map from a log.
+    #[command(subcommand)]
+    Map(MapCommand),
+    /// Write simulated logs with ground truth.
+    #[command(subcommand)]
+    Simulate(SimulateCommand),
+    /// Convert a CARMEN log (plain or .gz) to the native .fmlog.
+    Convert(ConvertArgs),
+    /// Score a map against ground truth or held-out beams.
+    Eval(EvalArgs),
+    /// Measure beam integration throughput, CPU vs GPU, on a log.
+    Bench(BenchArgs),
+    /// List GPU adapters, their limits and features.
+    Info,
+}
+
+/// `map` subcommands.
+#[derive(Debug, Subcommand)]
+pub enum MapCommand {
+    /// A map of a static environment.
+    Static(MapStaticArgs),
+}
+
+/// `simulate` subcommands.
+#[derive(Debug, Subcommand)]
+pub enum SimulateCommand {
+    /// The static scene (ALGORITHMS.md J.1): CARMEN log + ground truth.
+    Static(SimStaticArgs),
+}
+
+/// Flags shared by every command that reads a log and builds evidence.
+#[derive(Debug, Clone, Args)]
+pub struct EvidenceArgs {
+    /// Cell side in metres.
+    #[arg(long, default_value_t = 0.05)]
+    pub resolution: f64,
+    /// Grid bounds `min_x,min_y,max_x,max_y` in metres (default: fit poses and hit points).
+    #[arg(long, value_delimiter = ',', num_args = 4, allow_negative_numbers = true)]
+    pub bounds: Option<Vec<f64>>,
+    /// Margin around fitted bounds, metres.
+    #[arg(long, default_value_t = 1.0)]
+    pub margin: f64,
+    /// Readings at or above this range (m) are "no return" (default: the log's max range, or the
+    /// sensor's no-return code detected from the data).
+    #[arg(long)]
+    pub max_range: Option<f64>,
+    /// No-return beams mark their ray free (up to --free-range) instead of being ignored.
+    #[arg(long)]
+    pub max_range_free: bool,
+    /// How far a no-return beam clears with --max-range-free (m).
+    #[arg(long)]
+    pub free_range: Option<f64>,
+    /// Returns beyond this range (m) are clipped to it and count as free space only.
+    #[arg(long)]
+    pub usable_range: Option<f64>,
+    /// Obstacle thickness α in metres (default: one cell).
+    #[arg(long)]
+    pub alpha: Option<f64>,
+    /// p(occupied | hit) of the inverse sensor model.
+    #[arg(long, default_value_t = 0.7)]
+    pub p_occ: f64,
+    /// p(occupied | beam passed through) of the inverse sensor model.
+    #[arg(long, default_value_t = 0.35)]
+    pub p_free: f64,
+    /// Skip malformed records (and count them) instead of stopping at the first.
+    #[arg(long)]
+    pub lenient: bool,
+    /// Leave out every N-th scan (scan index % N == 0), to score the map on them with `eval --heldout`.
+    #[arg(long)]
+    pub holdout: Option<u32>,
+    /// GPU tiles of at most this many cells (default: one storage binding). For testing the tiling.
+    #[arg(long, hide = true)]
+    pub max_tile_cells: Option<u64>,
+    /// Where to compute.
+    #[arg(long, value_enum, default_value_t = BackendChoice::Auto)]
+    pub backend: BackendChoice,
+    /// No progress bar, no summary.
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+/// `map static` flags.
+#[derive(Debug, Args)]
+pub struct MapStaticArgs {
+    /// Method.
+    #[arg(long, value_enum, default_value_t = StaticMethod::Ogm)]
+    pub method: StaticMethod,
+    /// The log: CARMEN text (.log, .clf), gzip-compressed CARMEN, or .fmlog.
+    #[arg(long)]
+    pub input: PathBuf,
+    /// Output folder (created if missing).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Evidence flags.
+    #[command(flatten)]
+    pub evidence: EvidenceArgs,
+}
+
+/// `simulate static` flags.
+#[derive(Debug, Args)]
+pub struct SimStaticArgs {
+    /// Output folder: sim.log (CARMEN ROBOTLASER1) and truth.{exr,pgm,yaml}.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Random seed.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Beams per scan over the field of view.
+    #[arg(long, default_value_t = 19)]
+    pub beams: usize,
+    /// Laps of the trajectory.
+    #[arg(long, default_value_t = 1)]
+    pub laps: usize,
+    /// The IR-like preset (2 beams at ±90°).
+    #[arg(long)]
+    pub ir: bool,
+    /// No summary.
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+/// `demo` flags.
+#[derive(Debug, Args)]
+pub struct DemoArgs {
+    /// Output folder: the simulated log, truth, and the map.
+    #[arg(long, default_value = "out/demo")]
+    pub out: PathBuf,
+    /// Random seed of the simulation.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Where to compute.
+    #[arg(long, value_enum, default_value_t = BackendChoice::Auto)]
+    pub backend: BackendChoice,
+    /// No progress bar.
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+/// `convert` arguments.
+#[derive(Debug, Args)]
+pub struct ConvertArgs {
+    /// Input log (CARMEN text, .gz, or .fmlog).
+    pub input: PathBuf,
+    /// Output .fmlog.
+    pub output: PathBuf,
+    /// Skip malformed records instead of stopping.
+    #[arg(long)]
+    pub lenient: bool,
+}
+
+/// `eval` flags.
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// A map folder written by `map static` (map.exr, report.json).
+    #[arg(long)]
+    pub map: PathBuf,
+    /// A ground-truth folder (truth.exr), e.g. from `simulate static`.
+    #[arg(long, conflicts_with = "heldout", required_unless_present = "heldout")]
+    pub truth: Option<PathBuf>,
+    /// The log whose held-out scans score the map (occupied label at hit cells, free along beams).
+    #[arg(long)]
+    pub heldout: Option<PathBuf>,
+    /// Which scans are held out (index % N == 0); default: the map's own --holdout.
+    #[arg(long)]
+    pub holdout: Option<u32>,
+    /// Write the metrics as JSON here (atomically) besides printing them.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+/// `bench` flags.
+#[derive(Debug, Args)]
+pub struct BenchArgs {
+    /// Log to integrate (default: the Intel lab log of ../shared/data).
+    #[arg(long)]
+    pub input: Option<PathBuf>,
+    /// Cell side in metres.
+    #[arg(long, default_value_t = 0.05)]
+    pub resolution: f64,
+    /// Timed repetitions per backend (the median is reported).
+    #[arg(long, default_value_t = 5)]
+    pub repeat: usize,
+}

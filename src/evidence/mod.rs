@@ -1,0 +1,291 @@
+//! Evidence: the one place beams meet the grid. Two streaming passes over a log:
+//! 1. [`survey`]: bounds of poses and hit points, and the sensor's no-return value ([`sensor`]);
+//! 2. [`accumulate`]: beams → [`kernels_ref::types::Beam`] records → per-cell `hits` / `misses`
+//!    counts on the chosen backend (CPU reference or GPU; identical counts by construction).
+
+pub mod sensor;
+
+use std::path::Path;
+use std::sync::atomic::AtomicU32;
+use std::time::Instant;
+
+use kernels_ref::beams::{BeamFrame, prepare_beam};
+use kernels_ref::types::{Beam, EvidenceParams};
+use rayon::prelude::*;
+
+use crate::error::{Error, Result};
+use crate::gpu::Gpu;
+use crate::gpu::evidence::GpuEvidence;
+use crate::grid::GridGeometry;
+use crate::log::{ReadOptions, ReadStats, open_scans};
+use crate::scan::Scan;
+pub use sensor::{NoReturn, SensorConfig};
+
+/// Which backend the user asked for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum BackendChoice {
+    /// The GPU when an adapter exists, else the CPU (and say so).
+    Auto,
+    /// The GPU or fail with a message naming the fix.
+    Gpu,
+    /// The CPU reference (`kernels_ref`, rayon).
+    Cpu,
+}
+
+/// A resolved backend.
+#[derive(Clone, Copy)]
+pub enum Backend {
+    /// CPU reference kernels.
+    Cpu,
+    /// The process's GPU.
+    Gpu(&'static Gpu),
+}
+
+impl Backend {
+    /// Resolve a choice. For `auto` without an adapter, returns the CPU and the reason as a note.
+    pub fn resolve(choice: BackendChoice) -> Result<(Backend, Option<String>)> {
+        match choice {
+            BackendChoice::Cpu => Ok((Backend::Cpu, None)),
+            BackendChoice::Gpu => Ok((Backend::Gpu(Gpu::shared()?), None)),
+            BackendChoice::Auto => match Gpu::shared() {
+                Ok(g) => Ok((Backend::Gpu(g), None)),
+                Err(e) => Ok((Backend::Cpu, Some(format!("--backend auto: falling back to the CPU ({e})")))),
+            },
+        }
+    }
+    /// "cpu" or "gpu".
+    pub fn name(&self) -> &'static str {
+        match self {
+            Backend::Cpu => "cpu",
+            Backend::Gpu(_) => "gpu",
+        }
+    }
+    /// The adapter (GPU) or the CPU description, for reports.
+    pub fn device_name(&self) -> String {
+        match self {
+            Backend::Cpu => format!("CPU reference (rayon, {} threads)", rayon::current_num_threads()),
+            Backend::Gpu(g) => g.describe(),
+        }
+    }
+}
+
+/// Per-cell evidence of a static map: how many beams ended in (hits) or passed through (misses) a cell.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Counts {
+    /// Geometry of both layers.
+    pub geometry: GridGeometry,
+    /// Beams whose inverse sensor model said "occupied" for the cell.
+    pub hits: Vec<u32>,
+    /// Beams whose inverse sensor model said "free" for the cell.
+    pub misses: Vec<u32>,
+}
+
+/// Accumulates beams into counts on a backend.
+pub enum Accumulator {
+    /// CPU counters (atomics, like the GPU's).
+    Cpu {
+        /// Geometry.
+        geometry: GridGeometry,
+        /// Hit counters.
+        hits: Vec<AtomicU32>,
+        /// Miss counters.
+        misses: Vec<AtomicU32>,
+    },
+    /// GPU counters.
+    Gpu(GpuEvidence),
+}
+
+impl Accumulator {
+    /// Zeroed counters for `geometry`. `max_tile_cells` forces smaller GPU tiles (tests of tiling).
+    pub fn new(backend: Backend, geometry: GridGeometry, max_tile_cells: Option<u64>) -> Result<Self> {
+        Ok(match backend {
+            Backend::Cpu => {
+                let n = geometry.len();
+                let zeros = |n: usize| (0..n).map(|_| AtomicU32::new(0)).collect::<Vec<_>>();
+                Accumulator::Cpu { geometry, hits: zeros(n), misses: zeros(n) }
+            }
+            Backend::Gpu(g) => Accumulator::Gpu(GpuEvidence::new(g, geometry, max_tile_cells)?),
+        })
+    }
+
+    /// Count a batch of beams.
+    pub fn add(&mut self, beams: &[Beam]) -> Result<()> {
+        match self {
+            Accumulator::Cpu { geometry, hits, misses } => {
+                let p = EvidenceParams { width: geometry.width, row0: 0, rows: geometry.height, n_beams: beams.len() as u32 };
+                kernels_ref::beam_evidence(&p, beams, hits, misses);
+                Ok(())
+            }
+            Accumulator::Gpu(g) => g.add(beams),
+        }
+    }
+
+    /// Tiles used (1 on the CPU).
+    pub fn tiles(&self) -> usize {
+        match self {
+            Accumulator::Cpu { .. } => 1,
+            Accumulator::Gpu(g) => g.tiles(),
+        }
+    }
+
+    /// The counts.
+    pub fn finish(self) -> Result<Counts> {
+        match self {
+            Accumulator::Cpu { geometry, hits, misses } => Ok(Counts {
+                geometry,
+                hits: hits.into_iter().map(AtomicU32::into_inner).collect(),
+                misses: misses.into_iter().map(AtomicU32::into_inner).collect(),
+            }),
+            Accumulator::Gpu(g) => {
+                let geometry = g.geometry();
+                let (hits, misses) = g.finish()?;
+                Ok(Counts { geometry, hits, misses })
+            }
+        }
+    }
+}
+
+/// Is scan number `index` (0-based, in log order) held out for evaluation?
+/// Convention shared by `map static --holdout N` and `eval --heldout LOG --holdout N`.
+pub fn is_heldout(index: u64, every: Option<u32>) -> bool {
+    every.is_some_and(|n| n > 0 && index % n as u64 == 0)
+}
+
+/// Turn one scan into beam records against `frame`, appending to `out`.
+pub fn scan_beams(scan: &Scan, frame: &BeamFrame, sensor: &SensorConfig, no_return: &NoReturn, out: &mut Vec<Beam>) {
+    let model = sensor.model_for(scan, no_return, frame.resolution);
+    let (sx, sy) = (scan.sensor_pose.x, scan.sensor_pose.y);
+    for (i, &z) in scan.ranges.iter().enumerate() {
+        if let Some(b) = prepare_beam(frame, &model, sx, sy, scan.beam_angle(i), z as f64) {
+            out.push(b);
+        }
+    }
+}
+
+/// What pass 1 learned about a log.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Survey {
+    /// Scans read (all, including held-out ones).
+    pub scans: u64,
+    /// Readings read.
+    pub readings: u64,
+    /// The no-return rule in force.
+    pub no_return: NoReturn,
+    /// `[min_x, min_y, max_x, max_y]` of sensor positions and hit points (before the margin).
+    pub bounds: [f64; 4],
+    /// Reader statistics of this pass.
+    pub stats: ReadStats,
+}
+
+/// Pass 1: read the log once for bounds and the no-return value.
+pub fn survey(path: &Path, read: &ReadOptions, sensor: &SensorConfig) -> Result<Survey> {
+    let mut reader = open_scans(path, read)?;
+    let mut det = sensor::Detector::new(sensor);
+    let mut scans = 0u64;
+    let mut readings = 0u64;
+    for scan in reader.by_ref() {
+        let scan = scan?;
+        det.add(&scan);
+        scans += 1;
+        readings += scan.ranges.len() as u64;
+    }
+    let stats = reader.stats().clone();
+    if scans == 0 {
+        return Err(Error::parse(path, crate::error::Location::File, "the log holds no range scans (FLASER, RLASER or ROBOTLASER1)"));
+    }
+    let (no_return, bounds) = det.finish(sensor);
+    Ok(Survey { scans, readings, no_return, bounds, stats })
+}
+
+/// What pass 2 did.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct AccumulateReport {
+    /// Scans integrated (not held out).
+    pub scans_used: u64,
+    /// Scans held out for evaluation.
+    pub scans_held_out: u64,
+    /// Beams traversed.
+    pub beams_used: u64,
+    /// Readings that contributed nothing (no return with max-range-not-free, zero range).
+    pub readings_dropped: u64,
+    /// Seconds spent reading and preparing beams.
+    pub prepare_s: f64,
+    /// Seconds spent in the traversal kernel (including uploads and waits).
+    pub traverse_s: f64,
+    /// Tiles (row bands) used.
+    pub tiles: usize,
+}
+
+/// Pass 2: stream the log again and count evidence on `acc`. `progress` is advanced per scan.
+pub fn accumulate(
+    path: &Path,
+    read: &ReadOptions,
+    sensor: &SensorConfig,
+    no_return: &NoReturn,
+    geometry: &GridGeometry,
+    holdout_every: Option<u32>,
+    acc: &mut Accumulator,
+    progress: &indicatif::ProgressBar,
+) -> Result<AccumulateReport> {
+    let frame = BeamFrame { origin_x: geometry.origin_x, origin_y: geometry.origin_y, resolution: geometry.resolution };
+    let mut reader = open_scans(path, read)?;
+    let mut rep = AccumulateReport {
+        scans_used: 0,
+        scans_held_out: 0,
+        beams_used: 0,
+        readings_dropped: 0,
+        prepare_s: 0.0,
+        traverse_s: 0.0,
+        tiles: acc.tiles(),
+    };
+    let mut batch: Vec<Scan> = Vec::with_capacity(SCAN_BATCH);
+    let mut beams: Vec<Beam> = Vec::new();
+    let mut index = 0u64;
+    let mut t0 = Instant::now();
+    loop {
+        let next = reader.next().transpose()?;
+        let done = next.is_none();
+        if let Some(scan) = next {
+            if is_heldout(index, holdout_every) {
+                rep.scans_held_out += 1;
+            } else {
+                batch.push(scan);
+            }
+            index += 1;
+        }
+        if batch.len() == SCAN_BATCH || (done && !batch.is_empty()) {
+            // Prepare beams in parallel, keeping log order so batches are reproducible.
+            let per_scan: Vec<Vec<Beam>> = batch
+                .par_iter()
+                .map(|s| {
+                    let mut v = Vec::with_capacity(s.ranges.len());
+                    scan_beams(s, &frame, sensor, no_return, &mut v);
+                    v
+                })
+                .collect();
+            beams.clear();
+            for (s, v) in batch.iter().zip(&per_scan) {
+                rep.readings_dropped += (s.ranges.len() - v.len()) as u64;
+                beams.extend_from_slice(v);
+            }
+            rep.scans_used += batch.len() as u64;
+            rep.beams_used += beams.len() as u64;
+            progress.inc(batch.len() as u64);
+            batch.clear();
+            rep.prepare_s += t0.elapsed().as_secs_f64();
+            let t1 = Instant::now();
+            acc.add(&beams)?;
+            rep.traverse_s += t1.elapsed().as_secs_f64();
+            t0 = Instant::now();
+        }
+        if done {
+            break;
+        }
+    }
+    rep.prepare_s += t0.elapsed().as_secs_f64();
+    Ok(rep)
+}
+
+/// Scans per batch of pass 2: large enough to amortise a GPU submission, small enough to stream.
+const SCAN_BATCH: usize = 2048;

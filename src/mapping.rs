@@ -1,0 +1,180 @@
+//! The static mapping job end to end: survey the log, fit the grid, accumulate evidence on a backend,
+//! run the method, and write every output atomically. `map static`, `demo` and the benches all call
+//! [`run_static`], so they measure and produce the same thing.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use crate::error::{Error, Result};
+use crate::evidence::{self, Accumulator, AccumulateReport, Backend, Counts, SensorConfig, Survey};
+use crate::grid::{GridGeometry, LayerSet};
+use crate::log::ReadOptions;
+use crate::methods::static_map::{StaticMethod, ogm};
+use crate::output;
+
+/// Everything a static mapping run needs (the validated form of the CLI flags).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct StaticConfig {
+    /// The log (CARMEN text, `.gz`, or `.fmlog`).
+    pub input: PathBuf,
+    /// Method.
+    pub method: StaticMethod,
+    /// Cell side in metres.
+    pub resolution: f64,
+    /// `[min_x, min_y, max_x, max_y]` in metres, or `None` to fit the data.
+    pub bounds: Option<[f64; 4]>,
+    /// Margin added around fitted bounds, metres.
+    pub margin: f64,
+    /// Sensor interpretation.
+    pub sensor: SensorConfig,
+    /// Reader options.
+    #[serde(skip)]
+    pub read: ReadOptions,
+    /// Hold out every N-th scan (index % N == 0) for `eval --heldout`.
+    pub holdout_every: Option<u32>,
+    /// Force GPU tiles of at most this many cells (testing the tiling); `None`: the device's binding size.
+    pub max_tile_cells: Option<u64>,
+    /// Inverse-sensor-model parameters of `ogm`.
+    pub ogm: ogm::OgmParams,
+}
+
+impl StaticConfig {
+    /// Defaults for `input`: `ogm`, 0.05 m, fitted bounds with a 1 m margin.
+    pub fn new(input: impl Into<PathBuf>) -> Self {
+        StaticConfig {
+            input: input.into(),
+            method: StaticMethod::Ogm,
+            resolution: 0.05,
+            bounds: None,
+            margin: 1.0,
+            sensor: SensorConfig::default(),
+            read: ReadOptions::default(),
+            holdout_every: None,
+            max_tile_cells: None,
+            ogm: ogm::OgmParams::default(),
+        }
+    }
+}
+
+/// Seconds per stage.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct Timings {
+    /// Pass 1 (bounds and no-return detection).
+    pub survey_s: f64,
+    /// Allocating counters (and the GPU device, the first time).
+    pub setup_s: f64,
+    /// Pass 2: reading and preparing beams.
+    pub prepare_s: f64,
+    /// Pass 2: traversal kernel.
+    pub traverse_s: f64,
+    /// The method.
+    pub method_s: f64,
+    /// Writing outputs.
+    pub write_s: f64,
+}
+
+/// The result of a static run.
+pub struct StaticRun {
+    /// Output layers.
+    pub layers: LayerSet,
+    /// Evidence counts.
+    pub counts: Counts,
+    /// Pass-1 facts.
+    pub survey: Survey,
+    /// Pass-2 facts.
+    pub accumulate: AccumulateReport,
+    /// Stage timings.
+    pub timings: Timings,
+    /// "cpu" / "gpu".
+    pub backend: &'static str,
+    /// Adapter or CPU description.
+    pub device: String,
+}
+
+/// Fit a grid to survey bounds (plus margin) or use explicit bounds.
+pub fn geometry_for(cfg: &StaticConfig, survey: &Survey) -> Result<GridGeometry> {
+    let [x0, y0, x1, y1] = match cfg.bounds {
+        Some(b) => b,
+        None => {
+            let b = survey.bounds;
+            [b[0] - cfg.margin, b[1] - cfg.margin, b[2] + cfg.margin, b[3] + cfg.margin]
+        }
+    };
+    GridGeometry::covering(x0, y0, x1, y1, cfg.resolution)
+}
+
+/// Run the job on `backend`. `progress` is advanced once per scan of pass 2.
+pub fn run_static(cfg: &StaticConfig, backend: Backend, progress: &indicatif::ProgressBar) -> Result<StaticRun> {
+    if !(cfg.margin.is_finite() && cfg.margin >= 0.0) {
+        return Err(Error::Param(format!("--margin must be a non-negative number of metres, got {}", cfg.margin)));
+    }
+    cfg.ogm.validate()?;
+    let mut timings = Timings::default();
+    let t = Instant::now();
+    let survey = evidence::survey(&cfg.input, &cfg.read, &cfg.sensor)?;
+    timings.survey_s = t.elapsed().as_secs_f64();
+    let geometry = geometry_for(cfg, &survey)?;
+
+    let t = Instant::now();
+    let mut acc = Accumulator::new(backend, geometry, cfg.max_tile_cells)?;
+    timings.setup_s = t.elapsed().as_secs_f64();
+    progress.set_length(survey.scans);
+    let accumulate = evidence::accumulate(
+        &cfg.input,
+        &cfg.read,
+        &cfg.sensor,
+        &survey.no_return,
+        &geometry,
+        cfg.holdout_every,
+        &mut acc,
+        progress,
+    )?;
+    timings.prepare_s = accumulate.prepare_s;
+    let t = Instant::now();
+    let counts = acc.finish()?;
+    timings.traverse_s = accumulate.traverse_s + t.elapsed().as_secs_f64();
+
+    let t = Instant::now();
+    let layers = match cfg.method {
+        StaticMethod::Ogm => ogm::ogm(&counts, &cfg.ogm)?,
+    };
+    timings.method_s = t.elapsed().as_secs_f64();
+    Ok(StaticRun { layers, counts, survey, accumulate, timings, backend: backend.name(), device: backend.device_name() })
+}
+
+/// Write `map.exr`, `probability.png`, `map.pgm` + `map.yaml` and, last, `report.json` into `dir`.
+/// Each file is written to a temporary name and renamed, so a failed run leaves no half-written file.
+pub fn write_static_outputs(dir: &Path, cfg: &StaticConfig, run: &mut StaticRun, extra: serde_json::Value) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    let t = Instant::now();
+    let g = run.layers.geometry;
+    let prob = run.layers.get("probability").ok_or_else(|| Error::Param("method produced no probability layer".into()))?;
+    let observed = run.layers.get("observed").ok_or_else(|| Error::Param("method produced no observed layer".into()))?;
+    output::exr::write_exr(&dir.join("map.exr"), &run.layers)?;
+    output::png::write_probability_png(&dir.join("probability.png"), &g, prob, observed)?;
+    output::ros::write_ros_map(dir, "map", &g, prob, observed, output::ros::ROS_OCCUPIED_THRESH, output::ros::ROS_FREE_THRESH)?;
+    run.timings.write_s = t.elapsed().as_secs_f64();
+    let observed_cells = observed.iter().filter(|&&o| o > 0.0).count();
+    let input_size = std::fs::metadata(&cfg.input).map(|m| m.len()).ok();
+    let report = serde_json::json!({
+        "fieldmap_version": env!("CARGO_PKG_VERSION"),
+        "command": std::env::args().collect::<Vec<_>>(),
+        "inputs": [{ "path": cfg.input, "bytes": input_size, "format": run.survey.stats.format }],
+        "method": cfg.method,
+        "parameters": cfg,
+        "geometry": g,
+        "cells": { "total": g.len(), "observed": observed_cells },
+        "sensor": { "no_return": run.survey.no_return, "config": cfg.sensor },
+        "read_stats": run.survey.stats,
+        "scans_read": run.survey.scans,
+        "scans_used": run.accumulate.scans_used,
+        "scans_held_out": run.accumulate.scans_held_out,
+        "beams_used": run.accumulate.beams_used,
+        "readings_dropped": run.accumulate.readings_dropped,
+        "cell_visits": run.counts.hits.iter().map(|&v| v as u64).sum::<u64>() + run.counts.misses.iter().map(|&v| v as u64).sum::<u64>(),
+        "backend": { "used": run.backend, "device": run.device, "tiles": run.accumulate.tiles },
+        "timings_s": run.timings,
+        "extra": extra,
+    });
+    output::report::write_json(&dir.join("report.json"), &report)
+}

@@ -1,0 +1,3 @@
+//! GPU kernels against their CPU references (`kernels_ref`), on seeded random inputs.
+
+mod beam_evidence;
