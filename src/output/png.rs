@@ -1,0 +1,328 @@
+//! PNG previews of maps: for looking at, not for exchanging numbers (use [`super::exr`] for that).
+//!
+//! All images are 8-bit RGB, north up (image row 0 = the grid's northern row), one pixel per cell.
+//! Cells with no value — unobserved cells of an occupancy map, NaN cells of any layer — get the
+//! light blue-grey [`UNKNOWN_RGB`], so that "never seen" is visibly different from an observed
+//! p = 0.5 (mid grey).
+//!
+//! Grids wider or taller than [`MAX_PNG_SIDE`] are reduced by the smallest integer factor `f` that
+//! brings both sides within the limit. Each pixel then shows the *maximum* over its `f × f` block of
+//! cells (over the observed cells only, for occupancy): max pooling keeps a single occupied cell, a
+//! thin wall or a lone hit visible, which averaging would wash out. Blocks are aligned at the
+//! south-west corner of the grid; partial blocks lie along the north and east edges.
+
+use std::io::Write;
+use std::path::Path;
+
+use super::atomic::write_atomic;
+use crate::error::{Error, Result};
+use crate::grid::GridGeometry;
+
+/// Colour of cells without a value (unobserved, or NaN).
+pub const UNKNOWN_RGB: [u8; 3] = [160, 170, 185];
+
+/// The largest image side written; larger grids are downsampled (see the module docs).
+pub const MAX_PNG_SIDE: u32 = 16384;
+
+/// How [`write_layer_png`] maps values to colours. Values outside `[min, max]` are clamped.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ColorScale {
+    /// Linear grey ramp: `min` black, `max` white.
+    Gray {
+        /// Value shown black.
+        min: f32,
+        /// Value shown white.
+        max: f32,
+    },
+    /// Viridis (dark purple → yellow), linear or logarithmic in the value.
+    Viridis {
+        /// Value shown dark purple.
+        min: f32,
+        /// Value shown yellow.
+        max: f32,
+        /// Logarithmic scale; needs `min > 0`, and values `≤ 0` are shown like `min`.
+        log: bool,
+    },
+}
+
+/// Viridis (matplotlib, CC0) at 10 evenly spaced points, interpolated linearly in between.
+const VIRIDIS: [[u8; 3]; 10] = [
+    [68, 1, 84],
+    [72, 40, 120],
+    [62, 74, 137],
+    [49, 104, 142],
+    [38, 130, 142],
+    [31, 158, 137],
+    [53, 183, 121],
+    [109, 205, 89],
+    [180, 222, 44],
+    [253, 231, 37],
+];
+
+/// Viridis at `t ∈ [0, 1]`.
+fn viridis(t: f32) -> [u8; 3] {
+    let x = t.clamp(0.0, 1.0) * (VIRIDIS.len() - 1) as f32;
+    let i = (x.floor() as usize).min(VIRIDIS.len() - 2);
+    let f = x - i as f32;
+    let (a, b) = (VIRIDIS[i], VIRIDIS[i + 1]);
+    std::array::from_fn(|ch| (a[ch] as f32 + f * (b[ch] as f32 - a[ch] as f32)).round() as u8)
+}
+
+impl ColorScale {
+    /// Reject ranges that cannot be drawn.
+    fn validate(&self) -> Result<()> {
+        let (min, max, log) = match *self {
+            ColorScale::Gray { min, max } => (min, max, false),
+            ColorScale::Viridis { min, max, log } => (min, max, log),
+        };
+        if !(min.is_finite() && max.is_finite() && max >= min) {
+            return Err(Error::Param(format!(
+                "colour scale range [{min}, {max}] must be finite with max >= min"
+            )));
+        }
+        if log && min <= 0.0 {
+            return Err(Error::Param(format!(
+                "a logarithmic colour scale needs min > 0, got {min}"
+            )));
+        }
+        Ok(())
+    }
+
+    /// Position of a (non-NaN) value on the scale, in `[0, 1]`; a zero-width range maps to 0.
+    fn position(&self, v: f32) -> f32 {
+        let (lo, hi, x) = match *self {
+            ColorScale::Gray { min, max }
+            | ColorScale::Viridis {
+                min,
+                max,
+                log: false,
+            } => (min, max, v),
+            ColorScale::Viridis {
+                min,
+                max,
+                log: true,
+            } => {
+                if v <= 0.0 {
+                    return 0.0;
+                }
+                (min.ln(), max.ln(), v.ln())
+            }
+        };
+        if hi > lo {
+            ((x - lo) / (hi - lo)).clamp(0.0, 1.0)
+        } else {
+            0.0
+        }
+    }
+
+    /// Colour of a value; NaN is [`UNKNOWN_RGB`].
+    fn colour(&self, v: f32) -> [u8; 3] {
+        if v.is_nan() {
+            return UNKNOWN_RGB;
+        }
+        let t = self.position(v);
+        match self {
+            ColorScale::Gray { .. } => [(255.0 * t).round() as u8; 3],
+            ColorScale::Viridis { .. } => viridis(t),
+        }
+    }
+}
+
+/// Grey of an observed cell of occupancy probability `p`: free (0) white, occupied (1) black.
+fn probability_grey(p: f32) -> [u8; 3] {
+    [(255.0 * (1.0 - p.clamp(0.0, 1.0))).round() as u8; 3]
+}
+
+/// The downsampling factor for a grid (1 when it fits).
+fn downsample_factor(g: &GridGeometry) -> u32 {
+    g.width.max(g.height).div_ceil(MAX_PNG_SIDE).max(1)
+}
+
+/// Check that a layer matches the grid.
+fn check_len(path: &Path, what: &str, len: usize, g: &GridGeometry) -> Result<()> {
+    if len == g.len() {
+        Ok(())
+    } else {
+        Err(Error::Param(format!(
+            "{}: {what} has {len} values, the {} x {} grid has {} cells",
+            path.display(),
+            g.width,
+            g.height,
+            g.len()
+        )))
+    }
+}
+
+/// A png failure while writing `path`.
+fn png_error(path: &Path, e: ::png::EncodingError) -> Error {
+    match e {
+        ::png::EncodingError::IoError(io) => Error::io(path, io),
+        other => Error::Param(format!("{}: cannot encode PNG: {other}", path.display())),
+    }
+}
+
+/// Write a north-up RGB image of the grid, atomically. `value(i)` is the value of cell `i` (row 0
+/// south) or `None` for no value; blocks are max-pooled (see the module docs) and the pooled value
+/// coloured by `colour`; a block without values is [`UNKNOWN_RGB`].
+fn render(
+    path: &Path,
+    g: &GridGeometry,
+    value: impl Fn(usize) -> Option<f32>,
+    colour: impl Fn(f32) -> [u8; 3],
+) -> Result<()> {
+    let f = downsample_factor(g) as usize;
+    let (w, h) = (g.width as usize, g.height as usize);
+    let (out_w, out_h) = (w.div_ceil(f), h.div_ceil(f));
+    write_atomic(path, |file| {
+        let mut encoder = ::png::Encoder::new(&mut *file, out_w as u32, out_h as u32);
+        encoder.set_color(::png::ColorType::Rgb);
+        encoder.set_depth(::png::BitDepth::Eight);
+        encoder.set_compression(::png::Compression::Fast);
+        let mut writer = encoder.write_header().map_err(|e| png_error(path, e))?;
+        let mut stream = writer.stream_writer().map_err(|e| png_error(path, e))?;
+        let mut pooled: Vec<Option<f32>> = vec![None; out_w];
+        let mut row = vec![0u8; 3 * out_w];
+        for out_k in (0..out_h).rev() {
+            // Output row `out_h - 1 - out_k` (counted from the top) covers grid rows of block out_k.
+            pooled.fill(None);
+            for k in out_k * f..((out_k + 1) * f).min(h) {
+                for c in 0..w {
+                    if let Some(v) = value(k * w + c) {
+                        let slot = &mut pooled[c / f];
+                        *slot = Some(slot.map_or(v, |m| m.max(v)));
+                    }
+                }
+            }
+            for (px, v) in row.chunks_exact_mut(3).zip(&pooled) {
+                px.copy_from_slice(&v.map_or(UNKNOWN_RGB, &colour));
+            }
+            stream.write_all(&row).map_err(|e| Error::io(path, e))?;
+        }
+        stream.finish().map_err(|e| png_error(path, e))?;
+        writer.finish().map_err(|e| png_error(path, e))
+    })
+}
+
+/// Write an occupancy map as a north-up PNG preview, atomically.
+///
+/// Observed cells (`observed > 0`) are grey `255·(1 − p)` (free white, occupied black, p clamped to
+/// [0, 1]); unobserved cells and observed cells with a NaN probability are [`UNKNOWN_RGB`]. Grids
+/// over [`MAX_PNG_SIDE`] are max-pooled over observed cells (the most occupied wins).
+pub fn write_probability_png(
+    path: &Path,
+    geometry: &GridGeometry,
+    probability: &[f32],
+    observed: &[f32],
+) -> Result<()> {
+    check_len(path, "probability", probability.len(), geometry)?;
+    check_len(path, "observed", observed.len(), geometry)?;
+    render(
+        path,
+        geometry,
+        |i| Some(probability[i]).filter(|p| observed[i] > 0.0 && !p.is_nan()),
+        probability_grey,
+    )
+}
+
+/// Write any layer (hits, misses, variance, ...) as a north-up PNG preview coloured by `scale`,
+/// atomically. NaN cells are [`UNKNOWN_RGB`]; grids over [`MAX_PNG_SIDE`] are max-pooled over the
+/// non-NaN cells.
+///
+/// Errors: [`Error::Param`] for a wrong length or an unusable scale (non-finite or inverted range,
+/// log scale with `min ≤ 0`).
+pub fn write_layer_png(
+    path: &Path,
+    geometry: &GridGeometry,
+    data: &[f32],
+    scale: ColorScale,
+) -> Result<()> {
+    check_len(path, "layer", data.len(), geometry)?;
+    scale.validate()?;
+    render(
+        path,
+        geometry,
+        |i| Some(data[i]).filter(|v| !v.is_nan()),
+        |v| scale.colour(v),
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn viridis_hits_its_end_points_and_is_monotone_in_green() {
+        assert_eq!(viridis(0.0), VIRIDIS[0]);
+        assert_eq!(viridis(1.0), VIRIDIS[9]);
+        assert_eq!(viridis(-3.0), VIRIDIS[0], "clamped below");
+        let greens: Vec<u8> = (0..=100).map(|i| viridis(i as f32 / 100.0)[1]).collect();
+        assert!(
+            greens.windows(2).all(|w| w[0] <= w[1]),
+            "viridis gets lighter: {greens:?}"
+        );
+    }
+
+    #[test]
+    fn scales_map_range_ends_and_nan() {
+        let g = ColorScale::Gray { min: 2.0, max: 4.0 };
+        assert_eq!(g.colour(2.0), [0; 3]);
+        assert_eq!(g.colour(4.0), [255; 3]);
+        assert_eq!(g.colour(3.0), [128; 3]);
+        assert_eq!(g.colour(100.0), [255; 3], "clamped above");
+        assert_eq!(g.colour(f32::NAN), UNKNOWN_RGB);
+        let l = ColorScale::Viridis {
+            min: 1.0,
+            max: 100.0,
+            log: true,
+        };
+        assert_eq!(
+            l.position(10.0),
+            0.5,
+            "log scale: 10 is half way from 1 to 100"
+        );
+        assert_eq!(l.position(0.0), 0.0, "zero counts shown like min");
+        assert!(
+            ColorScale::Viridis {
+                min: 0.0,
+                max: 1.0,
+                log: true
+            }
+            .validate()
+            .is_err(),
+            "log needs min > 0"
+        );
+        assert!(
+            ColorScale::Gray { min: 1.0, max: 0.0 }.validate().is_err(),
+            "inverted range"
+        );
+        assert!(
+            ColorScale::Gray {
+                min: 0.0,
+                max: f32::NAN
+            }
+            .validate()
+            .is_err(),
+            "NaN range"
+        );
+        assert_eq!(
+            ColorScale::Gray { min: 1.0, max: 1.0 }.colour(1.0),
+            [0; 3],
+            "zero-width range"
+        );
+    }
+
+    #[test]
+    fn unknown_differs_from_half() {
+        assert_ne!(probability_grey(0.5), UNKNOWN_RGB);
+        assert_eq!(probability_grey(0.0), [255; 3]);
+        assert_eq!(probability_grey(1.0), [0; 3]);
+    }
+
+    #[test]
+    fn downsample_factor_keeps_sides_within_limit() {
+        let fit = GridGeometry::new(0.0, 0.0, 1.0, MAX_PNG_SIDE, 10).unwrap();
+        assert_eq!(downsample_factor(&fit), 1);
+        let over = GridGeometry::new(0.0, 0.0, 1.0, 3, 2 * MAX_PNG_SIDE + 1).unwrap();
+        assert_eq!(downsample_factor(&over), 3);
+    }
+}
