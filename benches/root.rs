@@ -1,1 +1,13 @@
-fn main(){}
+//! Criterion benches, one group per kernel; the device is built once per process.
+//!
+//! `FIELDMAP_BENCH_SMOKE=1` shrinks every input and measurement so CI runs the benches as a test that
+//! they still work (the numbers from a smoke run mean nothing).
+
+mod beam_evidence;
+
+criterion::criterion_main!(beam_evidence::benches);
+
+/// True when the benches should only smoke-test.
+pub(crate) fn smoke() -> bool {
+    std::env::var_os("FIELDMAP_BENCH_SMOKE").is_some_and(|v| v != "0")
+}

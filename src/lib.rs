@@ -4,11 +4,20 @@
 //! Data flow (DESIGN.md): log readers ([`log`]) stream [`scan::Scan`]s → [`evidence`] turns beams into
 //! per-cell counts on a backend (CPU reference in `kernels_ref`, or [`gpu`]) → a method
 //! ([`methods`]) turns evidence into named layers → writers ([`output`]) put them on disk atomically.
+//! [`mapping`] strings these together; [`sim`] and [`eval`] make and score test worlds.
 
 pub mod error;
+pub mod eval;
+pub mod evidence;
+pub mod gpu;
 pub mod grid;
 pub mod log;
+pub mod mapping;
+pub mod methods;
 pub mod output;
 pub mod scan;
+pub mod sim;
 
 pub use error::{Error, Result};
+pub mod bench;
+pub mod cli;

@@ -4,3 +4,5 @@ mod common;
 mod log_errors;
 mod output_formats;
 mod parity;
+mod real_logs;
+mod shaders;

@@ -6,7 +6,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-use super::{BenchArgs, Cli, Command, ConvertArgs, DemoArgs, EvalArgs, EvidenceArgs, MapCommand, MapStaticArgs, SimStaticArgs, SimulateCommand};
+use super::{Cli, Command, ConvertArgs, DemoArgs, EvalArgs, EvidenceArgs, MapCommand, MapStaticArgs, SimStaticArgs, SimulateCommand};
 use crate::evidence::{Backend, BackendChoice, NoReturn, SensorConfig};
 use crate::log::ReadOptions;
 use crate::mapping::{StaticConfig, run_static, write_static_outputs};
@@ -147,8 +147,8 @@ fn simulate_static(a: SimStaticArgs) -> Result<()> {
         bail!("--beams must be at least 2 and --laps at least 1");
     }
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let (scene, scans) = sim::simulate_static(&cfg);
-    sim::write_carmen_robotlaser(&a.out.join("sim.log"), &scans)?;
+    let (scene, scans) = sim::simulate_static(&cfg)?;
+    sim::write_carmen_robotlaser(&a.out.join("sim.log"), &scans, cfg.seed)?;
     sim::write_truth(&a.out, &scene)?;
     if !a.quiet {
         eprintln!("{} scans of {} beams → {}", scans.len(), cfg.beams, a.out.join("sim.log").display());
@@ -199,7 +199,7 @@ fn eval_cmd(a: EvalArgs) -> Result<()> {
             truth.get("occupancy").context("truth.exr has no occupancy channel")?,
             truth.get("inside").context("truth.exr has no inside channel")?,
             0.05,
-        );
+        )?;
         println!("{}", serde_json::to_string_pretty(&m)?);
         serde_json::to_value(&m)?
     } else {
@@ -211,7 +211,7 @@ fn eval_cmd(a: EvalArgs) -> Result<()> {
             .context("no --holdout given and the map was not built with --holdout")?;
         let sensor: SensorConfig = serde_json::from_value(report["sensor"]["config"].clone()).context("report.json: sensor.config")?;
         let no_return: NoReturn = serde_json::from_value(report["sensor"]["no_return"].clone()).context("report.json: sensor.no_return")?;
-        let m = eval::eval_heldout(&map.geometry, prob, log, &ReadOptions::default(), &sensor, &no_return, every)
+        let m = eval::eval_heldout(&map, log, &ReadOptions::default(), &sensor, &no_return, every)
             .with_context(|| format!("scoring on held-out scans of {}", log.display()))?;
         println!("{}", serde_json::to_string_pretty(&m)?);
         serde_json::to_value(&m)?
@@ -226,9 +226,9 @@ fn demo(a: DemoArgs) -> Result<()> {
     let t_all = Instant::now();
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let sim_cfg = sim::SimConfig::default();
-    let (scene, scans) = sim::simulate_static(&sim_cfg);
+    let (scene, scans) = sim::simulate_static(&sim_cfg)?;
     let log = a.out.join("sim.log");
-    sim::write_carmen_robotlaser(&log, &scans)?;
+    sim::write_carmen_robotlaser(&log, &scans, sim_cfg.seed)?;
     sim::write_truth(&a.out, &scene)?;
     let backend = resolve_backend(a.backend, a.quiet)?;
     let g = scene.geometry;
@@ -247,9 +247,9 @@ fn demo(a: DemoArgs) -> Result<()> {
     let truth_occ: Vec<f32> = scene.occupied.iter().map(|&o| o as u8 as f32).collect();
     let inside: Vec<f32> = scene.inside.iter().map(|&o| o as u8 as f32).collect();
     let observed = run.layers.get("observed").expect("ogm writes observed").to_vec();
-    let m = eval::eval_truth(run.layers.get("probability").expect("ogm writes probability"), &observed, &truth_occ, &inside, 0.05);
+    let m = eval::eval_truth(run.layers.get("probability").expect("ogm writes probability"), &observed, &truth_occ, &inside, 0.05)?;
     let half = vec![0.5f32; observed.len()];
-    let prior = eval::eval_truth(&half, &observed, &truth_occ, &inside, 0.05);
+    let prior = eval::eval_truth(&half, &observed, &truth_occ, &inside, 0.05)?;
     let time = run.timings.survey_s + run.timings.setup_s + run.timings.prepare_s + run.timings.traverse_s + run.timings.method_s;
     let extra = serde_json::json!({ "demo": { "truth": m, "unknown_half": prior, "sim": format!("{sim_cfg:?}") } });
     write_static_outputs(&a.out.join("ogm"), &cfg, &mut run, extra)?;

@@ -23,7 +23,7 @@ pub const NO_RETURN_CODES: &[(f64, f64)] = &[
 ];
 
 /// User-facing sensor options (CLI flags), resolved per log into a [`BeamModel`].
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct SensorConfig {
     /// `--max-range`: readings at or above it are no return (overrides detection and the log's value).
     pub max_range: Option<f64>,
@@ -44,7 +44,7 @@ impl Default for SensorConfig {
 }
 
 /// The no-return rule in force for a log, with where it came from (for report.json).
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct NoReturn {
     /// Readings at or above this are no return; `None`: every reading is a return (except where a
     /// scan states its own max range).
