@@ -10,7 +10,8 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 fn main() {
-    let root = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").expect("cargo sets CARGO_MANIFEST_DIR"));
+    let root =
+        PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").expect("cargo sets CARGO_MANIFEST_DIR"));
     let shader_dir = root.join("shaders");
     println!("cargo:rerun-if-changed=shaders");
     let mut entries: Vec<PathBuf> = std::fs::read_dir(&shader_dir)
@@ -41,8 +42,10 @@ fn main() {
                 continue;
             }
         };
-        let mut validator =
-            naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::all());
+        let mut validator = naga::valid::Validator::new(
+            naga::valid::ValidationFlags::all(),
+            naga::valid::Capabilities::all(),
+        );
         if let Err(e) = validator.validate(&module) {
             errors.push(e.emit_to_string_with_path(&source, &display));
             continue;
@@ -60,7 +63,11 @@ fn main() {
             }
             let kind = match var.space {
                 naga::AddressSpace::Uniform => "Uniform",
-                naga::AddressSpace::Storage { access } if access.contains(naga::StorageAccess::STORE) => "Storage",
+                naga::AddressSpace::Storage { access }
+                    if access.contains(naga::StorageAccess::STORE) =>
+                {
+                    "Storage"
+                }
                 naga::AddressSpace::Storage { .. } => "StorageRead",
                 other => {
                     errors.push(format!("{display}: unsupported address space {other:?}"));
@@ -70,7 +77,11 @@ fn main() {
             let ty = &module.types[var.ty].inner;
             // Runtime-sized arrays report the stride of one element; everything else its full size.
             let size = match ty {
-                naga::TypeInner::Array { stride, size: naga::ArraySize::Dynamic, .. } => *stride,
+                naga::TypeInner::Array {
+                    stride,
+                    size: naga::ArraySize::Dynamic,
+                    ..
+                } => *stride,
                 other => other.size(module.to_ctx()),
             };
             let label = var.name.clone().unwrap_or_default();
@@ -82,7 +93,11 @@ fn main() {
             if *binding as usize != i {
                 errors.push(format!("{display}: bindings must be 0..n without gaps"));
             }
-            write!(b, "Binding {{ kind: BindKind::{kind}, size: {size}, name: {label:?} }}, ").unwrap();
+            write!(
+                b,
+                "Binding {{ kind: BindKind::{kind}, size: {size}, name: {label:?} }}, "
+            )
+            .unwrap();
         }
         let [x, y, z] = ep.workgroup_size;
         writeln!(
@@ -98,7 +113,11 @@ fn main() {
                 println!("cargo:warning={line}");
             }
         }
-        panic!("{} shader(s) failed validation:\n{}", errors.len(), errors.join("\n"));
+        panic!(
+            "{} shader(s) failed validation:\n{}",
+            errors.len(),
+            errors.join("\n")
+        );
     }
     let out = format!(
         "/// Every kernel of `shaders/`, in file-name order; index with [`KernelId`].\n\
@@ -120,7 +139,8 @@ fn preprocess(path: &Path, shared: &Path, seen: &mut BTreeSet<String>) -> Result
             if seen.insert(name.clone()) {
                 let p = shared.join(format!("{name}.wgsl"));
                 println!("cargo:rerun-if-changed={}", p.display());
-                let sub = preprocess(&p, shared, seen).map_err(|e| format!("line {}: #import {name}: {e}", n + 1))?;
+                let sub = preprocess(&p, shared, seen)
+                    .map_err(|e| format!("line {}: #import {name}: {e}", n + 1))?;
                 out.push_str(&sub);
             }
             out.push('\n'); // keep line numbers of the importing file stable in spans… roughly
@@ -133,8 +153,12 @@ fn preprocess(path: &Path, shared: &Path, seen: &mut BTreeSet<String>) -> Result
 }
 
 fn camel(s: &str) -> String {
-    s.split('_').map(|w| {
-        let mut c = w.chars();
-        c.next().map(|f| f.to_ascii_uppercase().to_string() + c.as_str()).unwrap_or_default()
-    }).collect()
+    s.split('_')
+        .map(|w| {
+            let mut c = w.chars();
+            c.next()
+                .map(|f| f.to_ascii_uppercase().to_string() + c.as_str())
+                .unwrap_or_default()
+        })
+        .collect()
 }

@@ -14,7 +14,8 @@ use kernels_ref::types::Beam;
 fn inputs() -> Vec<(&'static str, GridGeometry, Vec<Beam>)> {
     let mut out = Vec::new();
     let intel = fieldmap::bench::default_log();
-    let (g, mut beams, _) = fieldmap::bench::load_beams(&intel, 0.05).expect("the Intel log of ../shared/data");
+    let (g, mut beams, _) =
+        fieldmap::bench::load_beams(&intel, 0.05).expect("the Intel log of ../shared/data");
     if crate::smoke() {
         beams.truncate(5000);
     }
@@ -25,9 +26,19 @@ fn inputs() -> Vec<(&'static str, GridGeometry, Vec<Beam>)> {
     cfg.laps = if crate::smoke() { 1 } else { 40 };
     let (scene, scans) = fieldmap::sim::simulate_static(&cfg).expect("simulate");
     let g = scene.geometry;
-    let frame = BeamFrame { origin_x: g.origin_x, origin_y: g.origin_y, resolution: g.resolution };
-    let sensor = SensorConfig { max_range_is_free: true, ..SensorConfig::default() };
-    let nr = fieldmap::evidence::NoReturn { threshold: None, source: String::new() };
+    let frame = BeamFrame {
+        origin_x: g.origin_x,
+        origin_y: g.origin_y,
+        resolution: g.resolution,
+    };
+    let sensor = SensorConfig {
+        max_range_is_free: true,
+        ..SensorConfig::default()
+    };
+    let nr = fieldmap::evidence::NoReturn {
+        threshold: None,
+        source: String::new(),
+    };
     let mut beams = Vec::new();
     for s in &scans {
         fieldmap::evidence::scan_beams(s, &frame, &sensor, &nr, &mut beams);
@@ -51,13 +62,20 @@ fn beam_evidence(c: &mut Criterion) {
     };
     let mut group = c.benchmark_group("kernels/beam_evidence");
     if crate::smoke() {
-        group.sample_size(10).warm_up_time(Duration::from_millis(10)).measurement_time(Duration::from_millis(50));
+        group
+            .sample_size(10)
+            .warm_up_time(Duration::from_millis(10))
+            .measurement_time(Duration::from_millis(50));
     } else {
-        group.sample_size(10).measurement_time(Duration::from_secs(8));
+        group
+            .sample_size(10)
+            .measurement_time(Duration::from_secs(8));
     }
     for (name, g, beams) in inputs() {
         group.throughput(Throughput::Elements(beams.len() as u64));
-        group.bench_function(BenchmarkId::new(name, "cpu"), |b| b.iter(|| run_once(Backend::Cpu, g, &beams)));
+        group.bench_function(BenchmarkId::new(name, "cpu"), |b| {
+            b.iter(|| run_once(Backend::Cpu, g, &beams))
+        });
         if let Some(gpu) = gpu {
             group.bench_function(BenchmarkId::new(name, "gpu"), |b| {
                 b.iter_custom(|iters| {

@@ -16,7 +16,8 @@ use crate::mapping::{StaticConfig, geometry_for};
 
 /// The Intel lab log of `../shared/data` (the bench's default input).
 pub fn default_log() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/intel-lab-gfs-corrected/intel-corrected.log.gz")
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../shared/data/intel-lab-gfs-corrected/intel-corrected.log.gz")
 }
 
 /// All beams of a log prepared against its fitted grid (default sensor options), for benchmarking.
@@ -26,7 +27,11 @@ pub fn load_beams(path: &Path, resolution: f64) -> crate::Result<(GridGeometry, 
     let sensor = SensorConfig::default();
     let survey = evidence::survey(path, &ReadOptions::default(), &sensor)?;
     let geometry = geometry_for(&cfg, &survey)?;
-    let frame = BeamFrame { origin_x: geometry.origin_x, origin_y: geometry.origin_y, resolution };
+    let frame = BeamFrame {
+        origin_x: geometry.origin_x,
+        origin_y: geometry.origin_y,
+        resolution,
+    };
     let mut beams = Vec::new();
     for scan in open_scans(path, &ReadOptions::default())? {
         evidence::scan_beams(&scan?, &frame, &sensor, &survey.no_return, &mut beams);
@@ -65,13 +70,19 @@ pub fn copy_bandwidth() -> f64 {
 
 /// Run the benchmark and print a table.
 pub fn run(path: &Path, resolution: f64, repeat: usize) -> Result<()> {
-    let (geometry, beams, scans) = load_beams(path, resolution).with_context(|| format!("loading {}", path.display()))?;
+    let (geometry, beams, scans) =
+        load_beams(path, resolution).with_context(|| format!("loading {}", path.display()))?;
     let mut visits = 0u64;
     {
         let mut acc = Accumulator::new(Backend::Cpu, geometry, None)?;
         acc.add(&beams)?;
         let c = acc.finish()?;
-        visits += c.hits.iter().chain(&c.misses).map(|&v| v as u64).sum::<u64>();
+        visits += c
+            .hits
+            .iter()
+            .chain(&c.misses)
+            .map(|&v| v as u64)
+            .sum::<u64>();
     }
     let cpu_s = median(repeat, || {
         let mut acc = Accumulator::new(Backend::Cpu, geometry, None)?;
@@ -92,7 +103,10 @@ pub fn run(path: &Path, resolution: f64, repeat: usize) -> Result<()> {
         geometry.height,
         bw / 1e9
     );
-    println!("{:<6} {:>12} {:>14} {:>16} {:>10} {:>10}", "backend", "time s", "beams/s", "cell visits/s", "GB/s", "of copy bw");
+    println!(
+        "{:<6} {:>12} {:>14} {:>16} {:>10} {:>10}",
+        "backend", "time s", "beams/s", "cell visits/s", "GB/s", "of copy bw"
+    );
     let row = |name: &str, s: f64| {
         let gbs = bytes_per_beam * beams.len() as f64 / s;
         println!(
@@ -115,10 +129,16 @@ pub fn run(path: &Path, resolution: f64, repeat: usize) -> Result<()> {
                 Ok(())
             })?;
             row("gpu", gpu_s);
-            println!("GPU/CPU throughput ratio: {:.2} (GPU: {})", cpu_s / gpu_s, gpu.device_name());
+            println!(
+                "GPU/CPU throughput ratio: {:.2} (GPU: {})",
+                cpu_s / gpu_s,
+                gpu.device_name()
+            );
         }
         Err(e) => println!("gpu: not measured ({e})"),
     }
-    println!("bytes per beam (logical): {bytes_per_beam:.0} = 52 B beam record + 8 B per counter update");
+    println!(
+        "bytes per beam (logical): {bytes_per_beam:.0} = 52 B beam record + 8 B per counter update"
+    );
     Ok(())
 }

@@ -63,11 +63,18 @@ pub enum Error {
 impl Error {
     /// A parse error at a location of a file.
     pub fn parse(path: impl Into<PathBuf>, location: Location, message: impl Into<String>) -> Self {
-        Error::Parse { path: path.into(), location, message: message.into() }
+        Error::Parse {
+            path: path.into(),
+            location,
+            message: message.into(),
+        }
     }
     /// An I/O error on a file.
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        Error::Io { path: path.into(), source }
+        Error::Io {
+            path: path.into(),
+            source,
+        }
     }
 }
 

@@ -27,15 +27,27 @@ pub struct GridGeometry {
 
 impl GridGeometry {
     /// A validated geometry.
-    pub fn new(origin_x: f64, origin_y: f64, resolution: f64, width: u32, height: u32) -> Result<Self> {
+    pub fn new(
+        origin_x: f64,
+        origin_y: f64,
+        resolution: f64,
+        width: u32,
+        height: u32,
+    ) -> Result<Self> {
         if !(resolution.is_finite() && resolution > 0.0) {
-            return Err(Error::Grid(format!("resolution must be a positive number of metres, got {resolution}")));
+            return Err(Error::Grid(format!(
+                "resolution must be a positive number of metres, got {resolution}"
+            )));
         }
         if !(origin_x.is_finite() && origin_y.is_finite()) {
-            return Err(Error::Grid(format!("origin must be finite, got ({origin_x}, {origin_y})")));
+            return Err(Error::Grid(format!(
+                "origin must be finite, got ({origin_x}, {origin_y})"
+            )));
         }
         if width == 0 || height == 0 {
-            return Err(Error::Grid(format!("grid must have at least one cell, got {width} x {height}")));
+            return Err(Error::Grid(format!(
+                "grid must have at least one cell, got {width} x {height}"
+            )));
         }
         let n = width as u64 * height as u64;
         if n > MAX_CELLS {
@@ -43,20 +55,38 @@ impl GridGeometry {
                 "{width} x {height} = {n} cells exceeds the limit of {MAX_CELLS} (is the resolution in metres?)"
             )));
         }
-        Ok(GridGeometry { origin_x, origin_y, resolution, width, height })
+        Ok(GridGeometry {
+            origin_x,
+            origin_y,
+            resolution,
+            width,
+            height,
+        })
     }
 
     /// The smallest grid of cells of side `resolution` covering `[min_x, max_x] × [min_y, max_y]`,
     /// with the origin snapped to a multiple of the resolution so that maps of one site line up.
-    pub fn covering(min_x: f64, min_y: f64, max_x: f64, max_y: f64, resolution: f64) -> Result<Self> {
+    pub fn covering(
+        min_x: f64,
+        min_y: f64,
+        max_x: f64,
+        max_y: f64,
+        resolution: f64,
+    ) -> Result<Self> {
         if !(min_x.is_finite() && min_y.is_finite() && max_x.is_finite() && max_y.is_finite()) {
-            return Err(Error::Grid(format!("bounds must be finite, got [{min_x}, {max_x}] x [{min_y}, {max_y}]")));
+            return Err(Error::Grid(format!(
+                "bounds must be finite, got [{min_x}, {max_x}] x [{min_y}, {max_y}]"
+            )));
         }
         if !(max_x >= min_x && max_y >= min_y) {
-            return Err(Error::Grid(format!("empty bounds [{min_x}, {max_x}] x [{min_y}, {max_y}]")));
+            return Err(Error::Grid(format!(
+                "empty bounds [{min_x}, {max_x}] x [{min_y}, {max_y}]"
+            )));
         }
         if !(resolution.is_finite() && resolution > 0.0) {
-            return Err(Error::Grid(format!("resolution must be a positive number of metres, got {resolution}")));
+            return Err(Error::Grid(format!(
+                "resolution must be a positive number of metres, got {resolution}"
+            )));
         }
         let ox = (min_x / resolution).floor() * resolution;
         let oy = (min_y / resolution).floor() * resolution;
@@ -136,16 +166,29 @@ pub struct LayerSet {
 impl LayerSet {
     /// An empty set over a geometry.
     pub fn new(geometry: GridGeometry) -> Self {
-        LayerSet { geometry, layers: Vec::new() }
+        LayerSet {
+            geometry,
+            layers: Vec::new(),
+        }
     }
     /// Add a layer; panics only on a programming error (wrong length).
     pub fn push(&mut self, name: &str, data: Vec<f32>) {
-        assert_eq!(data.len(), self.geometry.len(), "layer {name} has the wrong length");
-        self.layers.push(Layer { name: name.to_string(), data });
+        assert_eq!(
+            data.len(),
+            self.geometry.len(),
+            "layer {name} has the wrong length"
+        );
+        self.layers.push(Layer {
+            name: name.to_string(),
+            data,
+        });
     }
     /// A layer by name.
     pub fn get(&self, name: &str) -> Option<&[f32]> {
-        self.layers.iter().find(|l| l.name == name).map(|l| l.data.as_slice())
+        self.layers
+            .iter()
+            .find(|l| l.name == name)
+            .map(|l| l.data.as_slice())
     }
 }
 
@@ -180,25 +223,50 @@ mod tests {
     #[test]
     fn covering_contains_bounds_and_snaps_origin() {
         let g = GridGeometry::covering(-1.23, 0.04, 3.0, 2.0, 0.05).unwrap();
-        assert!(g.origin_x <= -1.23 && g.origin_y <= 0.04, "origin must be below the bounds");
+        assert!(
+            g.origin_x <= -1.23 && g.origin_y <= 0.04,
+            "origin must be below the bounds"
+        );
         let (mx, my) = g.max_corner();
         assert!(mx > 3.0 && my > 2.0, "far corner must be above the bounds");
-        assert!(g.cell_of(-1.23, 0.04).is_some() && g.cell_of(3.0, 2.0).is_some(), "both corners inside");
+        assert!(
+            g.cell_of(-1.23, 0.04).is_some() && g.cell_of(3.0, 2.0).is_some(),
+            "both corners inside"
+        );
     }
 
     #[test]
     fn impossible_grids_are_errors() {
-        assert!(GridGeometry::new(0.0, 0.0, 0.0, 10, 10).is_err(), "zero resolution");
-        assert!(GridGeometry::new(0.0, 0.0, f64::NAN, 10, 10).is_err(), "NaN resolution");
-        assert!(GridGeometry::new(0.0, 0.0, 0.1, 0, 10).is_err(), "zero width");
-        assert!(GridGeometry::covering(0.0, 0.0, 1e6, 1e6, 1e-4).is_err(), "10^20 cells");
+        assert!(
+            GridGeometry::new(0.0, 0.0, 0.0, 10, 10).is_err(),
+            "zero resolution"
+        );
+        assert!(
+            GridGeometry::new(0.0, 0.0, f64::NAN, 10, 10).is_err(),
+            "NaN resolution"
+        );
+        assert!(
+            GridGeometry::new(0.0, 0.0, 0.1, 0, 10).is_err(),
+            "zero width"
+        );
+        assert!(
+            GridGeometry::covering(0.0, 0.0, 1e6, 1e6, 1e-4).is_err(),
+            "10^20 cells"
+        );
     }
 
     #[test]
     fn row_bands_cover_grid_once() {
         let g = GridGeometry::new(0.0, 0.0, 1.0, 7, 10).unwrap();
         let bands = row_bands(&g, 21);
-        assert_eq!(bands.iter().map(|b| b.rows).sum::<u32>(), 10, "every row once");
-        assert!(bands.iter().all(|b| b.rows as u64 * 7 <= 21), "no band over the cap");
+        assert_eq!(
+            bands.iter().map(|b| b.rows).sum::<u32>(),
+            10,
+            "every row once"
+        );
+        assert!(
+            bands.iter().all(|b| b.rows as u64 * 7 <= 21),
+            "no band over the cap"
+        );
     }
 }

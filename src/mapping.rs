@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use crate::error::{Error, Result};
-use crate::evidence::{self, Accumulator, AccumulateReport, Backend, Counts, SensorConfig, Survey};
+use crate::evidence::{self, AccumulateReport, Accumulator, Backend, Counts, SensorConfig, Survey};
 use crate::grid::{GridGeometry, LayerSet};
 use crate::log::ReadOptions;
 use crate::methods::static_map::{StaticMethod, ogm};
@@ -97,16 +97,28 @@ pub fn geometry_for(cfg: &StaticConfig, survey: &Survey) -> Result<GridGeometry>
         Some(b) => b,
         None => {
             let b = survey.bounds;
-            [b[0] - cfg.margin, b[1] - cfg.margin, b[2] + cfg.margin, b[3] + cfg.margin]
+            [
+                b[0] - cfg.margin,
+                b[1] - cfg.margin,
+                b[2] + cfg.margin,
+                b[3] + cfg.margin,
+            ]
         }
     };
     GridGeometry::covering(x0, y0, x1, y1, cfg.resolution)
 }
 
 /// Run the job on `backend`. `progress` is advanced once per scan of pass 2.
-pub fn run_static(cfg: &StaticConfig, backend: Backend, progress: &indicatif::ProgressBar) -> Result<StaticRun> {
+pub fn run_static(
+    cfg: &StaticConfig,
+    backend: Backend,
+    progress: &indicatif::ProgressBar,
+) -> Result<StaticRun> {
     if !(cfg.margin.is_finite() && cfg.margin >= 0.0) {
-        return Err(Error::Param(format!("--margin must be a non-negative number of metres, got {}", cfg.margin)));
+        return Err(Error::Param(format!(
+            "--margin must be a non-negative number of metres, got {}",
+            cfg.margin
+        )));
     }
     cfg.ogm.validate()?;
     let mut timings = Timings::default();
@@ -139,20 +151,47 @@ pub fn run_static(cfg: &StaticConfig, backend: Backend, progress: &indicatif::Pr
         StaticMethod::Ogm => ogm::ogm(&counts, &cfg.ogm)?,
     };
     timings.method_s = t.elapsed().as_secs_f64();
-    Ok(StaticRun { layers, counts, survey, accumulate, timings, backend: backend.name(), device: backend.device_name() })
+    Ok(StaticRun {
+        layers,
+        counts,
+        survey,
+        accumulate,
+        timings,
+        backend: backend.name(),
+        device: backend.device_name(),
+    })
 }
 
 /// Write `map.exr`, `probability.png`, `map.pgm` + `map.yaml` and, last, `report.json` into `dir`.
 /// Each file is written to a temporary name and renamed, so a failed run leaves no half-written file.
-pub fn write_static_outputs(dir: &Path, cfg: &StaticConfig, run: &mut StaticRun, extra: serde_json::Value) -> Result<()> {
+pub fn write_static_outputs(
+    dir: &Path,
+    cfg: &StaticConfig,
+    run: &mut StaticRun,
+    extra: serde_json::Value,
+) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     let t = Instant::now();
     let g = run.layers.geometry;
-    let prob = run.layers.get("probability").ok_or_else(|| Error::Param("method produced no probability layer".into()))?;
-    let observed = run.layers.get("observed").ok_or_else(|| Error::Param("method produced no observed layer".into()))?;
+    let prob = run
+        .layers
+        .get("probability")
+        .ok_or_else(|| Error::Param("method produced no probability layer".into()))?;
+    let observed = run
+        .layers
+        .get("observed")
+        .ok_or_else(|| Error::Param("method produced no observed layer".into()))?;
     output::exr::write_exr(&dir.join("map.exr"), &run.layers)?;
     output::png::write_probability_png(&dir.join("probability.png"), &g, prob, observed)?;
-    output::ros::write_ros_map(dir, "map", &g, prob, observed, output::ros::ROS_OCCUPIED_THRESH, output::ros::ROS_FREE_THRESH)?;
+    output::ros::write_ros_map(
+        dir,
+        "map",
+        &g,
+        prob,
+        observed,
+        output::ros::ROS_OCCUPIED_THRESH,
+        output::ros::ROS_FREE_THRESH,
+    )?;
     run.timings.write_s = t.elapsed().as_secs_f64();
     let observed_cells = observed.iter().filter(|&&o| o > 0.0).count();
     let input_size = std::fs::metadata(&cfg.input).map(|m| m.len()).ok();

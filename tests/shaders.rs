@@ -15,21 +15,53 @@ fn every_shader_has_a_reference_of_the_same_name() {
         .collect();
     on_disk.sort();
     let table: Vec<&str> = KERNELS.iter().map(|k| k.name).collect();
-    assert_eq!(on_disk, table, "build.rs must put every shaders/*.wgsl in the table");
+    assert_eq!(
+        on_disk, table,
+        "build.rs must put every shaders/*.wgsl in the table"
+    );
     for k in KERNELS {
         let r = root.join("kernels_ref/src").join(format!("{}.rs", k.name));
-        assert!(r.exists(), "shaders/{}.wgsl has no CPU reference {}", k.name, r.display());
+        assert!(
+            r.exists(),
+            "shaders/{}.wgsl has no CPU reference {}",
+            k.name,
+            r.display()
+        );
         assert!(k.wgsl.contains("fn main("), "{}: entry point main", k.name);
     }
 }
 
 #[test]
 fn beam_evidence_bindings_match_rust_structs() {
-    let k = KERNELS.iter().find(|k| k.name == "beam_evidence").expect("beam_evidence kernel");
+    let k = KERNELS
+        .iter()
+        .find(|k| k.name == "beam_evidence")
+        .expect("beam_evidence kernel");
     let kinds: Vec<BindKind> = k.bindings.iter().map(|b| b.kind).collect();
-    assert_eq!(kinds, [BindKind::Uniform, BindKind::StorageRead, BindKind::Storage, BindKind::Storage], "binding kinds");
-    assert_eq!(k.bindings[0].size as usize, size_of::<kernels_ref::types::EvidenceParams>(), "EvidenceParams size");
-    assert_eq!(k.bindings[1].size as usize, size_of::<kernels_ref::types::Beam>(), "Beam stride");
+    assert_eq!(
+        kinds,
+        [
+            BindKind::Uniform,
+            BindKind::StorageRead,
+            BindKind::Storage,
+            BindKind::Storage
+        ],
+        "binding kinds"
+    );
+    assert_eq!(
+        k.bindings[0].size as usize,
+        size_of::<kernels_ref::types::EvidenceParams>(),
+        "EvidenceParams size"
+    );
+    assert_eq!(
+        k.bindings[1].size as usize,
+        size_of::<kernels_ref::types::Beam>(),
+        "Beam stride"
+    );
     assert_eq!(k.bindings[2].size, 4, "hits are u32");
-    assert_eq!(k.workgroup_size, [64, 1, 1], "workgroup size the host assumes");
+    assert_eq!(
+        k.workgroup_size,
+        [64, 1, 1],
+        "workgroup size the host assumes"
+    );
 }

@@ -1,5 +1,6 @@
 //! The one integration-test binary (one link instead of many): each module is one area.
 
+mod cli;
 mod common;
 mod log_errors;
 mod output_formats;

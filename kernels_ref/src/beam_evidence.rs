@@ -13,9 +13,17 @@ use crate::types::{Beam, EvidenceParams};
 /// Traverse every beam and count hits and misses in the tile `params.row0 .. row0 + rows`.
 ///
 /// `hits` and `misses` hold `params.width · params.rows` counters, index `(row − row0)·width + col`.
-pub fn beam_evidence(params: &EvidenceParams, beams: &[Beam], hits: &[AtomicU32], misses: &[AtomicU32]) {
+pub fn beam_evidence(
+    params: &EvidenceParams,
+    beams: &[Beam],
+    hits: &[AtomicU32],
+    misses: &[AtomicU32],
+) {
     let n = (params.width as usize) * (params.rows as usize);
-    assert!(hits.len() >= n && misses.len() >= n, "counter buffers smaller than the tile");
+    assert!(
+        hits.len() >= n && misses.len() >= n,
+        "counter buffers smaller than the tile"
+    );
     let beams = &beams[..(params.n_beams as usize).min(beams.len())];
     // Chunks amortise rayon's per-item cost; a beam is only ~100 cell visits.
     beams.par_chunks(1024).for_each(|chunk| {
@@ -76,7 +84,7 @@ pub fn traverse(p: &EvidenceParams, b: &Beam, mut visit: impl FnMut(usize, bool)
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::beams::{prepare_beam, BeamFrame, BeamModel};
+    use crate::beams::{BeamFrame, BeamModel, prepare_beam};
     use crate::rng::SplitMix64;
 
     fn counters(n: usize) -> Vec<AtomicU32> {
@@ -105,7 +113,11 @@ mod tests {
                     return false;
                 }
             } else {
-                let (t0, t1) = if d > 0.0 { (a / d, b / d) } else { (b / d, a / d) };
+                let (t0, t1) = if d > 0.0 {
+                    (a / d, b / d)
+                } else {
+                    (b / d, a / d)
+                };
                 lo = lo.max(t0);
                 hi = hi.min(t1);
             }
@@ -115,7 +127,11 @@ mod tests {
 
     #[test]
     fn traversal_visits_exactly_the_cells_the_segment_crosses() {
-        let frame = BeamFrame { origin_x: 0.0, origin_y: 0.0, resolution: 0.1 };
+        let frame = BeamFrame {
+            origin_x: 0.0,
+            origin_y: 0.0,
+            resolution: 0.1,
+        };
         let (w, h) = (97u32, 61u32);
         let mut rng = SplitMix64::new(7);
         for case in 0..500 {
@@ -124,7 +140,12 @@ mod tests {
             let a = rng.range(-3.2, 3.2);
             let z = rng.range(0.01, 4.0);
             let beam = prepare_beam(&frame, &MODEL, sx, sy, a, z).unwrap();
-            let p = EvidenceParams { width: w, row0: 0, rows: h, n_beams: 1 };
+            let p = EvidenceParams {
+                width: w,
+                row0: 0,
+                rows: h,
+                n_beams: 1,
+            };
             let (hits, misses) = (counters((w * h) as usize), counters((w * h) as usize));
             beam_evidence(&p, &[beam], &hits, &misses);
             let t_end = beam.t_end as f64;
@@ -140,22 +161,38 @@ mod tests {
                     }
                 }
             }
-            let total: u32 = hits.iter().chain(misses.iter()).map(|a| a.load(Ordering::Relaxed)).sum();
+            let total: u32 = hits
+                .iter()
+                .chain(misses.iter())
+                .map(|a| a.load(Ordering::Relaxed))
+                .sum();
             let crossed_total = (0..h as i32)
                 .flat_map(|k| (0..w as i32).map(move |c| (c, k)))
                 .filter(|&(c, k)| segment_hits_cell((sx, sy), q, c, k, 0.1))
                 .count() as u32;
             // Corner ties may add one cell that only touches the segment at a point.
-            assert!(total <= crossed_total + 2, "case {case}: {total} visits for {crossed_total} crossed cells");
+            assert!(
+                total <= crossed_total + 2,
+                "case {case}: {total} visits for {crossed_total} crossed cells"
+            );
         }
     }
 
     #[test]
     fn hit_cells_are_those_whose_mid_parameter_is_within_half_alpha() {
         // A beam along +x from the middle of cell 0 with z = 1.0, α = 0.1 = one cell.
-        let frame = BeamFrame { origin_x: 0.0, origin_y: 0.0, resolution: 0.1 };
+        let frame = BeamFrame {
+            origin_x: 0.0,
+            origin_y: 0.0,
+            resolution: 0.1,
+        };
         let beam = prepare_beam(&frame, &MODEL, 0.05, 0.05, 0.0, 1.0).unwrap();
-        let p = EvidenceParams { width: 20, row0: 0, rows: 1, n_beams: 1 };
+        let p = EvidenceParams {
+            width: 20,
+            row0: 0,
+            rows: 1,
+            n_beams: 1,
+        };
         let (hits, misses) = (counters(20), counters(20));
         beam_evidence(&p, &[beam], &hits, &misses);
         let h: Vec<u32> = hits.iter().map(|a| a.load(Ordering::Relaxed)).collect();
@@ -163,34 +200,73 @@ mod tests {
         // Segment ends at 1.05 m → x = 1.10, inside cell 10 (x ∈ [1.0, 1.1)), boundary at 1.1 → cells 0..=10.
         // Cell 10 spans t ∈ [0.95, 1.05]: mid 1.0 → hit. Cell 9 spans [0.85, 0.95]: mid 0.9 → free.
         assert_eq!(h[10], 1, "the cell of the reading is a hit: {h:?}");
-        assert_eq!(h.iter().sum::<u32>(), 1, "one hit cell when α is one cell: {h:?}");
-        assert!(m[..10].iter().all(|&v| v == 1), "cells before the hit are free: {m:?}");
-        assert!(m[11..].iter().all(|&v| v == 0), "nothing past the hit: {m:?}");
+        assert_eq!(
+            h.iter().sum::<u32>(),
+            1,
+            "one hit cell when α is one cell: {h:?}"
+        );
+        assert!(
+            m[..10].iter().all(|&v| v == 1),
+            "cells before the hit are free: {m:?}"
+        );
+        assert!(
+            m[11..].iter().all(|&v| v == 0),
+            "nothing past the hit: {m:?}"
+        );
     }
 
     #[test]
     fn tiles_partition_the_counts() {
-        let frame = BeamFrame { origin_x: -1.0, origin_y: -2.0, resolution: 0.05 };
+        let frame = BeamFrame {
+            origin_x: -1.0,
+            origin_y: -2.0,
+            resolution: 0.05,
+        };
         let (w, h) = (131u32, 89u32);
         let mut rng = SplitMix64::new(11);
         let beams: Vec<Beam> = (0..2000)
             .filter_map(|_| {
-                prepare_beam(&frame, &MODEL, rng.range(-1.0, 5.5), rng.range(-2.0, 2.45), rng.range(-4.0, 4.0), rng.range(0.0, 40.0))
+                prepare_beam(
+                    &frame,
+                    &MODEL,
+                    rng.range(-1.0, 5.5),
+                    rng.range(-2.0, 2.45),
+                    rng.range(-4.0, 4.0),
+                    rng.range(0.0, 40.0),
+                )
             })
             .collect();
-        let full = EvidenceParams { width: w, row0: 0, rows: h, n_beams: beams.len() as u32 };
+        let full = EvidenceParams {
+            width: w,
+            row0: 0,
+            rows: h,
+            n_beams: beams.len() as u32,
+        };
         let (hf, mf) = (counters((w * h) as usize), counters((w * h) as usize));
         beam_evidence(&full, &beams, &hf, &mf);
         let mut row0 = 0;
         while row0 < h {
             let rows = 13.min(h - row0);
-            let p = EvidenceParams { width: w, row0, rows, n_beams: beams.len() as u32 };
+            let p = EvidenceParams {
+                width: w,
+                row0,
+                rows,
+                n_beams: beams.len() as u32,
+            };
             let (ht, mt) = (counters((w * rows) as usize), counters((w * rows) as usize));
             beam_evidence(&p, &beams, &ht, &mt);
             for i in 0..(w * rows) as usize {
                 let g = row0 as usize * w as usize + i;
-                assert_eq!(ht[i].load(Ordering::Relaxed), hf[g].load(Ordering::Relaxed), "hits differ in tile at {row0}");
-                assert_eq!(mt[i].load(Ordering::Relaxed), mf[g].load(Ordering::Relaxed), "misses differ in tile at {row0}");
+                assert_eq!(
+                    ht[i].load(Ordering::Relaxed),
+                    hf[g].load(Ordering::Relaxed),
+                    "hits differ in tile at {row0}"
+                );
+                assert_eq!(
+                    mt[i].load(Ordering::Relaxed),
+                    mf[g].load(Ordering::Relaxed),
+                    "misses differ in tile at {row0}"
+                );
             }
             row0 += rows;
         }

@@ -39,7 +39,11 @@ impl BeamModel {
             return Reading::None;
         }
         if z >= self.no_return {
-            return if self.max_range_is_free { Reading::Free(self.free_range.min(self.usable_range)) } else { Reading::None };
+            return if self.max_range_is_free {
+                Reading::Free(self.free_range.min(self.usable_range))
+            } else {
+                Reading::None
+            };
         }
         if z > self.usable_range {
             return Reading::Free(self.usable_range);
@@ -61,9 +65,19 @@ pub struct BeamFrame {
 
 /// Prepare one beam from sensor position `(sx, sy)` at world angle `angle`, or `None` if the reading
 /// contributes nothing.
-pub fn prepare_beam(frame: &BeamFrame, model: &BeamModel, sx: f64, sy: f64, angle: f64, z: f64) -> Option<Beam> {
+pub fn prepare_beam(
+    frame: &BeamFrame,
+    model: &BeamModel,
+    sx: f64,
+    sy: f64,
+    angle: f64,
+    z: f64,
+) -> Option<Beam> {
     let (t_end, t_hit2) = match model.classify(z) {
-        Reading::Hit(z) => ((z + model.alpha / 2.0).min(model.no_return), 2.0 * z - model.alpha),
+        Reading::Hit(z) => (
+            (z + model.alpha / 2.0).min(model.no_return),
+            2.0 * z - model.alpha,
+        ),
         Reading::Free(l) if l > 0.0 => (l, f64::INFINITY),
         _ => return None,
     };

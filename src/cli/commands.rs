@@ -6,7 +6,10 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-use super::{Cli, Command, ConvertArgs, DemoArgs, EvalArgs, EvidenceArgs, MapCommand, MapStaticArgs, SimStaticArgs, SimulateCommand};
+use super::{
+    Cli, Command, ConvertArgs, DemoArgs, EvalArgs, EvidenceArgs, MapCommand, MapStaticArgs,
+    SimStaticArgs, SimulateCommand,
+};
 use crate::evidence::{Backend, BackendChoice, NoReturn, SensorConfig};
 use crate::log::ReadOptions;
 use crate::mapping::{StaticConfig, run_static, write_static_outputs};
@@ -21,7 +24,11 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Simulate(SimulateCommand::Static(a)) => simulate_static(a),
         Command::Convert(a) => convert(a),
         Command::Eval(a) => eval_cmd(a),
-            Command::Bench(a) => crate::bench::run(&a.input.unwrap_or_else(crate::bench::default_log), a.resolution, a.repeat),
+        Command::Bench(a) => crate::bench::run(
+            &a.input.unwrap_or_else(crate::bench::default_log),
+            a.resolution,
+            a.repeat,
+        ),
         Command::Info => info(),
     }
 }
@@ -56,10 +63,18 @@ fn resolve_backend(choice: BackendChoice, quiet: bool) -> Result<Backend> {
 fn static_config(input: PathBuf, method: StaticMethod, e: &EvidenceArgs) -> Result<StaticConfig> {
     let bounds = match &e.bounds {
         Some(b) if b.len() == 4 => Some([b[0], b[1], b[2], b[3]]),
-        Some(b) => bail!("--bounds takes 4 numbers min_x,min_y,max_x,max_y, got {}", b.len()),
+        Some(b) => bail!(
+            "--bounds takes 4 numbers min_x,min_y,max_x,max_y, got {}",
+            b.len()
+        ),
         None => None,
     };
-    for (name, v) in [("--max-range", e.max_range), ("--free-range", e.free_range), ("--usable-range", e.usable_range), ("--alpha", e.alpha)] {
+    for (name, v) in [
+        ("--max-range", e.max_range),
+        ("--free-range", e.free_range),
+        ("--usable-range", e.usable_range),
+        ("--alpha", e.alpha),
+    ] {
         if let Some(v) = v
             && !(v.is_finite() && v > 0.0)
         {
@@ -67,7 +82,10 @@ fn static_config(input: PathBuf, method: StaticMethod, e: &EvidenceArgs) -> Resu
         }
     }
     if !(e.resolution.is_finite() && e.resolution > 0.0) {
-        bail!("--resolution must be a positive number of metres, got {}", e.resolution);
+        bail!(
+            "--resolution must be a positive number of metres, got {}",
+            e.resolution
+        );
     }
     if e.holdout == Some(0) {
         bail!("--holdout must be at least 1");
@@ -91,7 +109,11 @@ fn static_config(input: PathBuf, method: StaticMethod, e: &EvidenceArgs) -> Resu
         read: ReadOptions { lenient: e.lenient },
         holdout_every: e.holdout,
         max_tile_cells: e.max_tile_cells,
-        ogm: OgmParams { p_occ: e.p_occ, p_free: e.p_free, ..OgmParams::default() },
+        ogm: OgmParams {
+            p_occ: e.p_occ,
+            p_free: e.p_free,
+            ..OgmParams::default()
+        },
     })
 }
 
@@ -99,7 +121,8 @@ fn map_static(a: MapStaticArgs) -> Result<()> {
     let cfg = static_config(a.input, a.method, &a.evidence)?;
     let backend = resolve_backend(a.evidence.backend, a.evidence.quiet)?;
     let pb = progress(a.evidence.quiet, "mapping");
-    let mut run = run_static(&cfg, backend, &pb).with_context(|| format!("mapping {}", cfg.input.display()))?;
+    let mut run = run_static(&cfg, backend, &pb)
+        .with_context(|| format!("mapping {}", cfg.input.display()))?;
     pb.finish_and_clear();
     write_static_outputs(&a.out, &cfg, &mut run, serde_json::Value::Null)
         .with_context(|| format!("writing outputs to {}", a.out.display()))?;
@@ -120,7 +143,11 @@ fn map_static(a: MapStaticArgs) -> Result<()> {
         );
         let skipped = &run.survey.stats;
         if skipped.bad_records_skipped > 0 {
-            eprintln!("--lenient: skipped {} malformed record(s), e.g. {:?}", skipped.bad_records_skipped, skipped.bad_record_examples.first());
+            eprintln!(
+                "--lenient: skipped {} malformed record(s), e.g. {:?}",
+                skipped.bad_records_skipped,
+                skipped.bad_record_examples.first()
+            );
         }
         eprintln!(
             "time: survey {:.3} s, setup {:.3} s, prepare {:.3} s, traverse {:.3} s, method {:.3} s, write {:.3} s → {}",
@@ -137,7 +164,11 @@ fn map_static(a: MapStaticArgs) -> Result<()> {
 }
 
 fn simulate_static(a: SimStaticArgs) -> Result<()> {
-    let mut cfg = if a.ir { sim::SimConfig::ir_like() } else { sim::SimConfig::default() };
+    let mut cfg = if a.ir {
+        sim::SimConfig::ir_like()
+    } else {
+        sim::SimConfig::default()
+    };
     cfg.seed = a.seed;
     if !a.ir {
         cfg.beams = a.beams;
@@ -151,14 +182,22 @@ fn simulate_static(a: SimStaticArgs) -> Result<()> {
     sim::write_carmen_robotlaser(&a.out.join("sim.log"), &scans, cfg.seed)?;
     sim::write_truth(&a.out, &scene)?;
     if !a.quiet {
-        eprintln!("{} scans of {} beams → {}", scans.len(), cfg.beams, a.out.join("sim.log").display());
+        eprintln!(
+            "{} scans of {} beams → {}",
+            scans.len(),
+            cfg.beams,
+            a.out.join("sim.log").display()
+        );
     }
     Ok(())
 }
 
 fn convert(a: ConvertArgs) -> Result<()> {
-    let stats = crate::log::convert_to_fmlog(&a.input, &a.output, &ReadOptions { lenient: a.lenient })
-        .with_context(|| format!("converting {} to {}", a.input.display(), a.output.display()))?;
+    let stats =
+        crate::log::convert_to_fmlog(&a.input, &a.output, &ReadOptions { lenient: a.lenient })
+            .with_context(|| {
+                format!("converting {} to {}", a.input.display(), a.output.display())
+            })?;
     eprintln!(
         "{} scans → {} ({} odom, {} param, {} unknown message types, {} malformed skipped)",
         stats.scans,
@@ -174,16 +213,23 @@ fn convert(a: ConvertArgs) -> Result<()> {
 /// What `eval` needs from a map folder's report.json.
 fn map_report(dir: &Path) -> Result<serde_json::Value> {
     let p = dir.join("report.json");
-    let text = std::fs::read_to_string(&p).with_context(|| format!("{}: a map folder holds report.json", p.display()))?;
+    let text = std::fs::read_to_string(&p)
+        .with_context(|| format!("{}: a map folder holds report.json", p.display()))?;
     serde_json::from_str(&text).with_context(|| format!("{}: not valid JSON", p.display()))
 }
 
 fn eval_cmd(a: EvalArgs) -> Result<()> {
-    let map = output::exr::read_exr(&a.map.join("map.exr")).with_context(|| format!("reading the map in {}", a.map.display()))?;
-    let prob = map.get("probability").context("map.exr has no probability channel")?;
+    let map = output::exr::read_exr(&a.map.join("map.exr"))
+        .with_context(|| format!("reading the map in {}", a.map.display()))?;
+    let prob = map
+        .get("probability")
+        .context("map.exr has no probability channel")?;
     let value = if let Some(truth_dir) = &a.truth {
-        let truth = sim::read_truth(truth_dir).with_context(|| format!("reading the truth in {}", truth_dir.display()))?;
-        if truth.geometry.width != map.geometry.width || truth.geometry.height != map.geometry.height {
+        let truth = sim::read_truth(truth_dir)
+            .with_context(|| format!("reading the truth in {}", truth_dir.display()))?;
+        if truth.geometry.width != map.geometry.width
+            || truth.geometry.height != map.geometry.height
+        {
             bail!(
                 "the map is {}×{} cells but the truth is {}×{}: map with --bounds and --resolution of the truth",
                 map.geometry.width,
@@ -192,27 +238,49 @@ fn eval_cmd(a: EvalArgs) -> Result<()> {
                 truth.geometry.height
             );
         }
-        let observed = map.get("observed").context("map.exr has no observed channel")?;
+        let observed = map
+            .get("observed")
+            .context("map.exr has no observed channel")?;
         let m = eval::eval_truth(
             prob,
             observed,
-            truth.get("occupancy").context("truth.exr has no occupancy channel")?,
-            truth.get("inside").context("truth.exr has no inside channel")?,
+            truth
+                .get("occupancy")
+                .context("truth.exr has no occupancy channel")?,
+            truth
+                .get("inside")
+                .context("truth.exr has no inside channel")?,
             0.05,
         )?;
         println!("{}", serde_json::to_string_pretty(&m)?);
         serde_json::to_value(&m)?
     } else {
-        let log = a.heldout.as_ref().expect("clap requires --truth or --heldout");
+        let log = a
+            .heldout
+            .as_ref()
+            .expect("clap requires --truth or --heldout");
         let report = map_report(&a.map)?;
         let every = a
             .holdout
-            .or_else(|| report["parameters"]["holdout_every"].as_u64().map(|v| v as u32))
+            .or_else(|| {
+                report["parameters"]["holdout_every"]
+                    .as_u64()
+                    .map(|v| v as u32)
+            })
             .context("no --holdout given and the map was not built with --holdout")?;
-        let sensor: SensorConfig = serde_json::from_value(report["sensor"]["config"].clone()).context("report.json: sensor.config")?;
-        let no_return: NoReturn = serde_json::from_value(report["sensor"]["no_return"].clone()).context("report.json: sensor.no_return")?;
-        let m = eval::eval_heldout(&map, log, &ReadOptions::default(), &sensor, &no_return, every)
-            .with_context(|| format!("scoring on held-out scans of {}", log.display()))?;
+        let sensor: SensorConfig = serde_json::from_value(report["sensor"]["config"].clone())
+            .context("report.json: sensor.config")?;
+        let no_return: NoReturn = serde_json::from_value(report["sensor"]["no_return"].clone())
+            .context("report.json: sensor.no_return")?;
+        let m = eval::eval_heldout(
+            &map,
+            log,
+            &ReadOptions::default(),
+            &sensor,
+            &no_return,
+            every,
+        )
+        .with_context(|| format!("scoring on held-out scans of {}", log.display()))?;
         println!("{}", serde_json::to_string_pretty(&m)?);
         serde_json::to_value(&m)?
     };
@@ -243,19 +311,50 @@ fn demo(a: DemoArgs) -> Result<()> {
     let pb = progress(a.quiet, "ogm");
     let mut run = run_static(&cfg, backend, &pb)?;
     pb.finish_and_clear();
-    anyhow::ensure!(run.layers.geometry.width == g.width && run.layers.geometry.height == g.height, "demo grid does not match the truth grid");
+    anyhow::ensure!(
+        run.layers.geometry.width == g.width && run.layers.geometry.height == g.height,
+        "demo grid does not match the truth grid"
+    );
     let truth_occ: Vec<f32> = scene.occupied.iter().map(|&o| o as u8 as f32).collect();
     let inside: Vec<f32> = scene.inside.iter().map(|&o| o as u8 as f32).collect();
-    let observed = run.layers.get("observed").expect("ogm writes observed").to_vec();
-    let m = eval::eval_truth(run.layers.get("probability").expect("ogm writes probability"), &observed, &truth_occ, &inside, 0.05)?;
+    let observed = run
+        .layers
+        .get("observed")
+        .expect("ogm writes observed")
+        .to_vec();
+    let m = eval::eval_truth(
+        run.layers
+            .get("probability")
+            .expect("ogm writes probability"),
+        &observed,
+        &truth_occ,
+        &inside,
+        0.05,
+    )?;
     let half = vec![0.5f32; observed.len()];
     let prior = eval::eval_truth(&half, &observed, &truth_occ, &inside, 0.05)?;
-    let time = run.timings.survey_s + run.timings.setup_s + run.timings.prepare_s + run.timings.traverse_s + run.timings.method_s;
+    let time = run.timings.survey_s
+        + run.timings.setup_s
+        + run.timings.prepare_s
+        + run.timings.traverse_s
+        + run.timings.method_s;
     let extra = serde_json::json!({ "demo": { "truth": m, "unknown_half": prior, "sim": format!("{sim_cfg:?}") } });
     write_static_outputs(&a.out.join("ogm"), &cfg, &mut run, extra)?;
     let f = |v: Option<f64>| v.map_or("   –  ".to_string(), |v| format!("{v:.4}"));
-    println!("fieldmap demo: simulated static scene ({} scans × {} beams, {}×{} cells at {} m), backend {} ({})", scans.len(), sim_cfg.beams, g.width, g.height, g.resolution, run.backend, run.device);
-    println!("{:<18} {:>10} {:>10} {:>10} {:>10} {:>9} {:>9}", "method", "MSE obs", "MSE unobs", "acc obs", "acc unobs", "cover obs", "time s");
+    println!(
+        "fieldmap demo: simulated static scene ({} scans × {} beams, {}×{} cells at {} m), backend {} ({})",
+        scans.len(),
+        sim_cfg.beams,
+        g.width,
+        g.height,
+        g.resolution,
+        run.backend,
+        run.device
+    );
+    println!(
+        "{:<18} {:>10} {:>10} {:>10} {:>10} {:>9} {:>9}",
+        "method", "MSE obs", "MSE unobs", "acc obs", "acc unobs", "cover obs", "time s"
+    );
     for (name, m, t) in [("unknown = 0.5", &prior, 0.0), ("ogm", &m, time)] {
         println!(
             "{:<18} {:>10} {:>10} {:>10} {:>10} {:>9} {:>9.4}",
@@ -295,7 +394,12 @@ fn info() -> Result<()> {
             info.subgroup_min_size,
             info.subgroup_max_size,
         );
-        let f = |name: &str, flag: wgpu::Features| format!("{name}={}", if features.contains(flag) { "yes" } else { "no" });
+        let f = |name: &str, flag: wgpu::Features| {
+            format!(
+                "{name}={}",
+                if features.contains(flag) { "yes" } else { "no" }
+            )
+        };
         println!(
             "  features: {} {} {} {}",
             f("SHADER_F64", wgpu::Features::SHADER_F64),

@@ -63,7 +63,12 @@ pub struct EvidenceArgs {
     #[arg(long, default_value_t = 0.05)]
     pub resolution: f64,
     /// Grid bounds `min_x,min_y,max_x,max_y` in metres (default: fit poses and hit points).
-    #[arg(long, value_delimiter = ',', num_args = 4, allow_negative_numbers = true)]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        num_args = 4,
+        allow_negative_numbers = true
+    )]
     pub bounds: Option<Vec<f64>>,
     /// Margin around fitted bounds, metres.
     #[arg(long, default_value_t = 1.0)]

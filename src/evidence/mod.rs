@@ -50,7 +50,10 @@ impl Backend {
             BackendChoice::Gpu => Ok((Backend::Gpu(Gpu::shared()?), None)),
             BackendChoice::Auto => match Gpu::shared() {
                 Ok(g) => Ok((Backend::Gpu(g), None)),
-                Err(e) => Ok((Backend::Cpu, Some(format!("--backend auto: falling back to the CPU ({e})")))),
+                Err(e) => Ok((
+                    Backend::Cpu,
+                    Some(format!("--backend auto: falling back to the CPU ({e})")),
+                )),
             },
         }
     }
@@ -64,7 +67,10 @@ impl Backend {
     /// The adapter (GPU) or the CPU description, for reports.
     pub fn device_name(&self) -> String {
         match self {
-            Backend::Cpu => format!("CPU reference (rayon, {} threads)", rayon::current_num_threads()),
+            Backend::Cpu => format!(
+                "CPU reference (rayon, {} threads)",
+                rayon::current_num_threads()
+            ),
             Backend::Gpu(g) => g.describe(),
         }
     }
@@ -98,12 +104,20 @@ pub enum Accumulator {
 
 impl Accumulator {
     /// Zeroed counters for `geometry`. `max_tile_cells` forces smaller GPU tiles (tests of tiling).
-    pub fn new(backend: Backend, geometry: GridGeometry, max_tile_cells: Option<u64>) -> Result<Self> {
+    pub fn new(
+        backend: Backend,
+        geometry: GridGeometry,
+        max_tile_cells: Option<u64>,
+    ) -> Result<Self> {
         Ok(match backend {
             Backend::Cpu => {
                 let n = geometry.len();
                 let zeros = |n: usize| (0..n).map(|_| AtomicU32::new(0)).collect::<Vec<_>>();
-                Accumulator::Cpu { geometry, hits: zeros(n), misses: zeros(n) }
+                Accumulator::Cpu {
+                    geometry,
+                    hits: zeros(n),
+                    misses: zeros(n),
+                }
             }
             Backend::Gpu(g) => Accumulator::Gpu(GpuEvidence::new(g, geometry, max_tile_cells)?),
         })
@@ -112,8 +126,17 @@ impl Accumulator {
     /// Count a batch of beams.
     pub fn add(&mut self, beams: &[Beam]) -> Result<()> {
         match self {
-            Accumulator::Cpu { geometry, hits, misses } => {
-                let p = EvidenceParams { width: geometry.width, row0: 0, rows: geometry.height, n_beams: beams.len() as u32 };
+            Accumulator::Cpu {
+                geometry,
+                hits,
+                misses,
+            } => {
+                let p = EvidenceParams {
+                    width: geometry.width,
+                    row0: 0,
+                    rows: geometry.height,
+                    n_beams: beams.len() as u32,
+                };
                 kernels_ref::beam_evidence(&p, beams, hits, misses);
                 Ok(())
             }
@@ -132,7 +155,11 @@ impl Accumulator {
     /// The counts.
     pub fn finish(self) -> Result<Counts> {
         match self {
-            Accumulator::Cpu { geometry, hits, misses } => Ok(Counts {
+            Accumulator::Cpu {
+                geometry,
+                hits,
+                misses,
+            } => Ok(Counts {
                 geometry,
                 hits: hits.into_iter().map(AtomicU32::into_inner).collect(),
                 misses: misses.into_iter().map(AtomicU32::into_inner).collect(),
@@ -140,7 +167,11 @@ impl Accumulator {
             Accumulator::Gpu(g) => {
                 let geometry = g.geometry();
                 let (hits, misses) = g.finish()?;
-                Ok(Counts { geometry, hits, misses })
+                Ok(Counts {
+                    geometry,
+                    hits,
+                    misses,
+                })
             }
         }
     }
@@ -153,7 +184,13 @@ pub fn is_heldout(index: u64, every: Option<u32>) -> bool {
 }
 
 /// Turn one scan into beam records against `frame`, appending to `out`.
-pub fn scan_beams(scan: &Scan, frame: &BeamFrame, sensor: &SensorConfig, no_return: &NoReturn, out: &mut Vec<Beam>) {
+pub fn scan_beams(
+    scan: &Scan,
+    frame: &BeamFrame,
+    sensor: &SensorConfig,
+    no_return: &NoReturn,
+    out: &mut Vec<Beam>,
+) {
     let model = sensor.model_for(scan, no_return, frame.resolution);
     let (sx, sy) = (scan.sensor_pose.x, scan.sensor_pose.y);
     for (i, &z) in scan.ranges.iter().enumerate() {
@@ -192,10 +229,20 @@ pub fn survey(path: &Path, read: &ReadOptions, sensor: &SensorConfig) -> Result<
     }
     let stats = reader.stats().clone();
     if scans == 0 {
-        return Err(Error::parse(path, crate::error::Location::File, "the log holds no range scans (FLASER, RLASER or ROBOTLASER1)"));
+        return Err(Error::parse(
+            path,
+            crate::error::Location::File,
+            "the log holds no range scans (FLASER, RLASER or ROBOTLASER1)",
+        ));
     }
     let (no_return, bounds) = det.finish(sensor);
-    Ok(Survey { scans, readings, no_return, bounds, stats })
+    Ok(Survey {
+        scans,
+        readings,
+        no_return,
+        bounds,
+        stats,
+    })
 }
 
 /// What pass 2 did.
@@ -228,7 +275,11 @@ pub fn accumulate(
     acc: &mut Accumulator,
     progress: &indicatif::ProgressBar,
 ) -> Result<AccumulateReport> {
-    let frame = BeamFrame { origin_x: geometry.origin_x, origin_y: geometry.origin_y, resolution: geometry.resolution };
+    let frame = BeamFrame {
+        origin_x: geometry.origin_x,
+        origin_y: geometry.origin_y,
+        resolution: geometry.resolution,
+    };
     let mut reader = open_scans(path, read)?;
     let mut rep = AccumulateReport {
         scans_used: 0,

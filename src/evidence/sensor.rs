@@ -39,7 +39,13 @@ pub struct SensorConfig {
 
 impl Default for SensorConfig {
     fn default() -> Self {
-        SensorConfig { max_range: None, max_range_is_free: false, free_range: None, usable_range: None, alpha: None }
+        SensorConfig {
+            max_range: None,
+            max_range_is_free: false,
+            free_range: None,
+            usable_range: None,
+            alpha: None,
+        }
     }
 }
 
@@ -91,7 +97,12 @@ pub struct Detector {
 struct BBox([f64; 4]);
 
 impl BBox {
-    const EMPTY: BBox = BBox([f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY]);
+    const EMPTY: BBox = BBox([
+        f64::INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::NEG_INFINITY,
+    ]);
     fn add(&mut self, x: f64, y: f64) {
         let b = &mut self.0;
         b[0] = b[0].min(x);
@@ -100,7 +111,12 @@ impl BBox {
         b[3] = b[3].max(y);
     }
     fn union(self, o: BBox) -> BBox {
-        BBox([self.0[0].min(o.0[0]), self.0[1].min(o.0[1]), self.0[2].max(o.0[2]), self.0[3].max(o.0[3])])
+        BBox([
+            self.0[0].min(o.0[0]),
+            self.0[1].min(o.0[1]),
+            self.0[2].max(o.0[2]),
+            self.0[3].max(o.0[3]),
+        ])
     }
 }
 
@@ -145,17 +161,35 @@ impl Detector {
             self.boxes[last].add(x, y);
         }
         if !scan.ranges.is_empty() {
-            *self.max_hist.entry((max as f64 * 100.0).round() as i64).or_default() += 1;
+            *self
+                .max_hist
+                .entry((max as f64 * 100.0).round() as i64)
+                .or_default() += 1;
         }
     }
 
     /// The no-return rule and the bounds `[min_x, min_y, max_x, max_y]` of poses and hit points under it.
     pub fn finish(self, sensor: &SensorConfig) -> (NoReturn, [f64; 4]) {
         let (rule, j) = if let Some(m) = sensor.max_range {
-            (NoReturn { threshold: Some(m), source: format!("--max-range {m} m") }, Some(0))
+            (
+                NoReturn {
+                    threshold: Some(m),
+                    source: format!("--max-range {m} m"),
+                },
+                Some(0),
+            )
         } else {
-            let mode = self.max_hist.iter().max_by_key(|(v, n)| (**n, -**v)).map(|(v, n)| (*v as f64 / 100.0, *n));
-            match mode.and_then(|(v, n)| NO_RETURN_CODES.iter().position(|c| v >= c.0 - 1e-9 && v <= c.1).map(|j| (v, n, j))) {
+            let mode = self
+                .max_hist
+                .iter()
+                .max_by_key(|(v, n)| (**n, -**v))
+                .map(|(v, n)| (*v as f64 / 100.0, *n));
+            match mode.and_then(|(v, n)| {
+                NO_RETURN_CODES
+                    .iter()
+                    .position(|c| v >= c.0 - 1e-9 && v <= c.1)
+                    .map(|j| (v, n, j))
+            }) {
                 Some((v, n, j)) => (
                     NoReturn {
                         threshold: Some(NO_RETURN_CODES[j].0),
@@ -218,7 +252,10 @@ mod tests {
         d.add(&scan(vec![1.0, 70.0, 2.0])); // one genuine long return
         let (rule, b) = d.finish(&cfg);
         assert_eq!(rule.threshold, Some(81.80), "{}", rule.source);
-        assert!(b[2] < 75.0 && b[2] > 60.0 && b[3] <= 2.3, "bounds {b:?} must include the 70 m return but no 81.83 m one");
+        assert!(
+            b[2] < 75.0 && b[2] > 60.0 && b[3] <= 2.3,
+            "bounds {b:?} must include the 70 m return but no 81.83 m one"
+        );
     }
 
     #[test]

@@ -30,9 +30,15 @@ pub const BEAM_BATCH: usize = 1 << 20;
 impl GpuEvidence {
     /// Counters for `geometry`, cut into row bands of at most `max_tile_cells` cells (capped by the
     /// device's binding size: 32 Mi cells on lavapipe's 128 MiB).
-    pub fn new(gpu: &'static Gpu, geometry: GridGeometry, max_tile_cells: Option<u64>) -> Result<Self> {
+    pub fn new(
+        gpu: &'static Gpu,
+        geometry: GridGeometry,
+        max_tile_cells: Option<u64>,
+    ) -> Result<Self> {
         let cap = gpu.max_binding_words();
-        let tile = max_tile_cells.map_or(cap, |m| m.min(cap)).max(geometry.width as u64);
+        let tile = max_tile_cells
+            .map_or(cap, |m| m.min(cap))
+            .max(geometry.width as u64);
         let device = &gpu.device;
         let bands = row_bands(&geometry, tile)
             .into_iter()
@@ -42,7 +48,9 @@ impl GpuEvidence {
                     device.create_buffer(&wgpu::BufferDescriptor {
                         label: Some(name),
                         size,
-                        usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+                        usage: wgpu::BufferUsages::STORAGE
+                            | wgpu::BufferUsages::COPY_SRC
+                            | wgpu::BufferUsages::COPY_DST,
                         // New buffers are zero-initialised by wgpu.
                         mapped_at_creation: false,
                     })
@@ -53,7 +61,12 @@ impl GpuEvidence {
                     usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
                     mapped_at_creation: false,
                 });
-                Band { band, hits: counter("fieldmap.hits"), misses: counter("fieldmap.misses"), params }
+                Band {
+                    band,
+                    hits: counter("fieldmap.hits"),
+                    misses: counter("fieldmap.misses"),
+                    params,
+                }
             })
             .collect();
         let beam_capacity = BEAM_BATCH as u32;
@@ -63,7 +76,13 @@ impl GpuEvidence {
             usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        Ok(GpuEvidence { gpu, geometry, bands, beams, beam_capacity })
+        Ok(GpuEvidence {
+            gpu,
+            geometry,
+            bands,
+            beams,
+            beam_capacity,
+        })
     }
 
     /// The grid the counters cover.
@@ -82,7 +101,9 @@ impl GpuEvidence {
         let (device, queue) = (&self.gpu.device, &self.gpu.queue);
         for chunk in beams.chunks(self.beam_capacity as usize) {
             queue.write_buffer(&self.beams, 0, bytemuck::cast_slice(chunk));
-            let mut enc = device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("fieldmap.evidence") });
+            let mut enc = device.create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("fieldmap.evidence"),
+            });
             let groups = kernel.workgroups_for(chunk.len() as u32);
             let mut bind_groups = Vec::with_capacity(self.bands.len());
             for b in &self.bands {
@@ -93,7 +114,8 @@ impl GpuEvidence {
                     n_beams: chunk.len() as u32,
                 };
                 queue.write_buffer(&b.params, 0, bytemuck::bytes_of(&p));
-                bind_groups.push(kernel.bind(device, &[&b.params, &self.beams, &b.hits, &b.misses]));
+                bind_groups
+                    .push(kernel.bind(device, &[&b.params, &self.beams, &b.hits, &b.misses]));
             }
             {
                 let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {

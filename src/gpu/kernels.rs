@@ -65,7 +65,9 @@ pub(crate) async fn build_all(device: &wgpu::Device) -> Result<Vec<Kernel>> {
                 ty: wgpu::BindingType::Buffer {
                     ty: match b.kind {
                         BindKind::Uniform => wgpu::BufferBindingType::Uniform,
-                        BindKind::StorageRead => wgpu::BufferBindingType::Storage { read_only: true },
+                        BindKind::StorageRead => {
+                            wgpu::BufferBindingType::Storage { read_only: true }
+                        }
                         BindKind::Storage => wgpu::BufferBindingType::Storage { read_only: false },
                     },
                     has_dynamic_offset: false,
@@ -99,7 +101,11 @@ pub(crate) async fn build_all(device: &wgpu::Device) -> Result<Vec<Kernel>> {
         if let Some(e) = scope.pop().await {
             return Err(Error::Gpu(format!("kernel {}: {e}", info.name)));
         }
-        out.push(Kernel { info, layout, pipeline });
+        out.push(Kernel {
+            info,
+            layout,
+            pipeline,
+        });
     }
     Ok(out)
 }
@@ -107,11 +113,19 @@ pub(crate) async fn build_all(device: &wgpu::Device) -> Result<Vec<Kernel>> {
 impl Kernel {
     /// A bind group of `buffers` in binding order.
     pub fn bind(&self, device: &wgpu::Device, buffers: &[&wgpu::Buffer]) -> wgpu::BindGroup {
-        assert_eq!(buffers.len(), self.info.bindings.len(), "kernel {} binding count", self.info.name);
+        assert_eq!(
+            buffers.len(),
+            self.info.bindings.len(),
+            "kernel {} binding count",
+            self.info.name
+        );
         let entries: Vec<wgpu::BindGroupEntry> = buffers
             .iter()
             .enumerate()
-            .map(|(i, b)| wgpu::BindGroupEntry { binding: i as u32, resource: b.as_entire_binding() })
+            .map(|(i, b)| wgpu::BindGroupEntry {
+                binding: i as u32,
+                resource: b.as_entire_binding(),
+            })
             .collect();
         device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some(self.info.name),
@@ -125,6 +139,10 @@ impl Kernel {
     /// `(wg_id.y · num_workgroups.x + wg_id.x) · WG_SIZE + local_index`.
     pub fn workgroups_for(&self, n: u32) -> (u32, u32) {
         let groups = n.div_ceil(self.info.workgroup_size[0]).max(1);
-        if groups <= 65535 { (groups, 1) } else { (65535, groups.div_ceil(65535)) }
+        if groups <= 65535 {
+            (groups, 1)
+        } else {
+            (65535, groups.div_ceil(65535))
+        }
     }
 }

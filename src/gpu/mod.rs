@@ -61,17 +61,30 @@ impl Gpu {
     }
 
     async fn create() -> Result<Gpu> {
-        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle().with_env());
+        let instance =
+            wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle().with_env());
         let backends = wgpu::Backends::from_env().unwrap_or(wgpu::Backends::all());
         let adapters = instance.enumerate_adapters(backends).await;
         if adapters.is_empty() {
-            return Err(Error::NoAdapter(format!("wgpu found no adapter; {NO_ADAPTER_FIX}")));
+            return Err(Error::NoAdapter(format!(
+                "wgpu found no adapter; {NO_ADAPTER_FIX}"
+            )));
         }
-        let wanted = std::env::var("WGPU_ADAPTER_NAME").ok().map(|s| s.to_lowercase());
+        let wanted = std::env::var("WGPU_ADAPTER_NAME")
+            .ok()
+            .map(|s| s.to_lowercase());
         let mut candidates: Vec<wgpu::Adapter> = adapters
             .into_iter()
-            .filter(|a| wanted.as_ref().is_none_or(|w| a.get_info().name.to_lowercase().contains(w)))
-            .filter(|a| a.get_downlevel_capabilities().flags.contains(wgpu::DownlevelFlags::COMPUTE_SHADERS))
+            .filter(|a| {
+                wanted
+                    .as_ref()
+                    .is_none_or(|w| a.get_info().name.to_lowercase().contains(w))
+            })
+            .filter(|a| {
+                a.get_downlevel_capabilities()
+                    .flags
+                    .contains(wgpu::DownlevelFlags::COMPUTE_SHADERS)
+            })
             .collect();
         // Prefer real GPUs over software ones.
         candidates.sort_by_key(|a| match a.get_info().device_type {
@@ -84,7 +97,9 @@ impl Gpu {
         let Some(adapter) = candidates.into_iter().next() else {
             return Err(Error::NoAdapter(format!(
                 "no adapter with compute shaders{}; {NO_ADAPTER_FIX}",
-                wanted.map(|w| format!(" matching WGPU_ADAPTER_NAME={w:?}")).unwrap_or_default()
+                wanted
+                    .map(|w| format!(" matching WGPU_ADAPTER_NAME={w:?}"))
+                    .unwrap_or_default()
             )));
         };
         let info = adapter.get_info();
@@ -99,9 +114,18 @@ impl Gpu {
                 trace: wgpu::Trace::Off,
             })
             .await
-            .map_err(|e| Error::NoAdapter(format!("{}: request_device failed: {e}", describe(&info))))?;
+            .map_err(|e| {
+                Error::NoAdapter(format!("{}: request_device failed: {e}", describe(&info)))
+            })?;
         let kernels = kernels::build_all(&device).await?;
-        Ok(Gpu { adapter, device, queue, info, limits, kernels })
+        Ok(Gpu {
+            adapter,
+            device,
+            queue,
+            info,
+            limits,
+            kernels,
+        })
     }
 }
 
@@ -112,7 +136,8 @@ pub fn describe(info: &wgpu::AdapterInfo) -> String {
 
 /// Every adapter wgpu can see, with its limits and features, for `fieldmap info`.
 pub fn list_adapters() -> Vec<(wgpu::AdapterInfo, wgpu::Limits, wgpu::Features)> {
-    let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle().with_env());
+    let instance =
+        wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle().with_env());
     let backends = wgpu::Backends::from_env().unwrap_or(wgpu::Backends::all());
     pollster::block_on(instance.enumerate_adapters(backends))
         .into_iter()

@@ -5,14 +5,21 @@ use crate::error::{Error, Result};
 
 /// Copy `size` bytes of `src` (which needs `COPY_SRC`) into a fresh `MAP_READ` buffer and return them.
 /// A mapped buffer can only have `COPY_DST` besides `MAP_READ`, hence the staging copy.
-pub fn read_bytes(device: &wgpu::Device, queue: &wgpu::Queue, src: &wgpu::Buffer, size: u64) -> Result<Vec<u8>> {
+pub fn read_bytes(
+    device: &wgpu::Device,
+    queue: &wgpu::Queue,
+    src: &wgpu::Buffer,
+    size: u64,
+) -> Result<Vec<u8>> {
     let staging = device.create_buffer(&wgpu::BufferDescriptor {
         label: Some("fieldmap.readback"),
         size,
         usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
         mapped_at_creation: false,
     });
-    let mut enc = device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("fieldmap.readback") });
+    let mut enc = device.create_command_encoder(&wgpu::CommandEncoderDescriptor {
+        label: Some("fieldmap.readback"),
+    });
     enc.copy_buffer_to_buffer(src, 0, &staging, 0, size);
     queue.submit([enc.finish()]);
     let (tx, rx) = std::sync::mpsc::channel();

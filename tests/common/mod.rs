@@ -14,13 +14,24 @@ pub fn gpu() -> &'static Gpu {
              (lavapipe) and `export WGPU_BACKEND=vulkan`; .ci/run does this."
         ),
     };
-    assert_eq!(g.info.backend, wgpu::Backend::Vulkan, "expected the Vulkan backend, got {}", g.describe());
+    assert_eq!(
+        g.info.backend,
+        wgpu::Backend::Vulkan,
+        "expected the Vulkan backend, got {}",
+        g.describe()
+    );
     g
 }
 
 /// `../shared/data/<rel>` beside the repository (CI lays shared/ there). Missing data is a failure.
 pub fn data(rel: &str) -> PathBuf {
-    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data").join(rel);
-    assert!(p.exists(), "test data {} is missing: the shared/ folder must sit beside the repository", p.display());
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../shared/data")
+        .join(rel);
+    assert!(
+        p.exists(),
+        "test data {} is missing: the shared/ folder must sit beside the repository",
+        p.display()
+    );
     p
 }

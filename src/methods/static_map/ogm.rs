@@ -28,14 +28,23 @@ pub struct OgmParams {
 impl Default for OgmParams {
     fn default() -> Self {
         let l = logit(0.999);
-        OgmParams { p_occ: 0.7, p_free: 0.35, p0: 0.5, clamp: [-l, l] }
+        OgmParams {
+            p_occ: 0.7,
+            p_free: 0.35,
+            p0: 0.5,
+            clamp: [-l, l],
+        }
     }
 }
 
 impl OgmParams {
     /// Reject parameters outside their domain.
     pub fn validate(&self) -> Result<()> {
-        for (name, p) in [("p_occ", self.p_occ), ("p_free", self.p_free), ("p0", self.p0)] {
+        for (name, p) in [
+            ("p_occ", self.p_occ),
+            ("p_free", self.p_free),
+            ("p0", self.p0),
+        ] {
             if !(p > 0.0 && p < 1.0) {
                 return Err(Error::Param(format!("{name} must be in (0, 1), got {p}")));
             }
@@ -47,7 +56,10 @@ impl OgmParams {
             )));
         }
         if !(self.clamp[0] < self.clamp[1]) {
-            return Err(Error::Param(format!("clamp must be [min, max] with min < max, got {:?}", self.clamp)));
+            return Err(Error::Param(format!(
+                "clamp must be [min, max] with min < max, got {:?}",
+                self.clamp
+            )));
         }
         Ok(())
     }
@@ -101,20 +113,50 @@ mod tests {
     #[test]
     fn counts_to_logodds_sum_and_unknown_stays_half() {
         let g = GridGeometry::new(0.0, 0.0, 1.0, 3, 1).unwrap();
-        let c = Counts { geometry: g, hits: vec![0, 2, 1], misses: vec![0, 1, 40] };
+        let c = Counts {
+            geometry: g,
+            hits: vec![0, 2, 1],
+            misses: vec![0, 1, 40],
+        };
         let m = ogm(&c, &OgmParams::default()).unwrap();
         let p = m.get("probability").unwrap();
         let l = m.get("logodds").unwrap();
         assert_eq!(p[0], 0.5, "unobserved cell is 0.5");
         let want = 2.0 * logit(0.7) + logit(0.35);
-        assert!((l[1] as f64 - want).abs() < 1e-6, "two hits and a miss: {} vs {want}", l[1]);
-        assert!((l[2] as f64 + logit(0.999)).abs() < 1e-6, "40 misses clamp at l_min: {}", l[2]);
-        assert_eq!(m.get("observed").unwrap(), &[0.0, 1.0, 1.0], "observed mask");
+        assert!(
+            (l[1] as f64 - want).abs() < 1e-6,
+            "two hits and a miss: {} vs {want}",
+            l[1]
+        );
+        assert!(
+            (l[2] as f64 + logit(0.999)).abs() < 1e-6,
+            "40 misses clamp at l_min: {}",
+            l[2]
+        );
+        assert_eq!(
+            m.get("observed").unwrap(),
+            &[0.0, 1.0, 1.0],
+            "observed mask"
+        );
     }
 
     #[test]
     fn bad_parameters_are_errors() {
-        let bad = OgmParams { p_occ: 0.4, ..OgmParams::default() };
-        assert!(ogm(&Counts { geometry: GridGeometry::new(0.0, 0.0, 1.0, 1, 1).unwrap(), hits: vec![0], misses: vec![0] }, &bad).is_err(), "p_occ below p0");
+        let bad = OgmParams {
+            p_occ: 0.4,
+            ..OgmParams::default()
+        };
+        assert!(
+            ogm(
+                &Counts {
+                    geometry: GridGeometry::new(0.0, 0.0, 1.0, 1, 1).unwrap(),
+                    hits: vec![0],
+                    misses: vec![0]
+                },
+                &bad
+            )
+            .is_err(),
+            "p_occ below p0"
+        );
     }
 }

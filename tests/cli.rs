@@ -1,0 +1,340 @@
+//! The built binary, as a user runs it: the README's main command, failures that name the fix, and
+//! outputs that other tools read back the way we meant them.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+use fieldmap::output::ros::{
+    ROS_FREE_THRESH, ROS_OCCUPIED_THRESH, RosCell, read_ros_map, ros_classify,
+};
+
+use crate::common::data;
+
+fn fieldmap(args: &[&str], env: &[(&str, &str)]) -> Output {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_fieldmap"));
+    c.args(args);
+    for (k, v) in env {
+        c.env(k, v);
+    }
+    c.output().expect("run fieldmap")
+}
+
+fn text(o: &Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+#[test]
+fn cli_demo_runs_and_scores_the_map() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo");
+    let o = fieldmap(&["demo", "--out", out.to_str().unwrap(), "--quiet"], &[]);
+    assert!(o.status.success(), "demo failed: {}", text(&o));
+    let t = text(&o);
+    assert!(
+        t.contains("ogm") && t.contains("MSE obs"),
+        "demo prints its table: {t}"
+    );
+    for f in [
+        "sim.log",
+        "truth.exr",
+        "truth.pgm",
+        "truth.yaml",
+        "ogm/map.exr",
+        "ogm/probability.png",
+        "ogm/map.pgm",
+        "ogm/map.yaml",
+        "ogm/report.json",
+    ] {
+        assert!(out.join(f).exists(), "demo wrote {f}");
+    }
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("ogm/report.json")).unwrap())
+            .unwrap();
+    let mse_obs = report["extra"]["demo"]["truth"]["mse_observed"]
+        .as_f64()
+        .expect("mse_observed in report");
+    let mse_half = report["extra"]["demo"]["unknown_half"]["mse_observed"]
+        .as_f64()
+        .unwrap();
+    assert!(
+        mse_obs < 0.05 && mse_obs < mse_half / 5.0,
+        "ogm MSE on observed cells {mse_obs} vs 0.5-map {mse_half}"
+    );
+}
+
+#[test]
+fn cli_gpu_without_adapter_fails_naming_the_fix_and_auto_falls_back() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = data("orebro-gfs-corrected/orebro-corrected.log.gz");
+    let out = dir.path().join("m");
+    // Only the Vulkan backend is compiled in, so asking wgpu for GL leaves no adapter at all.
+    let no_gpu = [("WGPU_BACKEND", "gl")];
+    let o = fieldmap(
+        &[
+            "map",
+            "static",
+            "--input",
+            log.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--backend",
+            "gpu",
+        ],
+        &no_gpu,
+    );
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "gpu without adapter must fail: {}",
+        text(&o)
+    );
+    let t = text(&o);
+    assert!(
+        t.contains("mesa-vulkan-drivers") && t.contains("--backend cpu"),
+        "the error names the fix: {t}"
+    );
+    assert!(!out.exists(), "a failed run writes nothing");
+    let o = fieldmap(
+        &[
+            "map",
+            "static",
+            "--input",
+            log.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--backend",
+            "auto",
+        ],
+        &no_gpu,
+    );
+    assert!(o.status.success(), "auto falls back: {}", text(&o));
+    assert!(
+        text(&o).contains("falling back to the CPU"),
+        "and says so: {}",
+        text(&o)
+    );
+    let report = std::fs::read_to_string(out.join("report.json")).unwrap();
+    assert!(
+        report.contains("\"used\": \"cpu\""),
+        "report names the backend used"
+    );
+}
+
+#[test]
+fn cli_bad_log_fails_with_file_and_line_and_leaves_no_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad.log");
+    std::fs::write(&bad, "FLASER 3 1.0 2.0 3.0 0 0 0 0 0 0 1.0 host 1.0\nFLASER 3 1.0 nan 3.0 0 0 0 0 0 0 1.0 host 1.0\n").unwrap();
+    let out = dir.path().join("m");
+    let o = fieldmap(
+        &[
+            "map",
+            "static",
+            "--input",
+            bad.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--backend",
+            "cpu",
+        ],
+        &[],
+    );
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    let t = text(&o);
+    assert!(
+        t.contains("bad.log") && t.contains("line 2"),
+        "error names file and line: {t}"
+    );
+    assert!(!out.exists(), "nothing written");
+    let o = fieldmap(
+        &[
+            "map",
+            "static",
+            "--input",
+            bad.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--backend",
+            "cpu",
+            "--lenient",
+            "--quiet",
+        ],
+        &[],
+    );
+    assert!(
+        o.status.success(),
+        "--lenient skips the bad record: {}",
+        text(&o)
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(
+        report["read_stats"]["bad_records_skipped"], 1,
+        "one record skipped and reported"
+    );
+}
+
+#[test]
+fn cli_impossible_grid_is_an_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = data("orebro-gfs-corrected/orebro-corrected.log.gz");
+    let out = dir.path().join("m");
+    let o = fieldmap(
+        &[
+            "map",
+            "static",
+            "--input",
+            log.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--resolution",
+            "0.00001",
+            "--backend",
+            "cpu",
+        ],
+        &[],
+    );
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert!(
+        text(&o).contains("cells"),
+        "says the grid is too big: {}",
+        text(&o)
+    );
+    let o = fieldmap(
+        &[
+            "map",
+            "static",
+            "--input",
+            log.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--resolution",
+            "-1",
+        ],
+        &[],
+    );
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "negative resolution: {}",
+        text(&o)
+    );
+}
+
+/// Reload map.yaml + map.pgm with map_server's rules and compare with what the map meant.
+fn assert_ros_reload_matches(dir: &Path) {
+    let map = fieldmap::output::exr::read_exr(&dir.join("map.exr")).unwrap();
+    let ros = read_ros_map(&dir.join("map.yaml")).unwrap();
+    assert_eq!(ros.geometry.width, map.geometry.width, "width");
+    assert_eq!(ros.geometry.height, map.geometry.height, "height");
+    assert!(
+        (ros.geometry.origin_x - map.geometry.origin_x).abs() < 1e-6
+            && (ros.geometry.origin_y - map.geometry.origin_y).abs() < 1e-6,
+        "origin"
+    );
+    let (p, o) = (
+        map.get("probability").unwrap(),
+        map.get("observed").unwrap(),
+    );
+    let mut n = [0usize; 3];
+    for i in 0..p.len() {
+        let want = ros_classify(p[i], o[i] > 0.0, ROS_OCCUPIED_THRESH, ROS_FREE_THRESH);
+        assert_eq!(ros.cells[i], want, "cell {i}: p {} observed {}", p[i], o[i]);
+        n[want as usize] += 1;
+        if o[i] == 0.0 {
+            assert_eq!(
+                ros.cells[i],
+                RosCell::Unknown,
+                "unobserved cell {i} must reload as unknown"
+            );
+        }
+    }
+    assert!(
+        n.iter().all(|&c| c > 100),
+        "all three classes present: {n:?}"
+    );
+}
+
+#[test]
+fn cli_intel_map_reloads_in_ros_semantics_and_scores_on_heldout_scans() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = data("intel-lab-gfs-corrected/intel-corrected.log.gz");
+    let out = dir.path().join("intel");
+    let o = fieldmap(
+        &[
+            "map",
+            "static",
+            "--input",
+            log.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--holdout",
+            "10",
+            "--quiet",
+        ],
+        &[],
+    );
+    assert!(o.status.success(), "{}", text(&o));
+    assert_ros_reload_matches(&out);
+    let json = dir.path().join("heldout.json");
+    let o = fieldmap(
+        &[
+            "eval",
+            "--map",
+            out.to_str().unwrap(),
+            "--heldout",
+            log.to_str().unwrap(),
+            "--json",
+            json.to_str().unwrap(),
+        ],
+        &[],
+    );
+    assert!(o.status.success(), "{}", text(&o));
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(m["scans"], 91, "every 10th of 910 scans");
+    let auc = m["auc"].as_f64().expect("auc");
+    // Measured 0.920 (README); a map from the other 90 % of scans must rank hit cells far above free ones.
+    assert!(auc > 0.88, "held-out AUC {auc}");
+}
+
+#[test]
+fn cli_convert_then_map_gives_the_same_counts() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = data("mit-csail-course-robotlaser/csail.log");
+    let fm = dir.path().join("csail.fmlog");
+    let o = fieldmap(
+        &["convert", log.to_str().unwrap(), fm.to_str().unwrap()],
+        &[],
+    );
+    assert!(o.status.success(), "{}", text(&o));
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    for (input, out) in [(&log, &a), (&fm, &b)] {
+        let o = fieldmap(
+            &[
+                "map",
+                "static",
+                "--input",
+                input.to_str().unwrap(),
+                "--out",
+                out.to_str().unwrap(),
+                "--backend",
+                "cpu",
+                "--quiet",
+            ],
+            &[],
+        );
+        assert!(o.status.success(), "{}", text(&o));
+    }
+    let (ma, mb) = (
+        fieldmap::output::exr::read_exr(&a.join("map.exr")).unwrap(),
+        fieldmap::output::exr::read_exr(&b.join("map.exr")).unwrap(),
+    );
+    assert_eq!(ma.geometry, mb.geometry, "same grid from text and fmlog");
+    assert_eq!(ma.get("hits"), mb.get("hits"), "same hits");
+    assert_eq!(ma.get("misses"), mb.get("misses"), "same misses");
+}
