@@ -21,9 +21,11 @@ fn inputs() -> Vec<(&'static str, GridGeometry, Vec<Beam>)> {
     }
     out.push(("intel_0.05m", g, beams));
     // A large simulated log: the static scene driven around many times with a 181-beam lidar.
-    let mut cfg = fieldmap::sim::SimConfig::default();
-    cfg.beams = 181;
-    cfg.laps = if crate::smoke() { 1 } else { 40 };
+    let cfg = fieldmap::sim::SimConfig {
+        beams: 181,
+        laps: if crate::smoke() { 1 } else { 40 },
+        ..fieldmap::sim::SimConfig::default()
+    };
     let (scene, scans) = fieldmap::sim::simulate_static(&cfg).expect("simulate");
     let g = scene.geometry;
     let frame = BeamFrame {

@@ -25,7 +25,12 @@ pub fn load_beams(path: &Path, resolution: f64) -> crate::Result<(GridGeometry, 
     let mut cfg = StaticConfig::new(path);
     cfg.resolution = resolution;
     let sensor = SensorConfig::default();
-    let survey = evidence::survey(path, &ReadOptions::default(), &sensor)?;
+    let read = ReadOptions::default();
+    let survey = evidence::survey(&evidence::LogSource {
+        path,
+        read: &read,
+        sensor: &sensor,
+    })?;
     let geometry = geometry_for(&cfg, &survey)?;
     let frame = BeamFrame {
         origin_x: geometry.origin_x,

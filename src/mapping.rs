@@ -123,7 +123,12 @@ pub fn run_static(
     cfg.ogm.validate()?;
     let mut timings = Timings::default();
     let t = Instant::now();
-    let survey = evidence::survey(&cfg.input, &cfg.read, &cfg.sensor)?;
+    let source = evidence::LogSource {
+        path: &cfg.input,
+        read: &cfg.read,
+        sensor: &cfg.sensor,
+    };
+    let survey = evidence::survey(&source)?;
     timings.survey_s = t.elapsed().as_secs_f64();
     let geometry = geometry_for(cfg, &survey)?;
 
@@ -132,9 +137,7 @@ pub fn run_static(
     timings.setup_s = t.elapsed().as_secs_f64();
     progress.set_length(survey.scans);
     let accumulate = evidence::accumulate(
-        &cfg.input,
-        &cfg.read,
-        &cfg.sensor,
+        &source,
         &survey.no_return,
         &geometry,
         cfg.holdout_every,

@@ -180,7 +180,7 @@ impl Accumulator {
 /// Is scan number `index` (0-based, in log order) held out for evaluation?
 /// Convention shared by `map static --holdout N` and `eval --heldout LOG --holdout N`.
 pub fn is_heldout(index: u64, every: Option<u32>) -> bool {
-    every.is_some_and(|n| n > 0 && index % n as u64 == 0)
+    every.is_some_and(|n| n > 0 && index.is_multiple_of(n as u64))
 }
 
 /// Turn one scan into beam records against `frame`, appending to `out`.
@@ -200,6 +200,17 @@ pub fn scan_beams(
     }
 }
 
+/// A log and how to read and interpret it: the input of both passes.
+#[derive(Debug, Clone, Copy)]
+pub struct LogSource<'a> {
+    /// The log file.
+    pub path: &'a Path,
+    /// Reader options.
+    pub read: &'a ReadOptions,
+    /// Sensor interpretation.
+    pub sensor: &'a SensorConfig,
+}
+
 /// What pass 1 learned about a log.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct Survey {
@@ -216,7 +227,8 @@ pub struct Survey {
 }
 
 /// Pass 1: read the log once for bounds and the no-return value.
-pub fn survey(path: &Path, read: &ReadOptions, sensor: &SensorConfig) -> Result<Survey> {
+pub fn survey(source: &LogSource<'_>) -> Result<Survey> {
+    let LogSource { path, read, sensor } = *source;
     let mut reader = open_scans(path, read)?;
     let mut det = sensor::Detector::new(sensor);
     let mut scans = 0u64;
@@ -266,9 +278,7 @@ pub struct AccumulateReport {
 
 /// Pass 2: stream the log again and count evidence on `acc`. `progress` is advanced per scan.
 pub fn accumulate(
-    path: &Path,
-    read: &ReadOptions,
-    sensor: &SensorConfig,
+    source: &LogSource<'_>,
     no_return: &NoReturn,
     geometry: &GridGeometry,
     holdout_every: Option<u32>,
@@ -280,6 +290,7 @@ pub fn accumulate(
         origin_y: geometry.origin_y,
         resolution: geometry.resolution,
     };
+    let LogSource { path, read, sensor } = *source;
     let mut reader = open_scans(path, read)?;
     let mut rep = AccumulateReport {
         scans_used: 0,

@@ -23,7 +23,7 @@ pub const NO_RETURN_CODES: &[(f64, f64)] = &[
 ];
 
 /// User-facing sensor options (CLI flags), resolved per log into a [`BeamModel`].
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct SensorConfig {
     /// `--max-range`: readings at or above it are no return (overrides detection and the log's value).
     pub max_range: Option<f64>,
@@ -35,18 +35,6 @@ pub struct SensorConfig {
     pub usable_range: Option<f64>,
     /// Obstacle thickness α in metres (default: one cell).
     pub alpha: Option<f64>,
-}
-
-impl Default for SensorConfig {
-    fn default() -> Self {
-        SensorConfig {
-            max_range: None,
-            max_range_is_free: false,
-            free_range: None,
-            usable_range: None,
-            alpha: None,
-        }
-    }
 }
 
 /// The no-return rule in force for a log, with where it came from (for report.json).
@@ -147,7 +135,7 @@ impl Detector {
         for (i, &z) in scan.ranges.iter().enumerate() {
             max = max.max(z);
             let z = z as f64;
-            if !(z > 0.0) || z >= own_max || z > self.usable {
+            if z.is_nan() || z <= 0.0 || z >= own_max || z > self.usable {
                 continue;
             }
             let a = scan.beam_angle(i);

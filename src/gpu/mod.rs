@@ -57,7 +57,10 @@ impl Gpu {
 
     /// The largest number of u32 counters one storage binding may hold on this device.
     pub fn max_binding_words(&self) -> u64 {
-        (self.limits.max_storage_buffer_binding_size as u64).min(self.limits.max_buffer_size) / 4
+        self.limits
+            .max_storage_buffer_binding_size
+            .min(self.limits.max_buffer_size)
+            / 4
     }
 
     async fn create() -> Result<Gpu> {

@@ -6,7 +6,7 @@ use fieldmap::gpu::Gpu;
 
 /// The process's GPU. No adapter is a test *failure* naming the fix, never a silent skip; and the
 /// adapter must be Vulkan (wgpu falls back to GL without f64 or subgroups when Vulkan cannot load).
-pub fn gpu() -> &'static Gpu {
+pub(crate) fn gpu() -> &'static Gpu {
     let g = match Gpu::shared() {
         Ok(g) => g,
         Err(e) => panic!(
@@ -24,7 +24,7 @@ pub fn gpu() -> &'static Gpu {
 }
 
 /// `../shared/data/<rel>` beside the repository (CI lays shared/ there). Missing data is a failure.
-pub fn data(rel: &str) -> PathBuf {
+pub(crate) fn data(rel: &str) -> PathBuf {
     let p = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("../shared/data")
         .join(rel);

@@ -55,7 +55,7 @@ impl OgmParams {
                 self.p_free, self.p0, self.p_occ
             )));
         }
-        if !(self.clamp[0] < self.clamp[1]) {
+        if self.clamp.iter().any(|v| v.is_nan()) || self.clamp[0] >= self.clamp[1] {
             return Err(Error::Param(format!(
                 "clamp must be [min, max] with min < max, got {:?}",
                 self.clamp
