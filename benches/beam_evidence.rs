@@ -74,6 +74,18 @@ fn beam_evidence(c: &mut Criterion) {
             .measurement_time(Duration::from_secs(8));
     }
     for (name, g, beams) in inputs() {
+        // Cell visits per beam turn criterion's beams/s into cell-visits/s (PERFORMANCE.md).
+        let mut acc = Accumulator::new(Backend::Cpu, g, None).expect("counters");
+        acc.add(&beams).expect("integrate");
+        let c = acc.finish().expect("counts");
+        let visits: u64 = c.hits.iter().chain(&c.misses).map(|&v| v as u64).sum();
+        eprintln!(
+            "{name}: {} beams, {:.1} cell visits per beam, grid {}x{}",
+            beams.len(),
+            visits as f64 / beams.len() as f64,
+            g.width,
+            g.height
+        );
         group.throughput(Throughput::Elements(beams.len() as u64));
         group.bench_function(BenchmarkId::new(name, "cpu"), |b| {
             b.iter(|| run_once(Backend::Cpu, g, &beams))
