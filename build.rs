@@ -2,8 +2,8 @@
 //! with the file and span, and generate `$OUT_DIR/kernels.rs`: one table of kernels (name, source,
 //! workgroup size, reflected bindings) from which the GPU module builds every pipeline in one loop.
 //!
-//! Preprocessing is one directive: a line `#import name` is replaced by `shaders/shared/name.wgsl`
-//! (once per kernel). That is the whole module system; it keeps shared structs in one place.
+//! Preprocessing is one directive: a line `#import name` appends `shaders/shared/name.wgsl` to the
+//! kernel (once per kernel). That is the whole module system; it keeps shared structs in one place.
 
 use std::collections::BTreeSet;
 use std::fmt::Write as _;
@@ -132,7 +132,10 @@ fn main() {
 
 fn preprocess(path: &Path, shared: &Path, seen: &mut BTreeSet<String>) -> Result<String, String> {
     let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    // WGSL module-scope declarations may come in any order, so imports are appended *after* the
+    // file: the kernel's own lines keep their numbers and naga's spans point at the right line.
     let mut out = String::new();
+    let mut appended = String::new();
     for (n, line) in text.lines().enumerate() {
         if let Some(name) = line.trim().strip_prefix("#import ") {
             let name = name.trim().to_string();
@@ -141,14 +144,18 @@ fn preprocess(path: &Path, shared: &Path, seen: &mut BTreeSet<String>) -> Result
                 println!("cargo:rerun-if-changed={}", p.display());
                 let sub = preprocess(&p, shared, seen)
                     .map_err(|e| format!("line {}: #import {name}: {e}", n + 1))?;
-                out.push_str(&sub);
+                appended.push_str(&format!(
+                    "\n// ---- #import {name} (shaders/shared/{name}.wgsl) ----\n"
+                ));
+                appended.push_str(&sub);
             }
-            out.push('\n'); // keep line numbers of the importing file stable in spans… roughly
+            out.push_str("// (imported below)\n");
         } else {
             out.push_str(line);
             out.push('\n');
         }
     }
+    out.push_str(&appended);
     Ok(out)
 }
 
