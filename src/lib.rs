@@ -21,3 +21,4 @@ pub mod sim;
 pub use error::{Error, Result};
 pub mod bench;
 pub mod cli;
+pub mod solver;

@@ -10,7 +10,14 @@
 
 pub mod beam_evidence;
 pub mod beams;
+pub mod mrf_apply;
+pub mod mrf_common;
+pub mod mrf_residual;
+pub mod mrf_sweep;
 pub mod rng;
 pub mod types;
 
 pub use beam_evidence::{beam_evidence, traverse};
+pub use mrf_apply::mrf_apply;
+pub use mrf_residual::mrf_residual;
+pub use mrf_sweep::mrf_sweep;

@@ -61,3 +61,35 @@ pub struct EvidenceParams {
     /// Beams in the beam buffer.
     pub n_beams: u32,
 }
+
+/// Per-dispatch parameters of the MRF stencil kernels (`mrf_sweep`, `mrf_residual`, `mrf_apply`).
+/// Keep in sync with `struct MrfParams` in `shaders/shared/mrf.wgsl`.
+///
+/// The system is `H x = b` with `H = diag(d) + c·L_w` (ALGORITHMS.md §C–§D, `c = 2β`), `L_w` the
+/// weighted graph Laplacian of the grid with free boundary: axial pairs weigh 1, diagonal pairs
+/// `w_diag` (0 for a first-order neighbourhood).
+///
+/// Layout of a tile (row band): `d`, `b`, `r` hold `rows × width` values of the band's own rows;
+/// `x` (and `p` of `mrf_apply`) hold `(rows + 2) × width` values: one halo row above and below, so
+/// band-local row `k` of the band is stored at `(k + 1)·width`. Halo rows outside the grid are never read.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct MrfParams {
+    /// Grid width (cells).
+    pub width: u32,
+    /// Grid height (all bands).
+    pub height: u32,
+    /// First grid row of this band.
+    pub row0: u32,
+    /// Rows of this band.
+    pub rows: u32,
+    /// Colour updated by `mrf_sweep`: cells with `(col mod 2) + 2·(row mod 2) == colour`. Cells of one
+    /// colour are never neighbours, even diagonally, so a colour can be updated in parallel.
+    pub colour: u32,
+    /// SOR relaxation factor ω (1 = Gauss–Seidel).
+    pub omega: f32,
+    /// Coupling `c = 2β`.
+    pub coupling: f32,
+    /// Weight of diagonal pairs (0: first-order neighbourhood).
+    pub w_diag: f32,
+}
