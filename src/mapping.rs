@@ -9,8 +9,10 @@ use crate::error::{Error, Result};
 use crate::evidence::{self, AccumulateReport, Accumulator, Backend, Counts, SensorConfig, Survey};
 use crate::grid::{GridGeometry, LayerSet};
 use crate::log::ReadOptions;
+use crate::methods::static_map::mrf::{self, MrfConfig};
 use crate::methods::static_map::{StaticMethod, ogm};
 use crate::output;
+use crate::solver::{self, SolveReport};
 
 /// Everything a static mapping run needs (the validated form of the CLI flags).
 #[derive(Debug, Clone, serde::Serialize)]
@@ -34,8 +36,10 @@ pub struct StaticConfig {
     pub holdout_every: Option<u32>,
     /// Force GPU tiles of at most this many cells (testing the tiling); `None`: the device's binding size.
     pub max_tile_cells: Option<u64>,
-    /// Inverse-sensor-model parameters of `ogm`.
+    /// Inverse-sensor-model parameters (all methods: they define the log-odds observation).
     pub ogm: ogm::OgmParams,
+    /// Parameters of `mrf-filter` and `mrf-predict`.
+    pub mrf: MrfConfig,
 }
 
 impl StaticConfig {
@@ -52,6 +56,7 @@ impl StaticConfig {
             holdout_every: None,
             max_tile_cells: None,
             ogm: ogm::OgmParams::default(),
+            mrf: MrfConfig::default(),
         }
     }
 }
@@ -74,6 +79,7 @@ pub struct Timings {
 }
 
 /// The result of a static run.
+#[derive(Clone)]
 pub struct StaticRun {
     /// Output layers.
     pub layers: LayerSet,
@@ -89,6 +95,8 @@ pub struct StaticRun {
     pub backend: &'static str,
     /// Adapter or CPU description.
     pub device: String,
+    /// The solver's report (MRF methods).
+    pub solve: Option<SolveReport>,
 }
 
 /// Fit a grid to survey bounds (plus margin) or use explicit bounds.
@@ -150,9 +158,7 @@ pub fn run_static(
     timings.traverse_s = accumulate.traverse_s + t.elapsed().as_secs_f64();
 
     let t = Instant::now();
-    let layers = match cfg.method {
-        StaticMethod::Ogm => ogm::ogm(&counts, &cfg.ogm)?,
-    };
+    let (layers, solve) = apply_method(cfg.method, &counts, cfg, backend)?;
     timings.method_s = t.elapsed().as_secs_f64();
     Ok(StaticRun {
         layers,
@@ -162,6 +168,32 @@ pub fn run_static(
         timings,
         backend: backend.name(),
         device: backend.device_name(),
+        solve,
+    })
+}
+
+/// Run `method` on evidence `counts`: the method step of a static run, shared by `map static` and
+/// `demo` (which maps one simulation with every method from the same counts).
+pub fn apply_method(
+    method: StaticMethod,
+    counts: &Counts,
+    cfg: &StaticConfig,
+    backend: Backend,
+) -> Result<(LayerSet, Option<SolveReport>)> {
+    Ok(match method {
+        StaticMethod::Ogm => (ogm::ogm(counts, &cfg.ogm)?, None),
+        StaticMethod::MrfFilter | StaticMethod::MrfPredict => {
+            cfg.ogm.validate()?;
+            cfg.mrf.validate()?;
+            let sys = if method == StaticMethod::MrfFilter {
+                mrf::filter_system(counts, &cfg.ogm, &cfg.mrf)
+            } else {
+                mrf::predict_system(counts, &cfg.ogm, &cfg.mrf)
+            };
+            let (x, report) =
+                solver::solve_on(backend, &sys, None, &cfg.mrf.solve, cfg.max_tile_cells)?;
+            (mrf::layers(counts, &x, None), Some(report))
+        }
     })
 }
 
@@ -185,7 +217,27 @@ pub fn write_static_outputs(
         .get("observed")
         .ok_or_else(|| Error::Param("method produced no observed layer".into()))?;
     output::exr::write_exr(&dir.join("map.exr"), &run.layers)?;
-    output::png::write_probability_png(&dir.join("probability.png"), &g, prob, observed)?;
+    let everywhere;
+    let shown = if cfg.method.estimates_every_cell() {
+        everywhere = vec![1.0f32; prob.len()];
+        &everywhere[..]
+    } else {
+        observed
+    };
+    output::png::write_probability_png(&dir.join("probability.png"), &g, prob, shown)?;
+    if let Some(var) = run.layers.get("variance") {
+        let max = var
+            .iter()
+            .copied()
+            .filter(|v| v.is_finite())
+            .fold(f32::MIN_POSITIVE, f32::max);
+        let scale = output::png::ColorScale::Viridis {
+            min: 0.0,
+            max,
+            log: false,
+        };
+        output::png::write_layer_png(&dir.join("variance.png"), &g, var, scale)?;
+    }
     output::ros::write_ros_map(
         dir,
         "map",
@@ -216,6 +268,7 @@ pub fn write_static_outputs(
         "cell_visits": run.counts.hits.iter().map(|&v| v as u64).sum::<u64>() + run.counts.misses.iter().map(|&v| v as u64).sum::<u64>(),
         "backend": { "used": run.backend, "device": run.device, "tiles": run.accumulate.tiles },
         "timings_s": run.timings,
+        "solver": run.solve,
         "extra": extra,
     });
     output::report::write_json(&dir.join("report.json"), &report)

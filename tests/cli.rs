@@ -338,3 +338,65 @@ fn cli_convert_then_map_gives_the_same_counts() {
     assert_eq!(ma.get("hits"), mb.get("hits"), "same hits");
     assert_eq!(ma.get("misses"), mb.get("misses"), "same misses");
 }
+
+#[test]
+fn cli_bounds_set_the_grid() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = data("orebro-gfs-corrected/orebro-corrected.log.gz");
+    let out = dir.path().join("m");
+    // `--bounds=` form: the value starts with a minus sign.
+    let o = fieldmap(
+        &[
+            "map",
+            "static",
+            "--input",
+            log.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--backend",
+            "cpu",
+            "--quiet",
+            "--resolution",
+            "0.5",
+            "--bounds=-10,-20.2,30,40",
+        ],
+        &[],
+    );
+    assert!(o.status.success(), "{}", text(&o));
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(
+        r["geometry"]["origin_x"], -10.0,
+        "origin snapped to the resolution: {}",
+        r["geometry"]
+    );
+    assert_eq!(
+        r["geometry"]["origin_y"], -20.5,
+        "origin snapped to the resolution: {}",
+        r["geometry"]
+    );
+    assert_eq!(
+        r["geometry"]["width"], 81,
+        "(30 − (−10))/0.5 + 1 columns: {}",
+        r["geometry"]
+    );
+    let o = fieldmap(
+        &[
+            "map",
+            "static",
+            "--input",
+            log.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--bounds",
+            "1,2,3",
+        ],
+        &[],
+    );
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "three numbers are an error: {}",
+        text(&o)
+    );
+}

@@ -3,6 +3,7 @@
 mod cli;
 mod common;
 mod log_errors;
+mod methods;
 mod output_formats;
 mod parity;
 mod real_logs;

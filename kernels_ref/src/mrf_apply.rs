@@ -3,7 +3,7 @@
 
 use rayon::prelude::*;
 
-use crate::mrf_common::neighbour_sum;
+use crate::mrf_common::for_row;
 use crate::types::MrfParams;
 
 /// Write `q = H p` for the band's cells (`p` in halo layout, `q` without) and return `Σ p_i q_i`.
@@ -19,12 +19,13 @@ pub fn mrf_apply(params: &MrfParams, d: &[f64], p: &[f64], q: &mut [f64]) -> f64
         .enumerate()
         .map(|(k, qq)| {
             let mut acc = 0.0;
-            for (col, qi) in qq.iter_mut().enumerate() {
-                let i = k * w + col;
-                let (s, ws) = neighbour_sum(params, p, col as u32, k as u32);
-                *qi = (d[i] + params.coupling as f64 * ws) * p[i + w] - params.coupling as f64 * s;
-                acc += p[i + w] * *qi;
-            }
+            let c = params.coupling as f64;
+            for_row(params, p, k as u32, 0, 1, |col, s, ws| {
+                let i = k * w + col as usize;
+                let v = (d[i] + c * ws) * p[i + w] - c * s;
+                qq[col as usize] = v;
+                acc += p[i + w] * v;
+            });
             acc
         })
         .sum()

@@ -4,7 +4,7 @@
 
 use rayon::prelude::*;
 
-use crate::mrf_common::neighbour_sum;
+use crate::mrf_common::for_row;
 use crate::types::MrfParams;
 
 /// Write `r = b − H x` for the band's cells and return `(Σ r², Σ b²)` over them.
@@ -20,14 +20,14 @@ pub fn mrf_residual(p: &MrfParams, d: &[f64], b: &[f64], x: &[f64], r: &mut [f64
         .enumerate()
         .map(|(k, rr)| {
             let mut acc = (0.0, 0.0);
-            for (col, ri) in rr.iter_mut().enumerate() {
-                let i = k * w + col;
-                let (s, ws) = neighbour_sum(p, x, col as u32, k as u32);
-                let hx = (d[i] + p.coupling as f64 * ws) * x[i + w] - p.coupling as f64 * s;
-                *ri = b[i] - hx;
-                acc.0 += *ri * *ri;
+            let c = p.coupling as f64;
+            for_row(p, x, k as u32, 0, 1, |col, s, ws| {
+                let i = k * w + col as usize;
+                let ri = b[i] - ((d[i] + c * ws) * x[i + w] - c * s);
+                rr[col as usize] = ri;
+                acc.0 += ri * ri;
                 acc.1 += b[i] * b[i];
-            }
+            });
             acc
         })
         .reduce(|| (0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1))

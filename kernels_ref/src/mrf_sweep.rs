@@ -6,7 +6,7 @@
 
 use rayon::prelude::*;
 
-use crate::mrf_common::neighbour_sum;
+use crate::mrf_common::for_row;
 use crate::types::MrfParams;
 
 /// Update every cell of colour `p.colour` in the band's rows of `x` (halo layout), in place.
@@ -24,16 +24,18 @@ pub fn mrf_sweep(p: &MrfParams, d: &[f64], b: &[f64], x: &mut [f64]) {
         .flat_map_iter(|k| {
             let row = p.row0 + k;
             let xs = &*x;
-            (0..p.width).filter_map(move |col| {
-                if (col % 2) + 2 * (row % 2) != p.colour {
-                    return None;
-                }
-                let i = k as usize * w + col as usize;
-                let (s, ws) = neighbour_sum(p, xs, col, k);
-                let xi = xs[i + w];
-                let gs = (b[i] + p.coupling as f64 * s) / (d[i] + p.coupling as f64 * ws);
-                Some((i + w, (1.0 - p.omega as f64) * xi + p.omega as f64 * gs))
-            })
+            let mut out = Vec::with_capacity(w / 2 + 1);
+            // Colour `(col % 2) + 2·(row % 2)`: this row holds the colour iff the row parity matches.
+            if p.colour / 2 == row % 2 {
+                let c = p.coupling as f64;
+                let om = p.omega as f64;
+                for_row(p, xs, k, p.colour % 2, 2, |col, s, ws| {
+                    let i = k as usize * w + col as usize;
+                    let gs = (b[i] + c * s) / (d[i] + c * ws);
+                    out.push((i + w, (1.0 - om) * xs[i + w] + om * gs));
+                });
+            }
+            out
         })
         .collect();
     for (ix, v) in updates {

@@ -109,6 +109,7 @@ fn static_config(input: PathBuf, method: StaticMethod, e: &EvidenceArgs) -> Resu
         read: ReadOptions { lenient: e.lenient },
         holdout_every: e.holdout,
         max_tile_cells: e.max_tile_cells,
+        mrf: e.mrf.config(method),
         ogm: OgmParams {
             p_occ: e.p_occ,
             p_free: e.p_free,
@@ -309,7 +310,7 @@ fn demo(a: DemoArgs) -> Result<()> {
     // A lidar-like simulation: a no-return beam saw free space up to z_max (ALGORITHMS.md A.3).
     cfg.sensor.max_range_is_free = true;
     let pb = progress(a.quiet, "ogm");
-    let mut run = run_static(&cfg, backend, &pb)?;
+    let run = run_static(&cfg, backend, &pb)?;
     pb.finish_and_clear();
     anyhow::ensure!(
         run.layers.geometry.width == g.width && run.layers.geometry.height == g.height,
@@ -322,24 +323,65 @@ fn demo(a: DemoArgs) -> Result<()> {
         .get("observed")
         .expect("ogm writes observed")
         .to_vec();
-    let m = eval::eval_truth(
-        run.layers
+    let half = vec![0.5f32; observed.len()];
+    let prior = eval::eval_truth(&half, &observed, &truth_occ, &inside, 0.05)?;
+    // AUC of the map's probability as a score for the true class, over the evaluation region.
+    let region_auc = |p: &[f32]| {
+        let (s, l): (Vec<f32>, Vec<bool>) = p
+            .iter()
+            .zip(&truth_occ)
+            .zip(&inside)
+            .filter(|(_, i)| **i > 0.0)
+            .map(|((p, t), _)| (*p, *t > 0.5))
+            .unzip();
+        eval::auc(&s, &l)
+    };
+    let evidence_s =
+        run.timings.survey_s + run.timings.setup_s + run.timings.prepare_s + run.timings.traverse_s;
+    let mut rows = vec![(
+        "unknown = 0.5".to_string(),
+        prior.clone(),
+        region_auc(&half),
+        0.0,
+    )];
+    for method in [
+        StaticMethod::Ogm,
+        StaticMethod::MrfFilter,
+        StaticMethod::MrfPredict,
+    ] {
+        let mut r = run.clone();
+        let mut mcfg = cfg.clone();
+        mcfg.method = method;
+        let t = Instant::now();
+        mcfg.mrf = crate::methods::static_map::mrf::MrfConfig::for_method(method);
+        let (layers, solve) = crate::mapping::apply_method(method, &run.counts, &mcfg, backend)?;
+        r.timings.method_s = t.elapsed().as_secs_f64();
+        r.layers = layers;
+        r.solve = solve;
+        let p = r
+            .layers
             .get("probability")
-            .expect("ogm writes probability"),
+            .expect("every method writes probability");
+        let m = eval::eval_truth(p, &observed, &truth_occ, &inside, 0.05)?;
+        let auc = region_auc(p);
+        let extra = serde_json::json!({ "demo": { "truth": m, "auc_truth": auc, "unknown_half": prior, "sim": format!("{sim_cfg:?}") } });
+        write_static_outputs(&a.out.join(method.name()), &mcfg, &mut r, extra)?;
+        rows.push((
+            method.name().to_string(),
+            m,
+            auc,
+            evidence_s + r.timings.method_s,
+        ));
+    }
+    let sweeps = demo_sweeps(
+        &a.out.join("sweeps"),
+        &run.counts,
+        &cfg,
+        backend,
         &observed,
         &truth_occ,
         &inside,
-        0.05,
     )?;
-    let half = vec![0.5f32; observed.len()];
-    let prior = eval::eval_truth(&half, &observed, &truth_occ, &inside, 0.05)?;
-    let time = run.timings.survey_s
-        + run.timings.setup_s
-        + run.timings.prepare_s
-        + run.timings.traverse_s
-        + run.timings.method_s;
-    let extra = serde_json::json!({ "demo": { "truth": m, "unknown_half": prior, "sim": format!("{sim_cfg:?}") } });
-    write_static_outputs(&a.out.join("ogm"), &cfg, &mut run, extra)?;
     let f = |v: Option<f64>| v.map_or("   –  ".to_string(), |v| format!("{v:.4}"));
     println!(
         "fieldmap demo: simulated static scene ({} scans × {} beams, {}×{} cells at {} m), backend {} ({})",
@@ -352,29 +394,113 @@ fn demo(a: DemoArgs) -> Result<()> {
         run.device
     );
     println!(
-        "{:<18} {:>10} {:>10} {:>10} {:>10} {:>9} {:>9}",
-        "method", "MSE obs", "MSE unobs", "acc obs", "acc unobs", "cover obs", "time s"
+        "{:<14} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>8}",
+        "method", "MSE obs", "MSE unobs", "acc obs", "acc unobs", "cover obs", "AUC", "time s"
     );
-    for (name, m, t) in [("unknown = 0.5", &prior, 0.0), ("ogm", &m, time)] {
+    for (name, m, auc, t) in &rows {
         println!(
-            "{:<18} {:>10} {:>10} {:>10} {:>10} {:>9} {:>9.4}",
+            "{:<14} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>8.4}",
             name,
             f(m.mse_observed),
             f(m.mse_unobserved),
             f(m.accuracy_observed),
             f(m.accuracy_unobserved),
             f(m.coverage_observed),
+            f(*auc),
             t
         );
     }
     println!(
-        "cells in the evaluation region: {} observed, {} unobserved; outputs in {} (total {:.2} s)",
-        m.cells_observed,
-        m.cells_unobserved,
+        "parameter sweeps (MSE on observed / unobserved cells; panels in {}):",
+        a.out.join("sweeps").display()
+    );
+    for (name, rows) in &sweeps {
+        let cells: Vec<String> = rows
+            .iter()
+            .map(|(v, o, u)| format!("{v}: {o:.4}/{u:.4}"))
+            .collect();
+        println!("  {name:<18} {}", cells.join("  "));
+    }
+    println!(
+        "cells in the evaluation region: {} observed, {} unobserved; times include evidence ({:.4} s); outputs in {} (total {:.2} s)",
+        prior.cells_observed,
+        prior.cells_unobserved,
+        evidence_s,
         a.out.display(),
         t_all.elapsed().as_secs_f64()
     );
     Ok(())
+}
+
+/// One parameter sweep: `(value, MSE observed, MSE unobserved)` per setting.
+type Sweep = (&'static str, Vec<(f64, f64, f64)>);
+
+/// The thesis's parameter sweeps on the simulated scene (Figs 4.10–4.12): `mrf-filter` over the
+/// coupling J (σ² = 1) and over σ² (J = 0.1), `mrf-predict` over σ² (J = 1). Each sweep is written
+/// as a PNG panel (one map per value, left to right) and returned as a table.
+fn demo_sweeps(
+    dir: &Path,
+    counts: &crate::evidence::Counts,
+    cfg: &StaticConfig,
+    backend: Backend,
+    observed: &[f32],
+    truth: &[f32],
+    inside: &[f32],
+) -> Result<Vec<Sweep>> {
+    use crate::methods::static_map::mrf::MrfConfig;
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let sigmas = [0.1, 0.5, 1.0, 2.0, 5.0, 10.0];
+    let plans: [(&'static str, StaticMethod, &[f64], bool); 3] = [
+        (
+            "mrf_filter_j",
+            StaticMethod::MrfFilter,
+            &[0.01, 0.03, 0.1, 0.3, 1.0, 3.0],
+            true,
+        ),
+        ("mrf_filter_sigma2", StaticMethod::MrfFilter, &sigmas, false),
+        (
+            "mrf_predict_sigma2",
+            StaticMethod::MrfPredict,
+            &sigmas,
+            false,
+        ),
+    ];
+    let mut out = Vec::new();
+    for (name, method, values, is_j) in plans {
+        let mut maps = Vec::new();
+        let mut rows = Vec::new();
+        for &v in values {
+            let mut c = cfg.clone();
+            c.method = method;
+            c.mrf = MrfConfig::for_method(method);
+            if is_j {
+                c.mrf.j = v;
+            } else {
+                c.mrf.sigma2 = v;
+            }
+            let (layers, _) = crate::mapping::apply_method(method, counts, &c, backend)?;
+            let p = layers
+                .get("probability")
+                .expect("MRF methods write probability")
+                .to_vec();
+            let m = eval::eval_truth(&p, observed, truth, inside, 0.05)?;
+            rows.push((
+                v,
+                m.mse_observed.unwrap_or(f64::NAN),
+                m.mse_unobserved.unwrap_or(f64::NAN),
+            ));
+            maps.push(p);
+        }
+        let refs: Vec<&[f32]> = maps.iter().map(|m| m.as_slice()).collect();
+        output::png::write_panel_png(
+            &dir.join(format!("{name}.png")),
+            &counts.geometry,
+            &refs,
+            refs.len(),
+        )?;
+        out.push((name, rows));
+    }
+    Ok(out)
 }
 
 fn info() -> Result<()> {

@@ -9,6 +9,8 @@ use clap::{Args, Parser, Subcommand};
 
 use crate::evidence::BackendChoice;
 use crate::methods::static_map::StaticMethod;
+use crate::methods::static_map::mrf::{MrfConfig, NoiseModel};
+use crate::solver::{SolveOptions, SolverKind};
 
 pub use commands::run;
 
@@ -63,12 +65,7 @@ pub struct EvidenceArgs {
     #[arg(long, default_value_t = 0.05)]
     pub resolution: f64,
     /// Grid bounds `min_x,min_y,max_x,max_y` in metres (default: fit poses and hit points).
-    #[arg(
-        long,
-        value_delimiter = ',',
-        num_args = 4,
-        allow_negative_numbers = true
-    )]
+    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
     pub bounds: Option<Vec<f64>>,
     /// Margin around fitted bounds, metres.
     #[arg(long, default_value_t = 1.0)]
@@ -110,6 +107,63 @@ pub struct EvidenceArgs {
     /// No progress bar, no summary.
     #[arg(long, short)]
     pub quiet: bool,
+    /// MRF parameters (mrf-filter, mrf-predict).
+    #[command(flatten)]
+    pub mrf: MrfArgs,
+}
+
+/// Parameters of the MRF methods (ALGORITHMS.md §C–§D).
+#[derive(Debug, Clone, Args)]
+pub struct MrfArgs {
+    /// Coupling β of neighbouring cells' log odds (the thesis's J, coupling reading). Default:
+    /// 0.1 for mrf-filter, 1 for mrf-predict (see README, "MRF methods").
+    #[arg(long)]
+    pub j: Option<f64>,
+    /// Observation noise variance σ² of the log-odds observation.
+    #[arg(long, default_value_t = 1.0)]
+    pub sigma2: f64,
+    /// Neighbourhood: 1 (4 neighbours) or 2 (8 neighbours).
+    #[arg(long, default_value_t = 2)]
+    pub order: u8,
+    /// Observation noise model: the summed log odds, or the per-beam mean with σ²/n.
+    #[arg(long, value_enum, default_value_t = NoiseModel::Summed)]
+    pub noise: NoiseModel,
+    /// Weak prior precision λ of mrf-predict (keeps regions without data at p = 0.5).
+    #[arg(long, default_value_t = 1e-4)]
+    pub lambda: f64,
+    /// Linear solver: conjugate gradients (fast) or SOR / Gauss–Seidel sweeps.
+    #[arg(long, value_enum, default_value_t = SolverKind::Cg)]
+    pub solver: SolverKind,
+    /// SOR relaxation factor (1 = Gauss–Seidel).
+    #[arg(long, default_value_t = 1.0)]
+    pub omega: f64,
+    /// Stop at this relative residual ‖b − Hx‖/‖b‖.
+    #[arg(long, default_value_t = 1e-6)]
+    pub tol: f64,
+    /// Give up after this many sweeps or iterations.
+    #[arg(long, default_value_t = 100_000)]
+    pub max_iters: usize,
+}
+
+impl MrfArgs {
+    /// The library configuration for `method`.
+    pub fn config(&self, method: StaticMethod) -> MrfConfig {
+        MrfConfig {
+            j: self.j.unwrap_or(MrfConfig::default_j(method)),
+            sigma2: self.sigma2,
+            order: self.order,
+            noise: self.noise,
+            lambda: self.lambda,
+            solve: SolveOptions {
+                kind: self.solver,
+                omega: self.omega,
+                tol: self.tol,
+                max_iters: self.max_iters,
+                ..SolveOptions::default()
+            },
+            ..MrfConfig::default()
+        }
+    }
 }
 
 /// `map static` flags.

@@ -246,6 +246,66 @@ pub fn write_layer_png(
     )
 }
 
+/// Write several probability maps of one small grid side by side (`cols` per row, 4-pixel white
+/// gaps, each cell drawn as an `s × s` block with `s` chosen so a panel is about 200 pixels wide),
+/// north up, free white, occupied black, NaN [`UNKNOWN_RGB`]. For parameter sweeps (the thesis's
+/// Figs 4.10–4.12); grids larger than 2048 cells on a side are refused.
+pub fn write_panel_png(
+    path: &Path,
+    geometry: &GridGeometry,
+    maps: &[&[f32]],
+    cols: usize,
+) -> Result<()> {
+    let (w, h) = (geometry.width as usize, geometry.height as usize);
+    if maps.is_empty() || cols == 0 || w.max(h) > 2048 {
+        return Err(Error::Param(format!(
+            "{}: a panel needs at least one map, cols ≥ 1 and a grid ≤ 2048 cells a side",
+            path.display()
+        )));
+    }
+    for m in maps {
+        check_len(path, "panel map", m.len(), geometry)?;
+    }
+    let s = (200 / w.max(h)).max(1);
+    let gap = 4;
+    let cols = cols.min(maps.len());
+    let rows = maps.len().div_ceil(cols);
+    let (pw, ph) = (w * s, h * s);
+    let (out_w, out_h) = (cols * pw + (cols - 1) * gap, rows * ph + (rows - 1) * gap);
+    let mut img = vec![255u8; 3 * out_w * out_h];
+    for (n, m) in maps.iter().enumerate() {
+        let (x0, y0) = ((n % cols) * (pw + gap), (n / cols) * (ph + gap));
+        for k in 0..h {
+            for c in 0..w {
+                let p = m[k * w + c];
+                let rgb = if p.is_nan() {
+                    UNKNOWN_RGB
+                } else {
+                    probability_grey(p)
+                };
+                // Row 0 of the grid is south: it goes to the bottom of the panel.
+                for dy in 0..s {
+                    let y = y0 + (h - 1 - k) * s + dy;
+                    for dx in 0..s {
+                        let o = 3 * (y * out_w + x0 + c * s + dx);
+                        img[o..o + 3].copy_from_slice(&rgb);
+                    }
+                }
+            }
+        }
+    }
+    write_atomic(path, |file| {
+        let mut encoder = ::png::Encoder::new(&mut *file, out_w as u32, out_h as u32);
+        encoder.set_color(::png::ColorType::Rgb);
+        encoder.set_depth(::png::BitDepth::Eight);
+        let mut writer = encoder.write_header().map_err(|e| png_error(path, e))?;
+        writer
+            .write_image_data(&img)
+            .map_err(|e| png_error(path, e))?;
+        writer.finish().map_err(|e| png_error(path, e))
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

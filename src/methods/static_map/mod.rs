@@ -1,6 +1,7 @@
 //! Static-environment methods. `ogm` is the classical baseline; `mrf-filter`, `mrf-predict` and `grf`
 //! (ALGORITHMS.md §C–§E) plug in here with the same input (counts) and output (layers).
 
+pub mod mrf;
 pub mod ogm;
 
 /// The static methods the CLI offers (`--method`).
@@ -9,13 +10,25 @@ pub mod ogm;
 pub enum StaticMethod {
     /// Classical log-odds occupancy grid (ALGORITHMS.md §A).
     Ogm,
+    /// MRF-based filter of the log-odds field (§C, Algorithm 1).
+    MrfFilter,
+    /// MRF-based prediction of observed and unobserved cells (§D, Algorithm 2).
+    MrfPredict,
 }
 
 impl StaticMethod {
+    /// Does the method estimate every cell (so previews show unobserved cells too)? The ROS export
+    /// still marks unobserved cells unknown: a prediction is not evidence for a planner.
+    pub fn estimates_every_cell(&self) -> bool {
+        !matches!(self, StaticMethod::Ogm)
+    }
+
     /// The CLI spelling.
     pub fn name(&self) -> &'static str {
         match self {
             StaticMethod::Ogm => "ogm",
+            StaticMethod::MrfFilter => "mrf-filter",
+            StaticMethod::MrfPredict => "mrf-predict",
         }
     }
 }

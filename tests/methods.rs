@@ -1,0 +1,90 @@
+//! Methods end to end on the simulated scene with ground truth (ALGORITHMS.md J.1, K): the claims
+//! the README makes about each static method, measured.
+
+use fieldmap::evidence::Backend;
+use fieldmap::mapping::{StaticConfig, apply_method, run_static};
+use fieldmap::methods::static_map::StaticMethod;
+use fieldmap::methods::static_map::mrf::MrfConfig;
+use fieldmap::{eval, sim};
+
+struct Scored {
+    observed: f64,
+    unobserved: f64,
+}
+
+fn score_all() -> Vec<(StaticMethod, Scored)> {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg_sim = sim::SimConfig::default();
+    let (scene, scans) = sim::simulate_static(&cfg_sim).unwrap();
+    let log = dir.path().join("sim.log");
+    sim::write_carmen_robotlaser(&log, &scans, cfg_sim.seed).unwrap();
+    let g = scene.geometry;
+    let (mx, my) = g.max_corner();
+    let eps = g.resolution * 1e-3;
+    let mut cfg = StaticConfig::new(&log);
+    cfg.resolution = g.resolution;
+    cfg.bounds = Some([g.origin_x + eps, g.origin_y + eps, mx - eps, my - eps]);
+    cfg.sensor.max_range_is_free = true;
+    let run = run_static(&cfg, Backend::Cpu, &indicatif::ProgressBar::hidden()).unwrap();
+    let truth: Vec<f32> = scene.occupied.iter().map(|&o| o as u8 as f32).collect();
+    let inside: Vec<f32> = scene.inside.iter().map(|&o| o as u8 as f32).collect();
+    let observed = run.layers.get("observed").unwrap().to_vec();
+    let mut out = Vec::new();
+    for method in [
+        StaticMethod::Ogm,
+        StaticMethod::MrfFilter,
+        StaticMethod::MrfPredict,
+    ] {
+        let mut c = cfg.clone();
+        c.method = method;
+        c.mrf = MrfConfig::for_method(method);
+        let (layers, solve) = apply_method(method, &run.counts, &c, Backend::Cpu).unwrap();
+        if let Some(s) = &solve {
+            assert!(s.converged, "{method:?}: solver did not converge: {s:?}");
+        }
+        let m = eval::eval_truth(
+            layers.get("probability").unwrap(),
+            &observed,
+            &truth,
+            &inside,
+            0.05,
+        )
+        .unwrap();
+        out.push((
+            method,
+            Scored {
+                observed: m.mse_observed.unwrap(),
+                unobserved: m.mse_unobserved.unwrap(),
+            },
+        ));
+    }
+    out
+}
+
+#[test]
+fn mrf_filter_beats_ogm_on_observed_cells_and_prediction_beats_half_on_unobserved() {
+    let s = score_all();
+    let get = |m: StaticMethod| &s.iter().find(|(k, _)| *k == m).unwrap().1;
+    let (ogm, filter, predict) = (
+        get(StaticMethod::Ogm),
+        get(StaticMethod::MrfFilter),
+        get(StaticMethod::MrfPredict),
+    );
+    // Measured (README): ogm 0.0196, mrf-filter 0.0124 on observed cells; mrf-predict 0.135 vs 0.25.
+    assert!(
+        filter.observed < ogm.observed,
+        "filter {} vs ogm {} on observed cells",
+        filter.observed,
+        ogm.observed
+    );
+    assert!(
+        predict.unobserved < 0.25 * 0.8,
+        "prediction {} vs 0.25 (unknown = 0.5) on unobserved cells",
+        predict.unobserved
+    );
+    assert!(
+        (ogm.unobserved - 0.25).abs() < 1e-9,
+        "ogm leaves unobserved cells at 0.5: {}",
+        ogm.unobserved
+    );
+}
