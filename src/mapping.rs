@@ -172,6 +172,9 @@ pub fn run_static(
     })
 }
 
+/// Grids up to this many cells get the exact variance of `mrf-predict` (about 0.5 s at 40 000).
+pub const VARIANCE_EXACT_CELLS: usize = 40_000;
+
 /// Run `method` on evidence `counts`: the method step of a static run, shared by `map static` and
 /// `demo` (which maps one simulation with every method from the same counts).
 pub fn apply_method(
@@ -192,7 +195,19 @@ pub fn apply_method(
             };
             let (x, report) =
                 solver::solve_on(backend, &sys, None, &cfg.mrf.solve, cfg.max_tile_cells)?;
-            (mrf::layers(counts, &x, None), Some(report))
+            // The marginal posterior variance diag(H⁻¹) (D.2): exact through a sparse Cholesky and
+            // selected inversion on small grids, the windowed approximation (a lower bound with a
+            // measured error, see solver::variance) on large ones. The filter's is a constant (C.5).
+            let variance = if method == StaticMethod::MrfPredict {
+                Some(if sys.len() <= VARIANCE_EXACT_CELLS {
+                    solver::variance::variance_exact(&sys)?
+                } else {
+                    solver::variance::variance_local(&sys, solver::variance::DEFAULT_LOCAL_RADIUS)?
+                })
+            } else {
+                None
+            };
+            (mrf::layers(counts, &x, variance.as_deref()), Some(report))
         }
     })
 }
