@@ -94,25 +94,63 @@ fn mrf_solvers_match_the_exact_solution_on_a_real_map() {
     use fieldmap::methods::static_map::mrf::{filter_system, predict_system};
     use fieldmap::solver::{SolveOptions, SolverKind, cpu, exact};
     // The Intel lab at 0.1 m: 407 × 381 cells, 40 % of them never observed.
-    let mut cfg = StaticConfig::new(crate::common::data("intel-lab-gfs-corrected/intel-corrected.log.gz"));
+    let mut cfg = StaticConfig::new(crate::common::data(
+        "intel-lab-gfs-corrected/intel-corrected.log.gz",
+    ));
     cfg.resolution = 0.1;
     let run = run_static(&cfg, Backend::Cpu, &indicatif::ProgressBar::hidden()).unwrap();
     for (name, sys) in [
-        ("filter", filter_system(&run.counts, &cfg.ogm, &MrfConfig::for_method(StaticMethod::MrfFilter))),
-        ("predict", predict_system(&run.counts, &cfg.ogm, &MrfConfig::for_method(StaticMethod::MrfPredict))),
+        (
+            "filter",
+            filter_system(
+                &run.counts,
+                &cfg.ogm,
+                &MrfConfig::for_method(StaticMethod::MrfFilter),
+            ),
+        ),
+        (
+            "predict",
+            predict_system(
+                &run.counts,
+                &cfg.ogm,
+                &MrfConfig::for_method(StaticMethod::MrfPredict),
+            ),
+        ),
     ] {
         let x_exact = exact::solve_exact(&sys).unwrap();
-        assert!(exact::rel_residual(&sys, &x_exact) < 1e-12, "{name}: exact solve");
+        assert!(
+            exact::rel_residual(&sys, &x_exact) < 1e-12,
+            "{name}: exact solve"
+        );
         let scale = x_exact.iter().fold(0.0f64, |m, v| m.max(v.abs()));
         for kind in [SolverKind::Cg, SolverKind::Sor] {
-            let opts = SolveOptions { kind, omega: 1.8, tol: 1e-6, max_iters: 200_000, check_every: 20 };
+            let opts = SolveOptions {
+                kind,
+                omega: 1.8,
+                tol: 1e-6,
+                max_iters: 200_000,
+                check_every: 20,
+            };
             let (x, rep) = cpu::solve(&sys, None, &opts);
             let rel = exact::rel_residual(&sys, &x);
-            assert!(rep.converged && rel <= 1e-6, "{name} {kind:?}: relative residual {rel} ({rep:?})");
-            let err = x.iter().zip(&x_exact).fold(0.0f64, |m, (a, b)| m.max((a - b).abs())) / scale;
-            eprintln!("{name} {kind:?}: {} passes, residual {rel:.2e}, max error {err:.2e}", rep.stencil_passes);
+            assert!(
+                rep.converged && rel <= 1e-6,
+                "{name} {kind:?}: relative residual {rel} ({rep:?})"
+            );
+            let err = x
+                .iter()
+                .zip(&x_exact)
+                .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()))
+                / scale;
+            eprintln!(
+                "{name} {kind:?}: {} passes, residual {rel:.2e}, max error {err:.2e}",
+                rep.stencil_passes
+            );
             // A relative residual of 1e-6 bounds the error only by cond(H)·1e-6; measured ≤ 9.1e-5.
-            assert!(err < 1e-3, "{name} {kind:?}: max error {err} relative to max |x| {scale}");
+            assert!(
+                err < 1e-3,
+                "{name} {kind:?}: max error {err} relative to max |x| {scale}"
+            );
         }
     }
 }

@@ -65,3 +65,69 @@ fn beam_evidence_bindings_match_rust_structs() {
         "workgroup size the host assumes"
     );
 }
+
+#[test]
+fn mrf_bindings_match_rust_structs() {
+    use kernels_ref::mrf_cg_scalars::{CgParams, CgState};
+    use kernels_ref::reduce_sum::{ReduceParams, WG_SIZE};
+    use kernels_ref::types::MrfParams;
+    let kernel = |name: &str| {
+        KERNELS
+            .iter()
+            .find(|k| k.name == name)
+            .unwrap_or_else(|| panic!("{name} kernel"))
+    };
+    // (kernel, binding, expected size): MrfParams in every stencil kernel, the CG structs, and the
+    // f32 / vec2<f32> strides the host uploads.
+    let mrf = size_of::<MrfParams>() as u32;
+    let checks: &[(&str, usize, u32)] = &[
+        ("mrf_sweep", 0, mrf),
+        ("mrf_sweep", 3, 4),
+        ("mrf_residual", 0, mrf),
+        ("mrf_residual", 5, 8),
+        ("mrf_apply", 0, mrf),
+        ("mrf_apply", 4, 8),
+        ("mrf_cg_step", 0, mrf),
+        ("mrf_cg_step", 1, size_of::<CgState>() as u32),
+        ("mrf_cg_step", 7, 8),
+        ("mrf_cg_direction", 0, mrf),
+        ("mrf_cg_direction", 1, size_of::<CgState>() as u32),
+        ("mrf_cg_scalars", 0, size_of::<CgParams>() as u32),
+        ("mrf_cg_scalars", 1, 8),
+        ("mrf_cg_scalars", 2, size_of::<CgState>() as u32),
+        ("reduce_sum", 0, size_of::<ReduceParams>() as u32),
+        ("reduce_sum", 1, 8),
+        ("reduce_sum", 2, 8),
+    ];
+    for &(name, binding, size) in checks {
+        assert_eq!(
+            kernel(name).bindings[binding].size,
+            size,
+            "{name} binding {binding} ({})",
+            kernel(name).bindings[binding].name
+        );
+    }
+    assert_eq!(size_of::<MrfParams>(), 32, "MrfParams is 8 words");
+    assert_eq!(
+        kernel("mrf_sweep").bindings[0].kind,
+        BindKind::Uniform,
+        "params"
+    );
+    assert_eq!(kernel("mrf_sweep").bindings[3].kind, BindKind::Storage, "x");
+    // One partial sum per workgroup: the reducing kernels share the host's workgroup size.
+    for name in [
+        "mrf_residual",
+        "mrf_apply",
+        "mrf_cg_step",
+        "mrf_cg_direction",
+        "mrf_sweep",
+        "reduce_sum",
+    ] {
+        assert_eq!(
+            kernel(name).workgroup_size,
+            [WG_SIZE as u32, 1, 1],
+            "{name} workgroup size"
+        );
+    }
+    assert_eq!(kernel("mrf_cg_scalars").workgroup_size, [1, 1, 1]);
+}

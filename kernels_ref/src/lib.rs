@@ -11,13 +11,21 @@
 pub mod beam_evidence;
 pub mod beams;
 pub mod mrf_apply;
+pub mod mrf_cg_direction;
+pub mod mrf_cg_scalars;
+pub mod mrf_cg_step;
 pub mod mrf_common;
 pub mod mrf_residual;
 pub mod mrf_sweep;
+pub mod reduce_sum;
 pub mod rng;
 pub mod types;
 
 pub use beam_evidence::{beam_evidence, traverse};
 pub use mrf_apply::mrf_apply;
+pub use mrf_cg_direction::mrf_cg_direction;
+pub use mrf_cg_scalars::mrf_cg_scalars;
+pub use mrf_cg_step::mrf_cg_step;
 pub use mrf_residual::mrf_residual;
 pub use mrf_sweep::mrf_sweep;
+pub use reduce_sum::reduce_sum;

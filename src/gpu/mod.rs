@@ -6,6 +6,7 @@
 
 pub mod evidence;
 pub mod kernels;
+pub mod mrf;
 pub mod readback;
 
 use std::sync::OnceLock;

@@ -9,6 +9,10 @@
 //! iteration's matrix-vector product = one pass over the grid.
 
 pub mod cpu;
+pub mod exact;
+pub mod variance;
+
+use crate::evidence::Backend;
 
 use kernels_ref::types::MrfParams;
 
@@ -107,4 +111,18 @@ pub struct SolveReport {
     pub seconds: f64,
     /// `(iteration, relative residual)` at each convergence test.
     pub history: Vec<(usize, f64)>,
+}
+
+/// Solve on a backend. `max_tile_cells` forces smaller GPU tiles (tests of tiling).
+pub fn solve_on(
+    backend: Backend,
+    sys: &GridSystem,
+    x0: Option<&[f64]>,
+    opts: &SolveOptions,
+    max_tile_cells: Option<u64>,
+) -> crate::Result<(Vec<f64>, SolveReport)> {
+    match backend {
+        Backend::Cpu => Ok(cpu::solve(sys, x0, opts)),
+        Backend::Gpu(g) => crate::gpu::mrf::solve_gpu(g, sys, x0, opts, max_tile_cells),
+    }
 }

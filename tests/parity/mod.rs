@@ -1,3 +1,4 @@
 //! GPU kernels against their CPU references (`kernels_ref`), on seeded random inputs.
 
 mod beam_evidence;
+mod mrf;

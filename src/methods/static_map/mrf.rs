@@ -102,7 +102,11 @@ impl MrfConfig {
         if self.order != 1 && self.order != 2 {
             return bad(format!("--order must be 1 or 2, got {}", self.order));
         }
-        if !(self.w_diag.is_finite() && self.w_diag >= 0.0 && self.lambda.is_finite() && self.lambda > 0.0) {
+        if !(self.w_diag.is_finite()
+            && self.w_diag >= 0.0
+            && self.lambda.is_finite()
+            && self.lambda > 0.0)
+        {
             return bad(format!(
                 "w_diag must be ≥ 0 and λ > 0, got {} and {}",
                 self.w_diag, self.lambda
