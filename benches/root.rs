@@ -4,8 +4,9 @@
 //! they still work (the numbers from a smoke run mean nothing).
 
 mod beam_evidence;
+mod mrf;
 
-criterion::criterion_main!(beam_evidence::benches);
+criterion::criterion_main!(beam_evidence::benches, mrf::benches);
 
 /// True when the benches should only smoke-test.
 pub(crate) fn smoke() -> bool {

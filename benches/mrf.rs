@@ -1,0 +1,107 @@
+//! `kernels/mrf_sweep/<n>²/<backend>` and `kernels/mrf_cg/<n>²/<backend>`: the MRF solvers' passes
+//! over an n × n prediction-like system (60 % of cells observed in blobs, the rest λ = 1e-4),
+//! CPU reference (f64, rayon) vs GPU (f32). Throughput is in cell updates (cells × passes).
+//!
+//! The GPU numbers come from `solve_gpu` with a fixed pass budget, so they include uploading the
+//! system, one convergence check and the read-back of `x` — what one solve call costs beyond its passes.
+
+use std::time::{Duration, Instant};
+
+use criterion::{BenchmarkId, Criterion, Throughput};
+use fieldmap::evidence::{Backend, BackendChoice};
+use fieldmap::solver::{GridSystem, SolveOptions, SolverKind, cpu, solve_on};
+use kernels_ref::rng::SplitMix64;
+
+/// A prediction-like system: smooth random field thresholded into observed blobs.
+pub(crate) fn system(n: u32, seed: u64) -> GridSystem {
+    let mut rng = SplitMix64::new(seed);
+    let bumps: Vec<(f64, f64, f64)> = (0..64)
+        .map(|_| {
+            (
+                rng.range(0.0, n as f64),
+                rng.range(0.0, n as f64),
+                rng.range(0.03, 0.12) * n as f64,
+            )
+        })
+        .collect();
+    let cells = (n * n) as usize;
+    let mut d = vec![1e-4; cells];
+    let mut b = vec![0.0; cells];
+    for k in 0..n as usize {
+        for c in 0..n as usize {
+            let f: f64 = bumps
+                .iter()
+                .map(|(x, y, r)| {
+                    (-((c as f64 - x).powi(2) + (k as f64 - y).powi(2)) / (r * r)).exp()
+                })
+                .sum();
+            if f > 0.3 {
+                let i = k * n as usize + c;
+                d[i] = 1.0;
+                b[i] = if (c / 7 + k / 5) % 3 == 0 { 2.0 } else { -1.5 };
+            }
+        }
+    }
+    GridSystem {
+        width: n,
+        height: n,
+        coupling: 2.0,
+        w_diag: 1.0,
+        d,
+        b,
+    }
+}
+
+criterion::criterion_group!(benches, mrf);
+
+fn mrf(c: &mut Criterion) {
+    let gpu = match Backend::resolve(BackendChoice::Gpu) {
+        Ok((b, _)) => b,
+        Err(e) => panic!("the GPU bench needs an adapter ({e}); see README, Backends"),
+    };
+    let sizes: &[u32] = if crate::smoke() { &[67] } else { &[1024, 4096] };
+    for &n in sizes {
+        let sys = system(n, 7);
+        let cells = sys.len() as u64;
+        // Fewer passes per measurement at 4096² keeps a sample under a few seconds here.
+        let passes = if n >= 4096 { 2 } else { 10 };
+        for (name, kind) in [("mrf_sweep", SolverKind::Sor), ("mrf_cg", SolverKind::Cg)] {
+            let mut group = c.benchmark_group(format!("kernels/{name}"));
+            group.sample_size(10);
+            if crate::smoke() {
+                group
+                    .warm_up_time(Duration::from_millis(10))
+                    .measurement_time(Duration::from_millis(50));
+            } else {
+                group
+                    .warm_up_time(Duration::from_secs(1))
+                    .measurement_time(Duration::from_secs(10));
+            }
+            group.throughput(Throughput::Elements(cells * passes as u64));
+            // tol 0: never converges, so exactly `passes` passes run.
+            let opts = SolveOptions {
+                kind,
+                omega: 1.0,
+                tol: 0.0,
+                max_iters: passes,
+                check_every: passes,
+            };
+            let id = format!("{n}x{n}");
+            group.bench_function(BenchmarkId::new(&id, "cpu"), |bch| {
+                bch.iter(|| std::hint::black_box(cpu::solve(&sys, None, &opts)));
+            });
+            group.bench_function(BenchmarkId::new(&id, "gpu"), |bch| {
+                bch.iter_custom(|iters| {
+                    let t = Instant::now();
+                    for _ in 0..iters {
+                        std::hint::black_box(
+                            solve_on(gpu, &sys, None, &opts, None).expect("gpu solve"),
+                        );
+                    }
+                    t.elapsed()
+                })
+            });
+            group.finish();
+        }
+    }
+}
