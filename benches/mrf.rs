@@ -9,48 +9,7 @@ use std::time::{Duration, Instant};
 
 use criterion::{BenchmarkId, Criterion, Throughput};
 use fieldmap::evidence::{Backend, BackendChoice};
-use fieldmap::solver::{GridSystem, SolveOptions, SolverKind, cpu, solve_on};
-use kernels_ref::rng::SplitMix64;
-
-/// A prediction-like system: smooth random field thresholded into observed blobs.
-pub(crate) fn system(n: u32, seed: u64) -> GridSystem {
-    let mut rng = SplitMix64::new(seed);
-    let bumps: Vec<(f64, f64, f64)> = (0..64)
-        .map(|_| {
-            (
-                rng.range(0.0, n as f64),
-                rng.range(0.0, n as f64),
-                rng.range(0.03, 0.12) * n as f64,
-            )
-        })
-        .collect();
-    let cells = (n * n) as usize;
-    let mut d = vec![1e-4; cells];
-    let mut b = vec![0.0; cells];
-    for k in 0..n as usize {
-        for c in 0..n as usize {
-            let f: f64 = bumps
-                .iter()
-                .map(|(x, y, r)| {
-                    (-((c as f64 - x).powi(2) + (k as f64 - y).powi(2)) / (r * r)).exp()
-                })
-                .sum();
-            if f > 0.3 {
-                let i = k * n as usize + c;
-                d[i] = 1.0;
-                b[i] = if (c / 7 + k / 5) % 3 == 0 { 2.0 } else { -1.5 };
-            }
-        }
-    }
-    GridSystem {
-        width: n,
-        height: n,
-        coupling: 2.0,
-        w_diag: 1.0,
-        d,
-        b,
-    }
-}
+use fieldmap::solver::{SolveOptions, SolverKind, cpu, solve_on};
 
 criterion::criterion_group!(benches, mrf);
 
@@ -61,7 +20,7 @@ fn mrf(c: &mut Criterion) {
     };
     let sizes: &[u32] = if crate::smoke() { &[67] } else { &[1024, 4096] };
     for &n in sizes {
-        let sys = system(n, 7);
+        let sys = fieldmap::bench::prediction_system(n, 7);
         let cells = sys.len() as u64;
         // Fewer passes per measurement at 4096² keeps a sample under a few seconds here.
         let passes = if n >= 4096 { 2 } else { 10 };

@@ -13,6 +13,8 @@ use crate::evidence::{self, Accumulator, Backend, SensorConfig};
 use crate::grid::GridGeometry;
 use crate::log::{ReadOptions, open_scans};
 use crate::mapping::{StaticConfig, geometry_for};
+use crate::solver::GridSystem;
+use rayon::prelude::*;
 
 /// The Intel lab log of `../shared/data` (the bench's default input).
 pub fn default_log() -> PathBuf {
@@ -145,5 +147,167 @@ pub fn run(path: &Path, resolution: f64, repeat: usize) -> Result<()> {
     println!(
         "bytes per beam (logical): {bytes_per_beam:.0} = 52 B beam record + 8 B per counter update"
     );
+    Ok(())
+}
+
+/// A prediction-like MRF system on an `n × n` grid (ALGORITHMS.md D.1 with coupling 2β = 2): a smooth
+/// random field thresholded into observed blobs (d = 1, about 60 % of cells), the rest unobserved
+/// (d = λ = 1e-4) — holes of tens to hundreds of cells that plain Gauss–Seidel is slow to fill.
+pub fn prediction_system(n: u32, seed: u64) -> GridSystem {
+    let mut rng = kernels_ref::rng::SplitMix64::new(seed);
+    let bumps: Vec<(f64, f64, f64)> = (0..64)
+        .map(|_| {
+            (
+                rng.range(0.0, n as f64),
+                rng.range(0.0, n as f64),
+                rng.range(0.03, 0.12) * n as f64,
+            )
+        })
+        .collect();
+    let cells = (n as usize) * (n as usize);
+    let mut d = vec![1e-4; cells];
+    let mut b = vec![0.0; cells];
+    d.par_chunks_mut(n as usize)
+        .zip(b.par_chunks_mut(n as usize))
+        .enumerate()
+        .for_each(|(k, (d, b))| {
+            for c in 0..n as usize {
+                let f: f64 = bumps
+                    .iter()
+                    .map(|(x, y, r)| {
+                        (-((c as f64 - x).powi(2) + (k as f64 - y).powi(2)) / (r * r)).exp()
+                    })
+                    .sum();
+                if f > 0.3 {
+                    d[c] = 1.0;
+                    b[c] = if (c / 7 + k / 5) % 3 == 0 { 2.0 } else { -1.5 };
+                }
+            }
+        });
+    GridSystem {
+        width: n,
+        height: n,
+        coupling: 2.0,
+        w_diag: 1.0,
+        d,
+        b,
+    }
+}
+
+/// `fieldmap bench --mrf N`: per-pass rates of the MRF solvers on [`prediction_system`]`(N)`, CPU vs
+/// GPU in one run, bytes per cell update against the copy bandwidth, and the work (stencil passes)
+/// that Gauss–Seidel and CG need to reach a relative residual of 1e-6.
+pub fn run_mrf(n: u32, gs_budget_factor: usize) -> Result<()> {
+    use crate::solver::{SolveOptions, SolverKind, cpu, solve_on};
+    let sys = prediction_system(n, 7);
+    let cells = sys.len() as f64;
+    let observed = sys.d.iter().filter(|&&d| d >= 1.0).count() as f64 / cells;
+    let bw = copy_bandwidth();
+    println!(
+        "MRF prediction system {n}×{n} ({:.0} % observed); copy bandwidth {:.1} GB/s",
+        100.0 * observed,
+        bw / 1e9
+    );
+    let gpu = Backend::resolve(crate::evidence::BackendChoice::Gpu)
+        .ok()
+        .map(|(g, _)| g);
+    // Bytes per cell update, logical: SOR reads d, b and x (neighbours come from cache) and writes x;
+    // a CG iteration streams d, p (read), q (write), then x, r, p, z/minv in the updates: ~10 values.
+    println!(
+        "{:<10} {:<6} {:>12} {:>16} {:>10} {:>10}",
+        "pass", "backend", "ms/pass", "cell updates/s", "GB/s", "of copy bw"
+    );
+    for (name, kind, words) in [
+        ("SOR sweep", SolverKind::Sor, 4.0),
+        ("CG iter", SolverKind::Cg, 10.0),
+    ] {
+        let passes = 10;
+        let opts = SolveOptions {
+            kind,
+            omega: 1.0,
+            tol: 0.0,
+            max_iters: passes,
+            check_every: passes,
+        };
+        let mut rows: Vec<(&str, f64, f64)> = Vec::new();
+        let cpu_s = median(3, || {
+            std::hint::black_box(cpu::solve(&sys, None, &opts));
+            Ok(())
+        })?;
+        rows.push(("cpu", cpu_s, 8.0 * words));
+        if let Some(g) = gpu {
+            let gpu_s = median(3, || {
+                std::hint::black_box(solve_on(g, &sys, None, &opts, None)?);
+                Ok(())
+            })?;
+            rows.push(("gpu", gpu_s, 4.0 * words));
+        }
+        for (b, s, bytes) in &rows {
+            let per = s / passes as f64;
+            let gbs = bytes * cells / per;
+            println!(
+                "{:<10} {:<6} {:>12.2} {:>16.3e} {:>10.2} {:>9.1}%",
+                name,
+                b,
+                per * 1e3,
+                cells / per,
+                gbs / 1e9,
+                100.0 * gbs / bw
+            );
+        }
+        if rows.len() == 2 {
+            println!(
+                "{:<10} GPU/CPU throughput ratio {:.2} ({})",
+                name,
+                rows[0].1 / rows[1].1,
+                gpu.map(|g| g.device_name()).unwrap_or_default()
+            );
+        }
+    }
+    // Work to convergence on the CPU (f64): CG to 1e-6, then Gauss–Seidel with a budget of
+    // `gs_budget_factor` × CG's passes. If GS has not converged by then, CG needed at least that
+    // factor less work.
+    let cg_opts = SolveOptions {
+        kind: SolverKind::Cg,
+        tol: 1e-6,
+        max_iters: 1_000_000,
+        check_every: 1,
+        omega: 1.0,
+    };
+    let (_, cg) = cpu::solve(&sys, None, &cg_opts);
+    let budget = gs_budget_factor * cg.stencil_passes;
+    let gs_opts = SolveOptions {
+        kind: SolverKind::Sor,
+        omega: 1.0,
+        tol: 1e-6,
+        max_iters: budget,
+        check_every: 50,
+    };
+    let (_, gs) = cpu::solve(&sys, None, &gs_opts);
+    println!(
+        "to relative residual 1e-6: CG {} passes ({:.2} s, residual {:.2e}); Gauss–Seidel {} after {} sweeps ({:.2} s, residual {:.2e})",
+        cg.stencil_passes,
+        cg.seconds,
+        cg.rel_residual,
+        if gs.converged {
+            "converged"
+        } else {
+            "NOT converged"
+        },
+        gs.stencil_passes,
+        gs.seconds,
+        gs.rel_residual
+    );
+    if gs.converged {
+        println!(
+            "work ratio GS/CG: {:.1}",
+            gs.stencil_passes as f64 / cg.stencil_passes as f64
+        );
+    } else {
+        println!(
+            "work ratio GS/CG: > {gs_budget_factor} (GS still at {:.2e} after {gs_budget_factor}× CG's passes)",
+            gs.rel_residual
+        );
+    }
     Ok(())
 }

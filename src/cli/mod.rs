@@ -267,4 +267,10 @@ pub struct BenchArgs {
     /// Timed repetitions per backend (the median is reported).
     #[arg(long, default_value_t = 5)]
     pub repeat: usize,
+    /// Instead: benchmark the MRF solvers on an N × N prediction system (e.g. 1024).
+    #[arg(long)]
+    pub mrf: Option<u32>,
+    /// With --mrf: Gauss–Seidel's budget, in multiples of CG's passes to 1e-6.
+    #[arg(long, default_value_t = 10)]
+    pub gs_budget: usize,
 }
