@@ -154,3 +154,46 @@ fn mrf_solvers_match_the_exact_solution_on_a_real_map() {
         }
     }
 }
+
+#[test]
+fn mrf_gpu_solver_matches_the_exact_solution_on_a_real_map_across_tiles() {
+    use fieldmap::methods::static_map::mrf::filter_system;
+    use fieldmap::solver::{SolveOptions, SolverKind, exact, solve_on};
+    let gpu = Backend::Gpu(crate::common::gpu());
+    let mut cfg = StaticConfig::new(crate::common::data(
+        "intel-lab-gfs-corrected/intel-corrected.log.gz",
+    ));
+    cfg.resolution = 0.1;
+    let run = run_static(&cfg, Backend::Cpu, &indicatif::ProgressBar::hidden()).unwrap();
+    let sys = filter_system(
+        &run.counts,
+        &cfg.ogm,
+        &MrfConfig::for_method(StaticMethod::MrfFilter),
+    );
+    let x_exact = exact::solve_exact(&sys).unwrap();
+    let scale = x_exact.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    // Bands of about a third of the grid: every halo exchange is exercised.
+    let tile = Some(sys.len() as u64 / 3);
+    for kind in [SolverKind::Cg, SolverKind::Sor] {
+        let opts = SolveOptions {
+            kind,
+            omega: 1.5,
+            tol: 1e-6,
+            max_iters: 5000,
+            check_every: 10,
+        };
+        let (x, rep) = solve_on(gpu, &sys, None, &opts, tile).unwrap();
+        let rel = exact::rel_residual(&sys, &x);
+        let err = x
+            .iter()
+            .zip(&x_exact)
+            .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()))
+            / scale;
+        // f32 on the GPU: relative residual 1e-6 is within reach on this well-conditioned system;
+        // the solution agrees with the f64 exact one to 1e-4 of its largest magnitude.
+        assert!(
+            rel < 2e-6 && err < 1e-4,
+            "{kind:?}: residual {rel:.2e}, max error {err:.2e} ({rep:?})"
+        );
+    }
+}
