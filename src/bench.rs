@@ -197,7 +197,7 @@ pub fn prediction_system(n: u32, seed: u64) -> GridSystem {
 /// `fieldmap bench --mrf N`: per-pass rates of the MRF solvers on [`prediction_system`]`(N)`, CPU vs
 /// GPU in one run, bytes per cell update against the copy bandwidth, and the work (stencil passes)
 /// that Gauss–Seidel and CG need to reach a relative residual of 1e-6.
-pub fn run_mrf(n: u32, gs_budget_factor: usize) -> Result<()> {
+pub fn run_mrf(n: u32, gs_budget_factor: usize, passes: usize) -> Result<()> {
     use crate::solver::{SolveOptions, SolverKind, cpu, solve_on};
     let sys = prediction_system(n, 7);
     let cells = sys.len() as f64;
@@ -217,11 +217,19 @@ pub fn run_mrf(n: u32, gs_budget_factor: usize) -> Result<()> {
         "{:<10} {:<6} {:>12} {:>16} {:>10} {:>10}",
         "pass", "backend", "ms/pass", "cell updates/s", "GB/s", "of copy bw"
     );
-    for (name, kind, words) in [
-        ("SOR sweep", SolverKind::Sor, 4.0),
-        ("CG iter", SolverKind::Cg, 10.0),
-    ] {
-        let passes = 10;
+    // Past 8192² the f64 CG vectors (8 arrays of 8 B per cell) no longer fit next to the GPU's copy
+    // in 24 GiB: measure the SOR sweep only, which is what shows tiling across storage bindings.
+    let big = n > 8192;
+    let plan: &[(&str, SolverKind, f64)] = if big {
+        &[("SOR sweep", SolverKind::Sor, 4.0)]
+    } else {
+        &[
+            ("SOR sweep", SolverKind::Sor, 4.0),
+            ("CG iter", SolverKind::Cg, 10.0),
+        ]
+    };
+    let repeat = if big { 1 } else { 3 };
+    for &(name, kind, words) in plan {
         let opts = SolveOptions {
             kind,
             omega: 1.0,
@@ -230,13 +238,13 @@ pub fn run_mrf(n: u32, gs_budget_factor: usize) -> Result<()> {
             check_every: passes,
         };
         let mut rows: Vec<(&str, f64, f64)> = Vec::new();
-        let cpu_s = median(3, || {
+        let cpu_s = median(repeat, || {
             std::hint::black_box(cpu::solve(&sys, None, &opts));
             Ok(())
         })?;
         rows.push(("cpu", cpu_s, 8.0 * words));
         if let Some(g) = gpu {
-            let gpu_s = median(3, || {
+            let gpu_s = median(repeat, || {
                 std::hint::black_box(solve_on(g, &sys, None, &opts, None)?);
                 Ok(())
             })?;
@@ -263,6 +271,12 @@ pub fn run_mrf(n: u32, gs_budget_factor: usize) -> Result<()> {
                 gpu.map(|g| g.device_name()).unwrap_or_default()
             );
         }
+    }
+    if big {
+        println!(
+            "(grids over 8192²: SOR passes only; the work-to-convergence comparison runs up to 8192²)"
+        );
+        return Ok(());
     }
     // Work to convergence on the CPU (f64): CG to 1e-6, then Gauss–Seidel with a budget of
     // `gs_budget_factor` × CG's passes. If GS has not converged by then, CG needed at least that

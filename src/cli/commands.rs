@@ -25,7 +25,9 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Convert(a) => convert(a),
         Command::Eval(a) => eval_cmd(a),
         Command::Bench(a) => match a.mrf {
-            Some(n) if (2..=16384).contains(&n) => crate::bench::run_mrf(n, a.gs_budget.max(1)),
+            Some(n) if (2..=16384).contains(&n) => {
+                crate::bench::run_mrf(n, a.gs_budget.max(1), a.passes.max(1))
+            }
             Some(n) => bail!("--mrf takes a grid side from 2 to 16384, got {n}"),
             None => crate::bench::run(
                 &a.input.unwrap_or_else(crate::bench::default_log),

@@ -273,4 +273,7 @@ pub struct BenchArgs {
     /// With --mrf: Gauss–Seidel's budget, in multiples of CG's passes to 1e-6.
     #[arg(long, default_value_t = 10)]
     pub gs_budget: usize,
+    /// With --mrf: passes per timed run.
+    #[arg(long, default_value_t = 10)]
+    pub passes: usize,
 }
