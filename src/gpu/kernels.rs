@@ -111,20 +111,31 @@ pub(crate) async fn build_all(device: &wgpu::Device) -> Result<Vec<Kernel>> {
 }
 
 impl Kernel {
-    /// A bind group of `buffers` in binding order.
+    /// A bind group of `buffers` (whole) in binding order.
     pub fn bind(&self, device: &wgpu::Device, buffers: &[&wgpu::Buffer]) -> wgpu::BindGroup {
+        let resources: Vec<wgpu::BindingResource<'_>> =
+            buffers.iter().map(|b| b.as_entire_binding()).collect();
+        self.bind_resources(device, &resources)
+    }
+
+    /// A bind group of arbitrary resources (e.g. buffer ranges) in binding order.
+    pub fn bind_resources(
+        &self,
+        device: &wgpu::Device,
+        resources: &[wgpu::BindingResource<'_>],
+    ) -> wgpu::BindGroup {
         assert_eq!(
-            buffers.len(),
+            resources.len(),
             self.info.bindings.len(),
             "kernel {} binding count",
             self.info.name
         );
-        let entries: Vec<wgpu::BindGroupEntry> = buffers
+        let entries: Vec<wgpu::BindGroupEntry> = resources
             .iter()
             .enumerate()
-            .map(|(i, b)| wgpu::BindGroupEntry {
+            .map(|(i, r)| wgpu::BindGroupEntry {
                 binding: i as u32,
-                resource: b.as_entire_binding(),
+                resource: r.clone(),
             })
             .collect();
         device.create_bind_group(&wgpu::BindGroupDescriptor {

@@ -137,26 +137,7 @@ fn uniform<T: bytemuck::Pod>(device: &wgpu::Device, label: &str, value: &T) -> w
 
 /// A bind group of kernel `id` from explicit resources (buffer ranges for the partial sums).
 fn bind(gpu: &Gpu, id: KernelId, resources: &[wgpu::BindingResource<'_>]) -> wgpu::BindGroup {
-    let k = gpu.kernel(id);
-    assert_eq!(
-        resources.len(),
-        k.info.bindings.len(),
-        "kernel {} binding count",
-        k.info.name
-    );
-    let entries: Vec<wgpu::BindGroupEntry> = resources
-        .iter()
-        .enumerate()
-        .map(|(i, r)| wgpu::BindGroupEntry {
-            binding: i as u32,
-            resource: r.clone(),
-        })
-        .collect();
-    gpu.device.create_bind_group(&wgpu::BindGroupDescriptor {
-        label: Some(k.info.name),
-        layout: &k.layout,
-        entries: &entries,
-    })
+    gpu.kernel(id).bind_resources(&gpu.device, resources)
 }
 
 fn range(buffer: &wgpu::Buffer, offset: u64, bytes: u64) -> wgpu::BindingResource<'_> {

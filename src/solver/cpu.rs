@@ -159,31 +159,7 @@ pub fn diagonal(sys: &GridSystem) -> Vec<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use kernels_ref::rng::SplitMix64;
-
-    /// A random SPD grid system: random data precisions (some zero: "unobserved"), a small λ.
-    pub(crate) fn random_system(w: u32, h: u32, seed: u64, w_diag: f64) -> GridSystem {
-        let mut rng = SplitMix64::new(seed);
-        let n = (w * h) as usize;
-        let d: Vec<f64> = (0..n)
-            .map(|_| {
-                if rng.uniform() < 0.3 {
-                    1e-3
-                } else {
-                    rng.range(0.2, 3.0)
-                }
-            })
-            .collect();
-        let b: Vec<f64> = (0..n).map(|_| rng.range(-5.0, 5.0)).collect();
-        GridSystem {
-            width: w,
-            height: h,
-            coupling: 2.0,
-            w_diag,
-            d,
-            b,
-        }
-    }
+    use crate::solver::exact::tests::random_system;
 
     /// Dense `H x` straight from the definition, as an independent oracle of the stencil.
     fn dense_apply(sys: &GridSystem, x: &[f64]) -> Vec<f64> {

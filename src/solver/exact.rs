@@ -254,7 +254,7 @@ pub(crate) mod tests {
     use crate::solver::{SolveOptions, SolverKind};
     use kernels_ref::rng::SplitMix64;
 
-    /// A random SPD grid system (same shape as the one in `cpu.rs`'s tests): data precisions in
+    /// A random SPD grid system, shared by the solver tests: data precisions in
     /// [0.2, 3), 30 % of them nearly zero ("unobserved", 1e-3), right-hand sides in [−5, 5), c = 2.
     pub(crate) fn random_system(w: u32, h: u32, seed: u64, w_diag: f64) -> GridSystem {
         let mut rng = SplitMix64::new(seed);
