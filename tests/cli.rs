@@ -19,6 +19,25 @@ fn fieldmap(args: &[&str], env: &[(&str, &str)]) -> Output {
     c.output().expect("run fieldmap")
 }
 
+/// `fieldmap map static --input INPUT --out OUT EXTRA…`.
+fn map_static(input: &Path, out: &Path, extra: &[&str], env: &[(&str, &str)]) -> Output {
+    let mut args = vec![
+        "map",
+        "static",
+        "--input",
+        input.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    fieldmap(&args, env)
+}
+
+/// The `report.json` of an output folder.
+fn report(dir: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).unwrap()).unwrap()
+}
+
 fn text(o: &Output) -> String {
     format!(
         "{}{}",
@@ -51,9 +70,7 @@ fn cli_demo_runs_and_scores_the_map() {
     ] {
         assert!(out.join(f).exists(), "demo wrote {f}");
     }
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("ogm/report.json")).unwrap())
-            .unwrap();
+    let report = report(&out.join("ogm"));
     let mse_obs = report["extra"]["demo"]["truth"]["mse_observed"]
         .as_f64()
         .expect("mse_observed in report");
@@ -73,19 +90,7 @@ fn cli_gpu_without_adapter_fails_naming_the_fix_and_auto_falls_back() {
     let out = dir.path().join("m");
     // Only the Vulkan backend is compiled in, so asking wgpu for GL leaves no adapter at all.
     let no_gpu = [("WGPU_BACKEND", "gl")];
-    let o = fieldmap(
-        &[
-            "map",
-            "static",
-            "--input",
-            log.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--backend",
-            "gpu",
-        ],
-        &no_gpu,
-    );
+    let o = map_static(&log, &out, &["--backend", "gpu"], &no_gpu);
     assert_eq!(
         o.status.code(),
         Some(2),
@@ -98,19 +103,7 @@ fn cli_gpu_without_adapter_fails_naming_the_fix_and_auto_falls_back() {
         "the error names the fix: {t}"
     );
     assert!(!out.exists(), "a failed run writes nothing");
-    let o = fieldmap(
-        &[
-            "map",
-            "static",
-            "--input",
-            log.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--backend",
-            "auto",
-        ],
-        &no_gpu,
-    );
+    let o = map_static(&log, &out, &["--backend", "auto"], &no_gpu);
     assert!(o.status.success(), "auto falls back: {}", text(&o));
     assert!(
         text(&o).contains("falling back to the CPU"),
@@ -130,19 +123,7 @@ fn cli_bad_log_fails_with_file_and_line_and_leaves_no_output() {
     let bad = dir.path().join("bad.log");
     std::fs::write(&bad, "FLASER 3 1.0 2.0 3.0 0 0 0 0 0 0 1.0 host 1.0\nFLASER 3 1.0 nan 3.0 0 0 0 0 0 0 1.0 host 1.0\n").unwrap();
     let out = dir.path().join("m");
-    let o = fieldmap(
-        &[
-            "map",
-            "static",
-            "--input",
-            bad.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--backend",
-            "cpu",
-        ],
-        &[],
-    );
+    let o = map_static(&bad, &out, &["--backend", "cpu"], &[]);
     assert_eq!(o.status.code(), Some(2), "{}", text(&o));
     let t = text(&o);
     assert!(
@@ -150,19 +131,10 @@ fn cli_bad_log_fails_with_file_and_line_and_leaves_no_output() {
         "error names file and line: {t}"
     );
     assert!(!out.exists(), "nothing written");
-    let o = fieldmap(
-        &[
-            "map",
-            "static",
-            "--input",
-            bad.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--backend",
-            "cpu",
-            "--lenient",
-            "--quiet",
-        ],
+    let o = map_static(
+        &bad,
+        &out,
+        &["--backend", "cpu", "--lenient", "--quiet"],
         &[],
     );
     assert!(
@@ -170,8 +142,7 @@ fn cli_bad_log_fails_with_file_and_line_and_leaves_no_output() {
         "--lenient skips the bad record: {}",
         text(&o)
     );
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let report = report(&out);
     assert_eq!(
         report["read_stats"]["bad_records_skipped"], 1,
         "one record skipped and reported"
@@ -183,19 +154,10 @@ fn cli_impossible_grid_is_an_error() {
     let dir = tempfile::tempdir().unwrap();
     let log = data("orebro-gfs-corrected/orebro-corrected.log.gz");
     let out = dir.path().join("m");
-    let o = fieldmap(
-        &[
-            "map",
-            "static",
-            "--input",
-            log.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--resolution",
-            "0.00001",
-            "--backend",
-            "cpu",
-        ],
+    let o = map_static(
+        &log,
+        &out,
+        &["--resolution", "0.00001", "--backend", "cpu"],
         &[],
     );
     assert_eq!(o.status.code(), Some(2), "{}", text(&o));
@@ -204,19 +166,7 @@ fn cli_impossible_grid_is_an_error() {
         "says the grid is too big: {}",
         text(&o)
     );
-    let o = fieldmap(
-        &[
-            "map",
-            "static",
-            "--input",
-            log.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--resolution",
-            "-1",
-        ],
-        &[],
-    );
+    let o = map_static(&log, &out, &["--resolution", "-1"], &[]);
     assert_eq!(
         o.status.code(),
         Some(2),
@@ -264,20 +214,7 @@ fn cli_intel_map_reloads_in_ros_semantics_and_scores_on_heldout_scans() {
     let dir = tempfile::tempdir().unwrap();
     let log = data("intel-lab-gfs-corrected/intel-corrected.log.gz");
     let out = dir.path().join("intel");
-    let o = fieldmap(
-        &[
-            "map",
-            "static",
-            "--input",
-            log.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--holdout",
-            "10",
-            "--quiet",
-        ],
-        &[],
-    );
+    let o = map_static(&log, &out, &["--holdout", "10", "--quiet"], &[]);
     assert!(o.status.success(), "{}", text(&o));
     assert_ros_reload_matches(&out);
     let json = dir.path().join("heldout.json");
@@ -314,20 +251,7 @@ fn cli_convert_then_map_gives_the_same_counts() {
     assert!(o.status.success(), "{}", text(&o));
     let (a, b) = (dir.path().join("a"), dir.path().join("b"));
     for (input, out) in [(&log, &a), (&fm, &b)] {
-        let o = fieldmap(
-            &[
-                "map",
-                "static",
-                "--input",
-                input.to_str().unwrap(),
-                "--out",
-                out.to_str().unwrap(),
-                "--backend",
-                "cpu",
-                "--quiet",
-            ],
-            &[],
-        );
+        let o = map_static(&input, &out, &["--backend", "cpu", "--quiet"], &[]);
         assert!(o.status.success(), "{}", text(&o));
     }
     let (ma, mb) = (
@@ -345,14 +269,10 @@ fn cli_bounds_set_the_grid() {
     let log = data("orebro-gfs-corrected/orebro-corrected.log.gz");
     let out = dir.path().join("m");
     // `--bounds=` form: the value starts with a minus sign.
-    let o = fieldmap(
+    let o = map_static(
+        &log,
+        &out,
         &[
-            "map",
-            "static",
-            "--input",
-            log.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
             "--backend",
             "cpu",
             "--quiet",
@@ -363,8 +283,7 @@ fn cli_bounds_set_the_grid() {
         &[],
     );
     assert!(o.status.success(), "{}", text(&o));
-    let r: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let r = report(&out);
     assert_eq!(
         r["geometry"]["origin_x"], -10.0,
         "origin snapped to the resolution: {}",
@@ -380,19 +299,7 @@ fn cli_bounds_set_the_grid() {
         "(30 − (−10))/0.5 + 1 columns: {}",
         r["geometry"]
     );
-    let o = fieldmap(
-        &[
-            "map",
-            "static",
-            "--input",
-            log.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--bounds",
-            "1,2,3",
-        ],
-        &[],
-    );
+    let o = map_static(&log, &out, &["--bounds", "1,2,3"], &[]);
     assert_eq!(
         o.status.code(),
         Some(2),
