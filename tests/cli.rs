@@ -251,7 +251,7 @@ fn cli_convert_then_map_gives_the_same_counts() {
     assert!(o.status.success(), "{}", text(&o));
     let (a, b) = (dir.path().join("a"), dir.path().join("b"));
     for (input, out) in [(&log, &a), (&fm, &b)] {
-        let o = map_static(&input, &out, &["--backend", "cpu", "--quiet"], &[]);
+        let o = map_static(input, out, &["--backend", "cpu", "--quiet"], &[]);
         assert!(o.status.success(), "{}", text(&o));
     }
     let (ma, mb) = (
