@@ -47,7 +47,9 @@ fn mrf(c: &mut Criterion) {
             };
             let id = format!("{n}x{n}");
             group.bench_function(BenchmarkId::new(&id, "cpu"), |bch| {
-                bch.iter(|| std::hint::black_box(cpu::solve(&sys, None, &opts)));
+                bch.iter(|| {
+                    std::hint::black_box(cpu::solve(&sys, None, &opts).expect("cpu solve"))
+                });
             });
             group.bench_function(BenchmarkId::new(&id, "gpu"), |bch| {
                 bch.iter_custom(|iters| {

@@ -196,7 +196,7 @@ pub fn prediction_system(n: u32, seed: u64) -> GridSystem {
 
 /// `fieldmap bench --mrf N`: per-pass rates of the MRF solvers on [`prediction_system`]`(N)`, CPU vs
 /// GPU in one run, bytes per cell update against the copy bandwidth, and the work (stencil passes)
-/// that Gauss–Seidel and CG need to reach a relative residual of 1e-6.
+/// that Gauss–Seidel, Jacobi-CG and MG-preconditioned CG need to reach a relative residual of 1e-6.
 pub fn run_mrf(n: u32, gs_budget_factor: usize, passes: usize) -> Result<()> {
     use crate::solver::{SolveOptions, SolverKind, cpu, solve_on};
     let sys = prediction_system(n, 7);
@@ -239,7 +239,7 @@ pub fn run_mrf(n: u32, gs_budget_factor: usize, passes: usize) -> Result<()> {
         };
         let mut rows: Vec<(&str, f64, f64)> = Vec::new();
         let cpu_s = median(repeat, || {
-            std::hint::black_box(cpu::solve(&sys, None, &opts));
+            std::hint::black_box(cpu::solve(&sys, None, &opts)?);
             Ok(())
         })?;
         rows.push(("cpu", cpu_s, 8.0 * words));
@@ -278,18 +278,39 @@ pub fn run_mrf(n: u32, gs_budget_factor: usize, passes: usize) -> Result<()> {
         );
         return Ok(());
     }
-    // Work to convergence on the CPU (f64): CG to 1e-6, then Gauss–Seidel with a budget of
-    // `gs_budget_factor` × CG's passes. If GS has not converged by then, CG needed at least that
-    // factor less work.
-    let cg_opts = SolveOptions {
-        kind: SolverKind::Cg,
+    // Work to convergence on the CPU (f64): CG and MG-preconditioned CG to 1e-6, then Gauss–Seidel
+    // with a budget of `gs_budget_factor` × the faster one's passes. If GS has not converged by then,
+    // the fast solver needed at least that factor less work.
+    let fast = |kind| SolveOptions {
+        kind,
         tol: 1e-6,
         max_iters: 1_000_000,
         check_every: 1,
         omega: 1.0,
     };
-    let (_, cg) = cpu::solve(&sys, None, &cg_opts);
-    let budget = gs_budget_factor * cg.stencil_passes;
+    let mut fast_reports = Vec::new();
+    for (name, kind) in [("CG (Jacobi)", SolverKind::Cg), ("MG-PCG", SolverKind::Mg)] {
+        let (_, rep) = cpu::solve(&sys, None, &fast(kind))?;
+        println!(
+            "to relative residual 1e-6: {name:<12} {} iterations, {} passes, {:.2} s, residual {:.2e}{}",
+            rep.iterations,
+            rep.stencil_passes,
+            rep.seconds,
+            rep.rel_residual,
+            if rep.converged {
+                ""
+            } else {
+                " (NOT converged)"
+            }
+        );
+        fast_reports.push((name, rep));
+    }
+    let (best_name, best) = fast_reports
+        .iter()
+        .filter(|(_, r)| r.converged)
+        .min_by_key(|(_, r)| r.stencil_passes)
+        .ok_or_else(|| crate::Error::Param("no fast solver converged".into()))?;
+    let budget = gs_budget_factor * best.stencil_passes;
     let gs_opts = SolveOptions {
         kind: SolverKind::Sor,
         omega: 1.0,
@@ -297,12 +318,9 @@ pub fn run_mrf(n: u32, gs_budget_factor: usize, passes: usize) -> Result<()> {
         max_iters: budget,
         check_every: 50,
     };
-    let (_, gs) = cpu::solve(&sys, None, &gs_opts);
+    let (_, gs) = cpu::solve(&sys, None, &gs_opts)?;
     println!(
-        "to relative residual 1e-6: CG {} passes ({:.2} s, residual {:.2e}); Gauss–Seidel {} after {} sweeps ({:.2} s, residual {:.2e})",
-        cg.stencil_passes,
-        cg.seconds,
-        cg.rel_residual,
+        "to relative residual 1e-6: Gauss–Seidel {} after {} sweeps ({:.2} s, residual {:.2e})",
         if gs.converged {
             "converged"
         } else {
@@ -314,12 +332,12 @@ pub fn run_mrf(n: u32, gs_budget_factor: usize, passes: usize) -> Result<()> {
     );
     if gs.converged {
         println!(
-            "work ratio GS/CG: {:.1}",
-            gs.stencil_passes as f64 / cg.stencil_passes as f64
+            "work ratio GS/{best_name}: {:.1}",
+            gs.stencil_passes as f64 / best.stencil_passes as f64
         );
     } else {
         println!(
-            "work ratio GS/CG: > {gs_budget_factor} (GS still at {:.2e} after {gs_budget_factor}× CG's passes)",
+            "work ratio GS/{best_name}: > {gs_budget_factor} (GS still at {:.2e} after {gs_budget_factor}× {best_name}'s passes)",
             gs.rel_residual
         );
     }

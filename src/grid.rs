@@ -102,6 +102,17 @@ impl GridGeometry {
         Self::new(ox, oy, resolution, w as u32, h as u32)
     }
 
+    /// The sub-grid of rows `band.row0 .. band.row0 + band.rows` (which must lie inside this grid):
+    /// same columns and resolution, origin moved north by `row0` cells.
+    pub fn rows(&self, band: RowBand) -> GridGeometry {
+        debug_assert!(band.rows > 0 && band.row0 + band.rows <= self.height);
+        GridGeometry {
+            origin_y: self.origin_y + band.row0 as f64 * self.resolution,
+            height: band.rows,
+            ..*self
+        }
+    }
+
     /// Number of cells.
     pub fn len(&self) -> usize {
         self.width as usize * self.height as usize

@@ -6,6 +6,7 @@
 //! ([`methods`]) turns evidence into named layers → writers ([`output`]) put them on disk atomically.
 //! [`mapping`] strings these together; [`sim`] and [`eval`] make and score test worlds.
 
+pub mod banded;
 pub mod error;
 pub mod eval;
 pub mod evidence;

@@ -116,12 +116,8 @@ pub fn geometry_for(cfg: &StaticConfig, survey: &Survey) -> Result<GridGeometry>
     GridGeometry::covering(x0, y0, x1, y1, cfg.resolution)
 }
 
-/// Run the job on `backend`. `progress` is advanced once per scan of pass 2.
-pub fn run_static(
-    cfg: &StaticConfig,
-    backend: Backend,
-    progress: &indicatif::ProgressBar,
-) -> Result<StaticRun> {
+/// Validate the run-wide parameters and survey the log (pass 1); returns the survey and its seconds.
+pub fn survey_for(cfg: &StaticConfig) -> Result<(Survey, f64)> {
     if !(cfg.margin.is_finite() && cfg.margin >= 0.0) {
         return Err(Error::Param(format!(
             "--margin must be a non-negative number of metres, got {}",
@@ -129,7 +125,6 @@ pub fn run_static(
         )));
     }
     cfg.ogm.validate()?;
-    let mut timings = Timings::default();
     let t = Instant::now();
     let source = evidence::LogSource {
         path: &cfg.input,
@@ -137,7 +132,37 @@ pub fn run_static(
         sensor: &cfg.sensor,
     };
     let survey = evidence::survey(&source)?;
-    timings.survey_s = t.elapsed().as_secs_f64();
+    Ok((survey, t.elapsed().as_secs_f64()))
+}
+
+/// Run the job on `backend`. `progress` is advanced once per scan of pass 2.
+pub fn run_static(
+    cfg: &StaticConfig,
+    backend: Backend,
+    progress: &indicatif::ProgressBar,
+) -> Result<StaticRun> {
+    let (survey, survey_s) = survey_for(cfg)?;
+    run_static_surveyed(cfg, backend, progress, survey, survey_s)
+}
+
+/// [`run_static`] after [`survey_for`] (`map static` surveys first to choose between a whole-grid
+/// and a banded run).
+pub fn run_static_surveyed(
+    cfg: &StaticConfig,
+    backend: Backend,
+    progress: &indicatif::ProgressBar,
+    survey: Survey,
+    survey_s: f64,
+) -> Result<StaticRun> {
+    let mut timings = Timings {
+        survey_s,
+        ..Timings::default()
+    };
+    let source = evidence::LogSource {
+        path: &cfg.input,
+        read: &cfg.read,
+        sensor: &cfg.sensor,
+    };
     let geometry = geometry_for(cfg, &survey)?;
 
     let t = Instant::now();

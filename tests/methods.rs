@@ -131,7 +131,7 @@ fn mrf_solvers_match_the_exact_solution_on_a_real_map() {
                 max_iters: 200_000,
                 check_every: 20,
             };
-            let (x, rep) = cpu::solve(&sys, None, &opts);
+            let (x, rep) = cpu::solve(&sys, None, &opts).unwrap();
             let rel = exact::rel_residual(&sys, &x);
             assert!(
                 rep.converged && rel <= 1e-6,
@@ -196,4 +196,111 @@ fn mrf_gpu_solver_matches_the_exact_solution_on_a_real_map_across_tiles() {
             "{kind:?}: residual {rel:.2e}, max error {err:.2e} ({rep:?})"
         );
     }
+}
+
+/// Whole-grid and banded runs of `method` on the Intel log at 0.1 m: `(whole layers, banded layers
+/// read back from the banded run's map.exr, the two output folders)`.
+fn whole_and_banded(
+    method: StaticMethod,
+    backend: Backend,
+    dir: &std::path::Path,
+) -> (fieldmap::grid::LayerSet, fieldmap::grid::LayerSet) {
+    use fieldmap::mapping::{survey_for, write_static_outputs};
+    let mut cfg = StaticConfig::new(crate::common::data(
+        "intel-lab-gfs-corrected/intel-corrected.log.gz",
+    ));
+    cfg.resolution = 0.1;
+    cfg.method = method;
+    cfg.mrf = MrfConfig::for_method(method);
+    // Tight solves, so what differs is the banding, not where each solve stopped.
+    cfg.mrf.solve.tol = 1e-11;
+    let pb = indicatif::ProgressBar::hidden();
+    let mut whole = run_static(&cfg, Backend::Cpu, &pb).unwrap();
+    write_static_outputs(
+        &dir.join("whole"),
+        &cfg,
+        &mut whole,
+        serde_json::Value::Null,
+    )
+    .unwrap();
+    let (survey, s) = survey_for(&cfg).unwrap();
+    // 37 rows → bands of 48 (EXR blocks): 8 bands over the 381 rows, the last one short.
+    let rep = fieldmap::banded::run_banded(&cfg, backend, 37, &dir.join("banded"), &pb, survey, s)
+        .unwrap();
+    assert_eq!(rep.band_rows, 48);
+    assert!(rep.bands >= 7, "{rep:?}");
+    let back = fieldmap::output::exr::read_exr(&dir.join("banded/map.exr")).unwrap();
+    (whole.layers, back)
+}
+
+#[test]
+fn banded_ogm_equals_the_whole_grid_run_on_both_backends() {
+    for backend in [Backend::Cpu, Backend::Gpu(crate::common::gpu())] {
+        let dir = tempfile::tempdir().unwrap();
+        let (whole, banded) = whole_and_banded(StaticMethod::Ogm, backend, dir.path());
+        assert_eq!(whole.geometry, banded.geometry);
+        assert_eq!(
+            whole.layers,
+            banded.layers,
+            "{}: every layer bit for bit",
+            backend.name()
+        );
+        for f in ["map.pgm", "map.yaml"] {
+            assert_eq!(
+                std::fs::read(dir.path().join("whole").join(f)).unwrap(),
+                std::fs::read(dir.path().join("banded").join(f)).unwrap(),
+                "{f} byte for byte"
+            );
+        }
+        let report: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.path().join("banded/report.json")).unwrap())
+                .unwrap();
+        assert!(report["banded"]["peak_rss_bytes"].as_u64().unwrap() > 0);
+    }
+}
+
+#[test]
+fn banded_mrf_filter_equals_the_whole_grid_solve() {
+    let dir = tempfile::tempdir().unwrap();
+    let (whole, banded) = whole_and_banded(StaticMethod::MrfFilter, Backend::Cpu, dir.path());
+    for name in ["hits", "misses", "observed"] {
+        assert_eq!(whole.get(name), banded.get(name), "{name}");
+    }
+    let (a, b) = (
+        whole.get("logodds").unwrap(),
+        banded.get("logodds").unwrap(),
+    );
+    let scale = a.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+    let err = a
+        .iter()
+        .zip(b)
+        .fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
+    // The halo bounds the banding error by 1e-9 relative; what is left is f32 output rounding.
+    assert!(
+        err <= 4.0 * f32::EPSILON * scale,
+        "banded vs whole: max |Δ log odds| {err} (max |x| {scale})"
+    );
+}
+
+#[test]
+fn mrf_predict_refuses_to_band_and_writes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = StaticConfig::new(crate::common::data(
+        "intel-lab-gfs-corrected/intel-corrected.log.gz",
+    ));
+    cfg.method = StaticMethod::MrfPredict;
+    let (survey, s) = fieldmap::mapping::survey_for(&cfg).unwrap();
+    let out = dir.path().join("out");
+    let err = fieldmap::banded::run_banded(
+        &cfg,
+        Backend::Cpu,
+        64,
+        &out,
+        &indicatif::ProgressBar::hidden(),
+        survey,
+        s,
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("cannot run in bands"), "{err}");
+    assert!(!out.exists());
 }

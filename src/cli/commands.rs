@@ -10,9 +10,12 @@ use super::{
     Cli, Command, ConvertArgs, DemoArgs, EvalArgs, EvidenceArgs, MapCommand, MapStaticArgs,
     SimStaticArgs, SimulateCommand,
 };
+use crate::banded;
 use crate::evidence::{Backend, BackendChoice, NoReturn, SensorConfig};
 use crate::log::ReadOptions;
-use crate::mapping::{StaticConfig, run_static, write_static_outputs};
+use crate::mapping::{
+    StaticConfig, geometry_for, run_static, run_static_surveyed, survey_for, write_static_outputs,
+};
 use crate::methods::static_map::{StaticMethod, ogm::OgmParams};
 use crate::{eval, output, sim};
 
@@ -128,8 +131,48 @@ fn map_static(a: MapStaticArgs) -> Result<()> {
     let cfg = static_config(a.input, a.method, &a.evidence)?;
     let backend = resolve_backend(a.evidence.backend, a.evidence.quiet)?;
     let pb = progress(a.evidence.quiet, "mapping");
-    let mut run = run_static(&cfg, backend, &pb)
-        .with_context(|| format!("mapping {}", cfg.input.display()))?;
+    let context = || format!("mapping {}", cfg.input.display());
+    let (survey, survey_s) = survey_for(&cfg).with_context(context)?;
+    let geometry = geometry_for(&cfg, &survey).with_context(context)?;
+    let band_rows = a.band_rows.or_else(|| {
+        (geometry.len() > banded::BANDED_ABOVE_CELLS && cfg.method != StaticMethod::MrfPredict)
+            .then(|| (banded::AUTO_BAND_CELLS / geometry.width as usize).max(1) as u32)
+    });
+    if let Some(rows) = band_rows {
+        let rep = banded::run_banded(&cfg, backend, rows, &a.out, &pb, survey, survey_s)
+            .with_context(context)?;
+        pb.finish_and_clear();
+        if !a.evidence.quiet {
+            let t = rep.timings_s;
+            eprintln!(
+                "{}: {} beams → {}×{} cells at {} m in {} bands of {} rows (halo {}); peak memory {}",
+                cfg.input.display(),
+                rep.beams,
+                geometry.width,
+                geometry.height,
+                geometry.resolution,
+                rep.bands,
+                rep.band_rows,
+                rep.halo_rows,
+                rep.peak_rss_bytes.map_or("unknown".into(), |b| format!(
+                    "{:.2} GiB",
+                    b as f64 / (1u64 << 30) as f64
+                ))
+            );
+            eprintln!(
+                "time: survey {:.1} s, beams {:.1} s, evidence {:.1} s, method {:.1} s, write {:.1} s → {}",
+                t[0],
+                t[1],
+                t[2],
+                t[3],
+                t[4],
+                a.out.display()
+            );
+        }
+        return Ok(());
+    }
+    let mut run =
+        run_static_surveyed(&cfg, backend, &pb, survey, survey_s).with_context(context)?;
     pb.finish_and_clear();
     write_static_outputs(&a.out, &cfg, &mut run, serde_json::Value::Null)
         .with_context(|| format!("writing outputs to {}", a.out.display()))?;

@@ -131,7 +131,8 @@ pub struct MrfArgs {
     /// Weak prior precision λ of mrf-predict (keeps regions without data at p = 0.5).
     #[arg(long, default_value_t = 1e-4)]
     pub lambda: f64,
-    /// Linear solver: conjugate gradients (fast) or SOR / Gauss–Seidel sweeps.
+    /// Linear solver: Jacobi-preconditioned CG (both backends), multigrid-preconditioned CG (CPU only;
+    /// fewest passes on large grids with unobserved regions), or SOR / Gauss–Seidel sweeps.
     #[arg(long, value_enum, default_value_t = SolverKind::Cg)]
     pub solver: SolverKind,
     /// SOR relaxation factor (1 = Gauss–Seidel).
@@ -178,6 +179,11 @@ pub struct MapStaticArgs {
     /// Output folder (created if missing).
     #[arg(long)]
     pub out: PathBuf,
+    /// Process the grid in row bands of this many rows (rounded up to a multiple of 16), streaming
+    /// every output: for maps too large to hold (ogm, mrf-filter). Default: bands of about 32 Mi
+    /// cells when the grid has more than 64 Mi cells, else the whole grid at once.
+    #[arg(long)]
+    pub band_rows: Option<u32>,
     /// Evidence flags.
     #[command(flatten)]
     pub evidence: EvidenceArgs,
@@ -270,7 +276,7 @@ pub struct BenchArgs {
     /// Instead: benchmark the MRF solvers on an N × N prediction system (e.g. 1024).
     #[arg(long)]
     pub mrf: Option<u32>,
-    /// With --mrf: Gauss–Seidel's budget, in multiples of CG's passes to 1e-6.
+    /// With --mrf: Gauss–Seidel's budget, in multiples of the fast solver's passes to 1e-6.
     #[arg(long, default_value_t = 10)]
     pub gs_budget: usize,
     /// With --mrf: passes per timed run.

@@ -16,7 +16,7 @@ use rayon::prelude::*;
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::gpu::evidence::GpuEvidence;
-use crate::grid::GridGeometry;
+use crate::grid::{GridGeometry, RowBand};
 use crate::log::{ReadOptions, ReadStats, open_scans};
 use crate::scan::Scan;
 pub use sensor::{NoReturn, SensorConfig};
@@ -91,8 +91,10 @@ pub struct Counts {
 pub enum Accumulator {
     /// CPU counters (atomics, like the GPU's).
     Cpu {
-        /// Geometry.
+        /// Geometry of the whole grid (beams are prepared against it).
         geometry: GridGeometry,
+        /// The rows counted.
+        window: RowBand,
         /// Hit counters.
         hits: Vec<AtomicU32>,
         /// Miss counters.
@@ -109,17 +111,44 @@ impl Accumulator {
         geometry: GridGeometry,
         max_tile_cells: Option<u64>,
     ) -> Result<Self> {
+        let all = RowBand {
+            row0: 0,
+            rows: geometry.height,
+        };
+        Self::window(backend, geometry, all, max_tile_cells)
+    }
+
+    /// Zeroed counters for the rows `window` of `geometry` only: beams prepared against the whole
+    /// grid count exactly the cells they would count there (the traversal is the same; cells outside
+    /// the window are skipped), so a grid processed window by window gets the whole grid's counts.
+    pub fn window(
+        backend: Backend,
+        geometry: GridGeometry,
+        window: RowBand,
+        max_tile_cells: Option<u64>,
+    ) -> Result<Self> {
+        if window.rows == 0 || window.row0 + window.rows > geometry.height {
+            return Err(Error::Grid(format!(
+                "row window {}..{} outside a grid of {} rows",
+                window.row0,
+                window.row0 + window.rows,
+                geometry.height
+            )));
+        }
         Ok(match backend {
             Backend::Cpu => {
-                let n = geometry.len();
+                let n = geometry.rows(window).len();
                 let zeros = |n: usize| (0..n).map(|_| AtomicU32::new(0)).collect::<Vec<_>>();
                 Accumulator::Cpu {
                     geometry,
+                    window,
                     hits: zeros(n),
                     misses: zeros(n),
                 }
             }
-            Backend::Gpu(g) => Accumulator::Gpu(GpuEvidence::new(g, geometry, max_tile_cells)?),
+            Backend::Gpu(g) => {
+                Accumulator::Gpu(GpuEvidence::new(g, geometry, window, max_tile_cells)?)
+            }
         })
     }
 
@@ -128,13 +157,14 @@ impl Accumulator {
         match self {
             Accumulator::Cpu {
                 geometry,
+                window,
                 hits,
                 misses,
             } => {
                 let p = EvidenceParams {
                     width: geometry.width,
-                    row0: 0,
-                    rows: geometry.height,
+                    row0: window.row0,
+                    rows: window.rows,
                     n_beams: beams.len() as u32,
                 };
                 kernels_ref::beam_evidence(&p, beams, hits, misses);
@@ -152,15 +182,16 @@ impl Accumulator {
         }
     }
 
-    /// The counts.
+    /// The counts (of the window's rows, with the window's geometry).
     pub fn finish(self) -> Result<Counts> {
         match self {
             Accumulator::Cpu {
                 geometry,
+                window,
                 hits,
                 misses,
             } => Ok(Counts {
-                geometry,
+                geometry: geometry.rows(window),
                 hits: hits.into_iter().map(AtomicU32::into_inner).collect(),
                 misses: misses.into_iter().map(AtomicU32::into_inner).collect(),
             }),
@@ -285,6 +316,24 @@ pub fn accumulate(
     acc: &mut Accumulator,
     progress: &indicatif::ProgressBar,
 ) -> Result<AccumulateReport> {
+    let mut rep = stream_beams(source, no_return, geometry, holdout_every, progress, |b| {
+        acc.add(b)
+    })?;
+    rep.tiles = acc.tiles();
+    Ok(rep)
+}
+
+/// Pass 2 without counters: read the log, prepare the beams of every scan that is not held out
+/// against `geometry`, and hand them to `sink` in batches, in log order. The report's `traverse_s`
+/// is the time spent in `sink`; `tiles` is left at 1.
+pub fn stream_beams(
+    source: &LogSource<'_>,
+    no_return: &NoReturn,
+    geometry: &GridGeometry,
+    holdout_every: Option<u32>,
+    progress: &indicatif::ProgressBar,
+    mut sink: impl FnMut(&[Beam]) -> Result<()>,
+) -> Result<AccumulateReport> {
     let frame = BeamFrame {
         origin_x: geometry.origin_x,
         origin_y: geometry.origin_y,
@@ -299,7 +348,7 @@ pub fn accumulate(
         readings_dropped: 0,
         prepare_s: 0.0,
         traverse_s: 0.0,
-        tiles: acc.tiles(),
+        tiles: 1,
     };
     let mut batch: Vec<Scan> = Vec::with_capacity(SCAN_BATCH);
     let mut beams: Vec<Beam> = Vec::new();
@@ -337,7 +386,7 @@ pub fn accumulate(
             batch.clear();
             rep.prepare_s += t0.elapsed().as_secs_f64();
             let t1 = Instant::now();
-            acc.add(&beams)?;
+            sink(&beams)?;
             rep.traverse_s += t1.elapsed().as_secs_f64();
             t0 = Instant::now();
         }

@@ -28,13 +28,16 @@ pub struct GpuEvidence {
 pub const BEAM_BATCH: usize = 1 << 20;
 
 impl GpuEvidence {
-    /// Counters for `geometry`, cut into row bands of at most `max_tile_cells` cells (capped by the
-    /// device's binding size: 32 Mi cells on lavapipe's 128 MiB).
+    /// Counters for the rows `window` of `geometry` (beams are prepared against the whole grid), cut
+    /// into row bands of at most `max_tile_cells` cells (capped by the device's binding size: 32 Mi
+    /// cells on lavapipe's 128 MiB).
     pub fn new(
         gpu: &'static Gpu,
         geometry: GridGeometry,
+        window: RowBand,
         max_tile_cells: Option<u64>,
     ) -> Result<Self> {
+        let geometry = geometry.rows(window);
         let cap = gpu.max_binding_words();
         let tile = max_tile_cells
             .map_or(cap, |m| m.min(cap))
@@ -42,6 +45,10 @@ impl GpuEvidence {
         let device = &gpu.device;
         let bands = row_bands(&geometry, tile)
             .into_iter()
+            .map(|band| RowBand {
+                row0: band.row0 + window.row0,
+                rows: band.rows,
+            })
             .map(|band| {
                 let size = (band.rows as u64 * geometry.width as u64 * 4).max(4);
                 let counter = |name: &str| {
@@ -85,7 +92,7 @@ impl GpuEvidence {
         })
     }
 
-    /// The grid the counters cover.
+    /// The grid the counters cover (the window's rows).
     pub fn geometry(&self) -> GridGeometry {
         self.geometry
     }
@@ -135,7 +142,7 @@ impl GpuEvidence {
         Ok(())
     }
 
-    /// Read the counters back: `(hits, misses)` over the whole grid, row 0 south.
+    /// Read the counters back: `(hits, misses)` over the window, its row 0 first (south).
     pub fn finish(self) -> Result<(Vec<u32>, Vec<u32>)> {
         let n = self.geometry.len();
         let (mut hits, mut misses) = (Vec::with_capacity(n), Vec::with_capacity(n));

@@ -71,10 +71,17 @@ pub fn solve_gpu(
     max_tile_cells: Option<u64>,
 ) -> Result<(Vec<f64>, SolveReport)> {
     let t = Instant::now();
+    if opts.kind == SolverKind::Mg {
+        return Err(Error::Param(
+            "--solver mg runs on the CPU backend only (--backend cpu); the GPU's fast solver is \
+             --solver cg"
+                .into(),
+        ));
+    }
     let solver = Solver::new(gpu, sys, x0, opts, max_tile_cells)?;
     let mut report = match opts.kind {
         SolverKind::Sor => solver.sor(opts)?,
-        SolverKind::Cg => solver.cg(sys, opts)?,
+        SolverKind::Cg | SolverKind::Mg => solver.cg(sys, opts)?,
     };
     let x = solver.download()?;
     report.seconds = t.elapsed().as_secs_f64();

@@ -59,8 +59,69 @@ fn temp_path(path: &Path) -> Result<(PathBuf, PathBuf)> {
     Ok((dir.join(tmp), dir))
 }
 
+/// A file being written atomically: bytes go to a buffered temporary sibling of the target, and
+/// [`AtomicFile::commit`] flushes, fsyncs and renames it over the target. Dropped without a commit
+/// (an error, a panic, a cancelled stream) it removes the temporary file and leaves the target alone.
+/// For outputs written piece by piece over a long run (the row bands of [`crate::banded`]).
+pub struct AtomicFile {
+    target: PathBuf,
+    dir: PathBuf,
+    guard: TempGuard,
+    writer: BufWriter<File>,
+}
+
+impl AtomicFile {
+    /// Start writing `path`.
+    pub fn create(path: &Path) -> Result<Self> {
+        let (tmp, dir) = temp_path(path)?;
+        let guard = TempGuard {
+            path: tmp,
+            armed: true,
+        };
+        let file = File::create(&guard.path).map_err(|e| Error::io(path, e))?;
+        Ok(AtomicFile {
+            target: path.to_path_buf(),
+            dir,
+            guard,
+            writer: BufWriter::with_capacity(BUFFER_BYTES, file),
+        })
+    }
+
+    /// The target path (for error messages).
+    pub fn path(&self) -> &Path {
+        &self.target
+    }
+
+    /// The buffered writer of the temporary file.
+    pub fn writer(&mut self) -> &mut BufWriter<File> {
+        &mut self.writer
+    }
+
+    /// Flush, fsync and rename over the target.
+    pub fn commit(self) -> Result<()> {
+        let AtomicFile {
+            target,
+            dir,
+            mut guard,
+            writer,
+        } = self;
+        let file = writer
+            .into_inner()
+            .map_err(|e| Error::io(&target, e.into_error()))?;
+        file.sync_all().map_err(|e| Error::io(&target, e))?;
+        drop(file);
+        std::fs::rename(&guard.path, &target).map_err(|e| Error::io(&target, e))?;
+        guard.armed = false;
+        // Make the rename itself durable. Best effort: not every platform can open a directory.
+        if let Ok(d) = File::open(&dir) {
+            let _ = d.sync_all();
+        }
+        Ok(())
+    }
+}
+
 /// Write `path` atomically: `write` fills a buffered temporary file `.<file>.tmp-<pid>-<n>` in the
-/// same directory, which is then flushed, fsynced and renamed over `path`.
+/// same directory, which is then flushed, fsynced and renamed over `path` (an [`AtomicFile`]).
 ///
 /// On any error (from `write`, the flush, the fsync or the rename), and on a panic in `write`, the
 /// temporary file is removed, so a failed run leaves neither a half-written target nor litter; an
@@ -69,26 +130,9 @@ pub fn write_atomic(
     path: &Path,
     write: impl FnOnce(&mut BufWriter<File>) -> Result<()>,
 ) -> Result<()> {
-    let (tmp, dir) = temp_path(path)?;
-    let mut guard = TempGuard {
-        path: tmp,
-        armed: true,
-    };
-    let file = File::create(&guard.path).map_err(|e| Error::io(path, e))?;
-    let mut writer = BufWriter::with_capacity(BUFFER_BYTES, file);
-    write(&mut writer)?;
-    let file = writer
-        .into_inner()
-        .map_err(|e| Error::io(path, e.into_error()))?;
-    file.sync_all().map_err(|e| Error::io(path, e))?;
-    drop(file);
-    std::fs::rename(&guard.path, path).map_err(|e| Error::io(path, e))?;
-    guard.armed = false;
-    // Make the rename itself durable. Best effort: not every platform can open a directory.
-    if let Ok(d) = File::open(&dir) {
-        let _ = d.sync_all();
-    }
-    Ok(())
+    let mut file = AtomicFile::create(path)?;
+    write(file.writer())?;
+    file.commit()
 }
 
 /// Write `bytes` to `path` atomically (see [`write_atomic`]).

@@ -49,6 +49,43 @@ fn write_error(path: &Path, e: ::exr::error::Error) -> Error {
     }
 }
 
+/// The fieldmap attributes of the header: geometry and the original layer order.
+fn header_attributes(g: &GridGeometry, names: Vec<Text>) -> LayerAttributes {
+    let mut attributes = LayerAttributes::default();
+    for (key, value) in [
+        (ATTR_ORIGIN_X, g.origin_x),
+        (ATTR_ORIGIN_Y, g.origin_y),
+        (ATTR_RESOLUTION, g.resolution),
+    ] {
+        attributes
+            .other
+            .insert(Text::from(key), AttributeValue::F64(value));
+    }
+    attributes
+        .other
+        .insert(Text::from(ATTR_LAYERS), AttributeValue::TextVector(names));
+    attributes
+}
+
+/// A layer name as an EXR channel name: non-empty, Latin-1, not repeated.
+fn channel_name(path: &Path, name: &str, seen: &[Text]) -> Result<Text> {
+    let text = Text::new_or_none(name)
+        .filter(|_| !name.is_empty())
+        .ok_or_else(|| {
+            Error::Param(format!(
+                "{}: layer name {name:?} is not a valid EXR channel name",
+                path.display()
+            ))
+        })?;
+    if seen.contains(&text) {
+        return Err(Error::Param(format!(
+            "{}: layer {name} appears twice",
+            path.display()
+        )));
+    }
+    Ok(text)
+}
+
 /// Write all layers of `layers` to `path` as one OpenEXR image (see the module docs), atomically.
 ///
 /// Errors: [`Error::Param`] for an empty set, a layer of the wrong length, or a layer name that is
@@ -72,20 +109,7 @@ pub fn write_exr(path: &Path, layers: &LayerSet) -> Result<()> {
                 g.len()
             )));
         }
-        let text = Text::new_or_none(name)
-            .filter(|_| !name.is_empty())
-            .ok_or_else(|| {
-                Error::Param(format!(
-                    "{}: layer name {name:?} is not a valid EXR channel name",
-                    path.display()
-                ))
-            })?;
-        if names.contains(&text) {
-            return Err(Error::Param(format!(
-                "{}: layer {name} appears twice",
-                path.display()
-            )));
-        }
+        let text = channel_name(path, name, &names)?;
         names.push(text.clone());
         channels.push(AnyChannel::new(
             text,
@@ -93,21 +117,7 @@ pub fn write_exr(path: &Path, layers: &LayerSet) -> Result<()> {
         ));
     }
 
-    let mut attributes = LayerAttributes::default();
-    attributes
-        .other
-        .insert(Text::from(ATTR_ORIGIN_X), AttributeValue::F64(g.origin_x));
-    attributes
-        .other
-        .insert(Text::from(ATTR_ORIGIN_Y), AttributeValue::F64(g.origin_y));
-    attributes.other.insert(
-        Text::from(ATTR_RESOLUTION),
-        AttributeValue::F64(g.resolution),
-    );
-    attributes
-        .other
-        .insert(Text::from(ATTR_LAYERS), AttributeValue::TextVector(names));
-
+    let attributes = header_attributes(g, names);
     let layer = ::exr::prelude::Layer::new(
         (g.width as usize, g.height as usize),
         attributes,
@@ -121,6 +131,200 @@ pub fn write_exr(path: &Path, layers: &LayerSet) -> Result<()> {
             .to_buffered(w)
             .map_err(|e| write_error(path, e))
     })
+}
+
+/// Scan lines per ZIP block, as in [`write_exr`] (`Encoding::SMALL_LOSSLESS`).
+pub const EXR_BLOCK_LINES: u32 = 16;
+
+/// A band of blocks on its way to the writer thread: `(index in increasing y, block)`.
+type BlockBatch = Vec<(usize, ::exr::block::UncompressedBlock)>;
+
+/// [`write_exr`] band by band, for maps too large to hold (`crate::banded`): the same file (one
+/// f32 channel per layer, the same header attributes, ZIP16 scan-line blocks), written atomically by
+/// a thread that compresses each band's blocks in parallel while the next band is computed.
+///
+/// Bands may come in any order but must start on a block boundary: the north edge of each band
+/// (image row `height − row0 − rows`) a multiple of [`EXR_BLOCK_LINES`]. Dropped without
+/// [`ExrBandWriter::finish`], the writer thread stops and the temporary file is removed.
+pub struct ExrBandWriter {
+    path: std::path::PathBuf,
+    geometry: GridGeometry,
+    /// Layer names in the caller's order, and each sorted channel's index into them.
+    names: Vec<String>,
+    sorted: Vec<usize>,
+    tx: Option<std::sync::mpsc::SyncSender<BlockBatch>>,
+    thread: Option<std::thread::JoinHandle<Result<()>>>,
+}
+
+impl ExrBandWriter {
+    /// Start writing `path` for `names` (each band must have these layers, in this order).
+    pub fn create(path: &Path, geometry: &GridGeometry, names: &[&str]) -> Result<Self> {
+        use ::exr::block::chunk::Chunk;
+        use ::exr::block::writer::ChunksWriter as _;
+        use ::exr::meta::BlockDescription;
+        use ::exr::meta::attribute::{ChannelDescription, SampleType};
+        use ::exr::meta::header::Header;
+        use ::exr::prelude::{Compression, LineOrder};
+        use rayon::prelude::*;
+
+        let mut texts: Vec<Text> = Vec::with_capacity(names.len());
+        for name in names {
+            let t = channel_name(path, name, &texts)?;
+            texts.push(t);
+        }
+        if texts.is_empty() {
+            return Err(Error::Param(format!(
+                "{}: no layers to write",
+                path.display()
+            )));
+        }
+        let mut sorted: Vec<usize> = (0..texts.len()).collect();
+        sorted.sort_by(|&a, &b| texts[a].cmp(&texts[b]));
+        let channels = sorted
+            .iter()
+            .map(|&i| ChannelDescription::new(texts[i].clone(), SampleType::F32, false))
+            .collect();
+        let header = Header::new(
+            Text::from("fieldmap"),
+            (geometry.width as usize, geometry.height as usize),
+            channels,
+        )
+        .with_encoding(
+            Compression::ZIP16,
+            BlockDescription::ScanLines,
+            LineOrder::Increasing,
+        )
+        .with_attributes(header_attributes(geometry, texts));
+        let mut headers: ::exr::meta::Headers = SmallVec::new();
+        headers.push(header);
+        let mut file = super::atomic::AtomicFile::create(path)?;
+        let (tx, rx) = std::sync::mpsc::sync_channel::<BlockBatch>(1);
+        let thread_path = path.to_path_buf();
+        let thread = std::thread::spawn(move || -> Result<()> {
+            let compress_headers = headers.clone();
+            let written = ::exr::block::write(file.writer(), headers, true, |_, writer| {
+                let total = writer.total_chunks_count();
+                let mut done = 0usize;
+                for batch in rx {
+                    let chunks: Vec<(usize, ::exr::error::Result<Chunk>)> = batch
+                        .into_par_iter()
+                        .map(|(i, block)| (i, block.compress_to_chunk(&compress_headers)))
+                        .collect();
+                    for (i, chunk) in chunks {
+                        writer.write_chunk(i, chunk?)?;
+                        done += 1;
+                    }
+                }
+                // The sender went away before every block arrived: a failed run. Leave no file.
+                if done < total {
+                    return Err(::exr::error::Error::Aborted);
+                }
+                Ok(())
+            });
+            written.map_err(|e| write_error(&thread_path, e))?;
+            file.commit()
+        });
+        Ok(ExrBandWriter {
+            path: path.to_path_buf(),
+            geometry: *geometry,
+            names: names.iter().map(|s| s.to_string()).collect(),
+            sorted,
+            tx: Some(tx),
+            thread: Some(thread),
+        })
+    }
+
+    /// Queue the rows `row0 .. row0 + band.geometry.height` (grid rows, row 0 south) of every layer.
+    pub fn push_band(&mut self, row0: u32, band: &LayerSet) -> Result<()> {
+        let g = &self.geometry;
+        let rows = band.geometry.height;
+        let top = g.height.checked_sub(row0 + rows);
+        let aligned = top.is_some_and(|t| t % EXR_BLOCK_LINES == 0)
+            && (row0 == 0 || rows % EXR_BLOCK_LINES == 0);
+        if band.geometry.width != g.width || !aligned {
+            return Err(Error::Param(format!(
+                "{}: band of rows {row0}..{} ({} columns) does not fit the {}x{} image's {}-line blocks",
+                self.path.display(),
+                row0 + rows,
+                band.geometry.width,
+                g.width,
+                g.height,
+                EXR_BLOCK_LINES
+            )));
+        }
+        let data: Vec<&[f32]> = self
+            .sorted
+            .iter()
+            .map(|&i| {
+                band.get(&self.names[i]).ok_or_else(|| {
+                    Error::Param(format!(
+                        "{}: band has no layer {}",
+                        self.path.display(),
+                        self.names[i]
+                    ))
+                })
+            })
+            .collect::<Result<_>>()?;
+        let w = g.width as usize;
+        let top = top.unwrap_or(0) as usize;
+        let mut batch = BlockBatch::new();
+        for y0 in (top..top + rows as usize).step_by(EXR_BLOCK_LINES as usize) {
+            let lines = (top + rows as usize - y0).min(EXR_BLOCK_LINES as usize);
+            let mut bytes = Vec::with_capacity(lines * w * 4 * data.len());
+            for y in y0..y0 + lines {
+                // Image row y (north first) is band row `top + rows − 1 − y` (south first).
+                let k = top + rows as usize - 1 - y;
+                for layer in &data {
+                    for v in &layer[k * w..(k + 1) * w] {
+                        bytes.extend_from_slice(&v.to_ne_bytes());
+                    }
+                }
+            }
+            let index = ::exr::block::BlockIndex {
+                layer: 0,
+                pixel_position: ::exr::math::Vec2(0, y0),
+                pixel_size: ::exr::math::Vec2(w, lines),
+                level: ::exr::math::Vec2(0, 0),
+            };
+            batch.push((
+                y0 / EXR_BLOCK_LINES as usize,
+                ::exr::block::UncompressedBlock { index, data: bytes },
+            ));
+        }
+        let sent = self.tx.as_ref().map(|tx| tx.send(batch).is_ok());
+        if sent != Some(true) {
+            // The thread has stopped: its error is the one to report.
+            return self.join().and(Err(Error::Param(format!(
+                "{}: writer stopped",
+                self.path.display()
+            ))));
+        }
+        Ok(())
+    }
+
+    /// Wait for the last blocks and commit the file (errors if some rows were never pushed).
+    pub fn finish(mut self) -> Result<()> {
+        self.join()
+    }
+
+    fn join(&mut self) -> Result<()> {
+        self.tx = None;
+        match self.thread.take() {
+            Some(t) => t.join().unwrap_or_else(|_| {
+                Err(Error::Param(format!(
+                    "{}: the EXR writer thread panicked",
+                    self.path.display()
+                )))
+            }),
+            None => Ok(()),
+        }
+    }
+}
+
+impl Drop for ExrBandWriter {
+    fn drop(&mut self) {
+        let _ = self.join();
+    }
 }
 
 /// A `double` (or `float`) header attribute, if present.
@@ -301,5 +505,74 @@ mod tests {
             "wrong length"
         );
         assert!(!p.exists(), "nothing written on error");
+    }
+
+    /// A layer set of `w × h` seeded values (two layers, given out of name order).
+    fn random_set(w: u32, h: u32) -> LayerSet {
+        let g = GridGeometry::new(1.5, -2.0, 0.1, w, h).unwrap();
+        let mut rng = kernels_ref::rng::SplitMix64::new(3);
+        let mut set = LayerSet::new(g);
+        for name in ["probability", "hits"] {
+            set.push(
+                name,
+                (0..g.len()).map(|_| rng.range(-1.0, 1.0) as f32).collect(),
+            );
+        }
+        set
+    }
+
+    /// Rows `row0 .. row0 + rows` of every layer of `set`.
+    fn band_of(set: &LayerSet, row0: u32, rows: u32) -> LayerSet {
+        let g = set.geometry;
+        let band = crate::grid::RowBand { row0, rows };
+        let w = g.width as usize;
+        let mut out = LayerSet::new(g.rows(band));
+        for l in &set.layers {
+            let k0 = row0 as usize * w;
+            out.push(&l.name, l.data[k0..k0 + rows as usize * w].to_vec());
+        }
+        out
+    }
+
+    #[test]
+    fn band_writer_makes_the_same_image_as_the_whole_writer() {
+        let dir = tempfile::tempdir().unwrap();
+        // 77 rows: bands of 32 from the north edge, the last (southern) one 13 rows.
+        let set = random_set(45, 77);
+        let whole = dir.path().join("whole.exr");
+        write_exr(&whole, &set).unwrap();
+        let banded = dir.path().join("banded.exr");
+        let mut w =
+            ExrBandWriter::create(&banded, &set.geometry, &["probability", "hits"]).unwrap();
+        for (row0, rows) in [(45, 32), (13, 32), (0, 13)] {
+            w.push_band(row0, &band_of(&set, row0, rows)).unwrap();
+        }
+        w.finish().unwrap();
+        let (a, b) = (read_exr(&whole).unwrap(), read_exr(&banded).unwrap());
+        assert_eq!(a.geometry, b.geometry);
+        assert_eq!(a.layers, b.layers, "same layers, same order, same values");
+    }
+
+    #[test]
+    fn band_writer_leaves_nothing_when_dropped_or_misaligned() {
+        let dir = tempfile::tempdir().unwrap();
+        let set = random_set(10, 40);
+        let p = dir.path().join("m.exr");
+        let mut w = ExrBandWriter::create(&p, &set.geometry, &["probability", "hits"]).unwrap();
+        // North edge at image row 40 − 30 − 10 = 0 is fine; a band starting mid-block is refused.
+        assert!(matches!(
+            w.push_band(20, &band_of(&set, 20, 10)),
+            Err(Error::Param(_))
+        ));
+        w.push_band(24, &band_of(&set, 24, 16)).unwrap();
+        drop(w); // a run that fails half-way
+        assert_eq!(
+            std::fs::read_dir(dir.path()).unwrap().count(),
+            0,
+            "neither the target nor a temporary file"
+        );
+        let w = ExrBandWriter::create(&p, &set.geometry, &["probability", "hits"]).unwrap();
+        assert!(w.finish().is_err(), "finishing with rows missing fails");
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
     }
 }

@@ -20,7 +20,7 @@ use std::fmt::Write as _;
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
 
-use super::atomic::write_atomic;
+use super::atomic::AtomicFile;
 use crate::error::{Error, Location, Result};
 use crate::grid::GridGeometry;
 
@@ -156,7 +156,6 @@ pub fn write_ros_map(
     occupied_thresh: f64,
     free_thresh: f64,
 ) -> Result<()> {
-    check_stem(stem)?;
     for (what, len) in [
         ("probability", probability.len()),
         ("observed", observed.len()),
@@ -168,59 +167,122 @@ pub fn write_ros_map(
             )));
         }
     }
-    let (px_occupied, px_free, px_unknown) = pixel_values(occupied_thresh, free_thresh)?;
-    let pixel = |i: usize| match ros_classify(
-        probability[i],
-        observed[i] > 0.0,
-        occupied_thresh,
-        free_thresh,
-    ) {
-        RosCell::Occupied => px_occupied,
-        RosCell::Free => px_free,
-        RosCell::Unknown => px_unknown,
-    };
+    let mut out = RosMapWriter::create(dir, stem, geometry, occupied_thresh, free_thresh)?;
+    let w = geometry.width as usize;
+    for k in (0..geometry.height as usize).rev() {
+        out.push_row(
+            &probability[k * w..(k + 1) * w],
+            &observed[k * w..(k + 1) * w],
+        )?;
+    }
+    out.finish()
+}
 
-    let image_name = format!("{stem}.pgm");
-    let pgm_path = dir.join(&image_name);
-    let (w, h) = (geometry.width as usize, geometry.height as usize);
-    write_atomic(&pgm_path, |out| {
+/// [`write_ros_map`] row by row, north to south, for maps too large to hold (`crate::banded`):
+/// the PGM is written atomically as rows arrive, the YAML after the last row.
+pub struct RosMapWriter {
+    pgm: AtomicFile,
+    yaml_path: PathBuf,
+    yaml: String,
+    geometry: GridGeometry,
+    rows_left: u32,
+    pixels: (u8, u8, u8),
+    thresh: (f64, f64),
+    row: Vec<u8>,
+}
+
+impl RosMapWriter {
+    /// Start `<dir>/<stem>.pgm`; errors as [`write_ros_map`].
+    pub fn create(
+        dir: &Path,
+        stem: &str,
+        geometry: &GridGeometry,
+        occupied_thresh: f64,
+        free_thresh: f64,
+    ) -> Result<Self> {
+        check_stem(stem)?;
+        let pixels = pixel_values(occupied_thresh, free_thresh)?;
+        let image_name = format!("{stem}.pgm");
+        let mut pgm = AtomicFile::create(&dir.join(&image_name))?;
+        let (w, h) = (geometry.width, geometry.height);
         write!(
-            out,
+            pgm.writer(),
             "P5\n# CREATOR: fieldmap {:?} m/pix\n{w} {h}\n255\n",
             geometry.resolution
         )
-        .map_err(|e| Error::io(&pgm_path, e))?;
-        let mut row = vec![0u8; w];
-        for k in (0..h).rev() {
-            for (c, px) in row.iter_mut().enumerate() {
-                *px = pixel(k * w + c);
-            }
-            out.write_all(&row).map_err(|e| Error::io(&pgm_path, e))?;
+        .map_err(|e| Error::io(pgm.path(), e))?;
+        let plain = image_name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-'));
+        let mut yaml = String::new();
+        if plain {
+            let _ = writeln!(yaml, "image: {image_name}");
+        } else {
+            let _ = writeln!(yaml, "image: \"{image_name}\"");
         }
-        Ok(())
-    })?;
-
-    let plain = image_name
-        .chars()
-        .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-'));
-    let mut yaml = String::new();
-    if plain {
-        let _ = writeln!(yaml, "image: {image_name}");
-    } else {
-        let _ = writeln!(yaml, "image: \"{image_name}\"");
+        let _ = writeln!(yaml, "mode: trinary");
+        let _ = writeln!(yaml, "resolution: {:?}", geometry.resolution);
+        let _ = writeln!(
+            yaml,
+            "origin: [{:?}, {:?}, 0.0]",
+            geometry.origin_x, geometry.origin_y
+        );
+        let _ = writeln!(yaml, "negate: 0");
+        let _ = writeln!(yaml, "occupied_thresh: {occupied_thresh:?}");
+        let _ = writeln!(yaml, "free_thresh: {free_thresh:?}");
+        Ok(RosMapWriter {
+            pgm,
+            yaml_path: dir.join(format!("{stem}.yaml")),
+            yaml,
+            geometry: *geometry,
+            rows_left: h,
+            pixels,
+            thresh: (occupied_thresh, free_thresh),
+            row: vec![0; w as usize],
+        })
     }
-    let _ = writeln!(yaml, "mode: trinary");
-    let _ = writeln!(yaml, "resolution: {:?}", geometry.resolution);
-    let _ = writeln!(
-        yaml,
-        "origin: [{:?}, {:?}, 0.0]",
-        geometry.origin_x, geometry.origin_y
-    );
-    let _ = writeln!(yaml, "negate: 0");
-    let _ = writeln!(yaml, "occupied_thresh: {occupied_thresh:?}");
-    let _ = writeln!(yaml, "free_thresh: {free_thresh:?}");
-    let yaml_path = dir.join(format!("{stem}.yaml"));
-    super::atomic::write_atomic_bytes(&yaml_path, yaml.as_bytes())
+
+    /// The next row (north first): its probabilities and observed flags.
+    pub fn push_row(&mut self, probability: &[f32], observed: &[f32]) -> Result<()> {
+        let w = self.geometry.width as usize;
+        if self.rows_left == 0 || probability.len() != w || observed.len() != w {
+            return Err(Error::Param(format!(
+                "{}: row of {} values pushed to a {}-column map with {} rows left",
+                self.pgm.path().display(),
+                probability.len(),
+                w,
+                self.rows_left
+            )));
+        }
+        let (px_occupied, px_free, px_unknown) = self.pixels;
+        for ((px, &p), &o) in self.row.iter_mut().zip(probability).zip(observed) {
+            *px = match ros_classify(p, o > 0.0, self.thresh.0, self.thresh.1) {
+                RosCell::Occupied => px_occupied,
+                RosCell::Free => px_free,
+                RosCell::Unknown => px_unknown,
+            };
+        }
+        let path = self.pgm.path().to_path_buf();
+        self.pgm
+            .writer()
+            .write_all(&self.row)
+            .map_err(|e| Error::io(&path, e))?;
+        self.rows_left -= 1;
+        Ok(())
+    }
+
+    /// Commit the image, then write the YAML (so a YAML never points at a missing image).
+    pub fn finish(self) -> Result<()> {
+        if self.rows_left != 0 {
+            return Err(Error::Param(format!(
+                "{}: {} rows missing",
+                self.pgm.path().display(),
+                self.rows_left
+            )));
+        }
+        self.pgm.commit()?;
+        super::atomic::write_atomic_bytes(&self.yaml_path, self.yaml.as_bytes())
+    }
 }
 
 /// One `key: value` line of the map YAML.

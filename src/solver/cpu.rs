@@ -9,11 +9,17 @@ use rayon::prelude::*;
 use super::{GridSystem, SolveOptions, SolveReport, SolverKind};
 
 /// Solve `H x = b` from `x0` (zeros if `None`); returns `x` (row-major, no halo) and a report.
-pub fn solve(sys: &GridSystem, x0: Option<&[f64]>, opts: &SolveOptions) -> (Vec<f64>, SolveReport) {
-    match opts.kind {
+/// Errors only for [`SolverKind::Mg`] on a system that is not positive definite.
+pub fn solve(
+    sys: &GridSystem,
+    x0: Option<&[f64]>,
+    opts: &SolveOptions,
+) -> crate::Result<(Vec<f64>, SolveReport)> {
+    Ok(match opts.kind {
         SolverKind::Sor => sor(sys, x0, opts),
         SolverKind::Cg => cg(sys, x0, opts),
-    }
+        SolverKind::Mg => return super::multigrid::solve(sys, x0, opts),
+    })
 }
 
 fn with_halo(sys: &GridSystem, x0: Option<&[f64]>) -> Vec<f64> {
@@ -192,7 +198,7 @@ mod tests {
                 check_every: 1,
                 ..SolveOptions::default()
             };
-            let (xc, rc) = solve(&sys, None, &opts);
+            let (xc, rc) = solve(&sys, None, &opts).unwrap();
             let (xs, rs) = solve(
                 &sys,
                 None,
@@ -201,7 +207,8 @@ mod tests {
                     omega: 1.5,
                     ..opts
                 },
-            );
+            )
+            .unwrap();
             assert!(
                 rc.converged && rs.converged,
                 "{w}x{h}: cg {rc:?} sor {rs:?}"
@@ -253,7 +260,7 @@ mod tests {
             check_every: 1,
             ..SolveOptions::default()
         };
-        let (_, cg) = solve(&sys, None, &opts);
+        let (_, cg) = solve(&sys, None, &opts).unwrap();
         let (_, gs) = solve(
             &sys,
             None,
@@ -262,7 +269,8 @@ mod tests {
                 omega: 1.0,
                 ..opts
             },
-        );
+        )
+        .unwrap();
         assert!(
             cg.converged && gs.converged,
             "cg {} gs {}",

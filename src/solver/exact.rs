@@ -342,7 +342,11 @@ pub(crate) mod tests {
                 check_every: 1,
                 ..SolveOptions::default()
             };
-            for (kind, omega) in [(SolverKind::Sor, 1.5), (SolverKind::Cg, 1.0)] {
+            for (kind, omega) in [
+                (SolverKind::Sor, 1.5),
+                (SolverKind::Cg, 1.0),
+                (SolverKind::Mg, 1.0),
+            ] {
                 let (x, rep) = solve(
                     &sys,
                     None,
@@ -351,7 +355,8 @@ pub(crate) mod tests {
                         omega,
                         ..opts
                     },
-                );
+                )
+                .unwrap();
                 let rel = rel_residual(&sys, &x);
                 let err = x
                     .iter()

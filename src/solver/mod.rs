@@ -3,13 +3,16 @@
 //! neighbourhood with free boundary. The CPU path ([`cpu`]) runs the `kernels_ref` stencil kernels in
 //! f64; the GPU path (`crate::gpu::mrf`) runs their WGSL twins in f32 over row bands with halos.
 //!
-//! Two solvers: SOR with 4-colour ordering (ω = 1 is Gauss–Seidel; it needs O(D²) sweeps to carry
-//! information across an unobserved hole of diameter D) and conjugate gradients with the Jacobi
-//! preconditioner (O(D) iterations). Work is counted in stencil applications: one sweep = one CG
-//! iteration's matrix-vector product = one pass over the grid.
+//! Three solvers: SOR with 4-colour ordering (ω = 1 is Gauss–Seidel; it needs O(D²) sweeps to carry
+//! information across an unobserved hole of diameter D), conjugate gradients with the Jacobi
+//! preconditioner (O(D) iterations; CPU and GPU), and conjugate gradients preconditioned by a
+//! multigrid V-cycle ([`multigrid`], CPU only; iterations nearly independent of D). Work is counted
+//! in stencil applications: one sweep = one CG iteration's matrix-vector product = one pass over the
+//! grid.
 
 pub mod cpu;
 pub mod exact;
+pub mod multigrid;
 pub mod variance;
 
 use crate::evidence::Backend;
@@ -65,6 +68,8 @@ pub enum SolverKind {
     Sor,
     /// Conjugate gradients, Jacobi-preconditioned.
     Cg,
+    /// Conjugate gradients preconditioned by an aggregation multigrid V-cycle (CPU backend only).
+    Mg,
 }
 
 /// How to solve.
@@ -122,7 +127,7 @@ pub fn solve_on(
     max_tile_cells: Option<u64>,
 ) -> crate::Result<(Vec<f64>, SolveReport)> {
     match backend {
-        Backend::Cpu => Ok(cpu::solve(sys, x0, opts)),
+        Backend::Cpu => cpu::solve(sys, x0, opts),
         Backend::Gpu(g) => crate::gpu::mrf::solve_gpu(g, sys, x0, opts, max_tile_cells),
     }
 }

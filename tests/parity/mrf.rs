@@ -592,7 +592,7 @@ fn mrf_solve_gpu_matches_cpu() {
             check_every: 1,
             ..SolveOptions::default()
         };
-        let (xc, rc) = cpu::solve(&sys, None, &exact);
+        let (xc, rc) = cpu::solve(&sys, None, &exact).unwrap();
         assert!(rc.converged, "{w}×{h}: CPU reference did not converge");
         let scale = max_abs(&xc);
         // Several bands of 2–5 rows (3–5 bands for h > 7), and one band.

@@ -250,7 +250,7 @@ mod tests {
             ..MrfConfig::default()
         };
         let sys = filter_system(&c, &OgmParams::default(), &cfg);
-        let (x, rep) = solve(&sys, None, &cfg.solve);
+        let (x, rep) = solve(&sys, None, &cfg.solve).unwrap();
         let y = 3.0 * logit(0.35);
         assert!(rep.converged, "{rep:?}");
         assert!(
@@ -267,7 +267,7 @@ mod tests {
         }
         let c = counts(9, 7, hits, misses);
         let sys = predict_system(&c, &OgmParams::default(), &cfg);
-        let (x, _) = solve(&sys, None, &cfg.solve);
+        let (x, _) = solve(&sys, None, &cfg.solve).unwrap();
         let mid: Vec<f64> = (0..9).map(|col| x[3 * 9 + col]).collect();
         assert!(
             mid.windows(2).all(|w| w[0] > w[1]),
