@@ -1,6 +1,9 @@
-//! `kernels/mrf_sweep/<n>²/<backend>` and `kernels/mrf_cg/<n>²/<backend>`: the MRF solvers' passes
-//! over an n × n prediction-like system (60 % of cells observed in blobs, the rest λ = 1e-4),
-//! CPU reference (f64, rayon) vs GPU (f32). Throughput is in cell updates (cells × passes).
+//! `kernels/mrf_sweep/<n>²/<backend>`, `kernels/mrf_cg/<n>²/<backend>` and `kernels/mrf_mg/<n>²/cpu`:
+//! the MRF solvers' iterations over an n × n prediction-like system (observed blobs, the rest
+//! λ = 1e-4), CPU reference (f64, rayon) vs GPU (f32). Throughput is in cell updates (cells ×
+//! iterations). The multigrid-preconditioned CG runs on the CPU only; its iteration is a V-cycle
+//! (about 4 fine-grid passes) plus a matrix-vector product, and each call includes building the
+//! hierarchy and factoring the coarsest level.
 //!
 //! The GPU numbers come from `solve_gpu` with a fixed pass budget, so they include uploading the
 //! system, one convergence check and the read-back of `x` — what one solve call costs beyond its passes.
@@ -24,7 +27,11 @@ fn mrf(c: &mut Criterion) {
         let cells = sys.len() as u64;
         // Fewer passes per measurement at 4096² keeps a sample under a few seconds here.
         let passes = if n >= 4096 { 2 } else { 10 };
-        for (name, kind) in [("mrf_sweep", SolverKind::Sor), ("mrf_cg", SolverKind::Cg)] {
+        for (name, kind) in [
+            ("mrf_sweep", SolverKind::Sor),
+            ("mrf_cg", SolverKind::Cg),
+            ("mrf_mg", SolverKind::Mg),
+        ] {
             let mut group = c.benchmark_group(format!("kernels/{name}"));
             group.sample_size(10);
             if crate::smoke() {
@@ -51,6 +58,10 @@ fn mrf(c: &mut Criterion) {
                     std::hint::black_box(cpu::solve(&sys, None, &opts).expect("cpu solve"))
                 });
             });
+            if kind == SolverKind::Mg {
+                group.finish();
+                continue;
+            }
             group.bench_function(BenchmarkId::new(&id, "gpu"), |bch| {
                 bch.iter_custom(|iters| {
                     let t = Instant::now();

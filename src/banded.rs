@@ -199,6 +199,14 @@ pub fn run_banded(
                     .into(),
             ));
         }
+        StaticMethod::Grf => {
+            return Err(Error::Param(
+                "grf does not run in bands yet (--band-rows, or grids over 64 Mi cells); it \
+                 already works in local maps: use --query-resolution for a fine map from a \
+                 coarser evidence grid"
+                    .into(),
+            ));
+        }
     };
     let mut rep = BandedReport {
         halo_rows: halo,

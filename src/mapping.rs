@@ -9,6 +9,7 @@ use crate::error::{Error, Result};
 use crate::evidence::{self, AccumulateReport, Accumulator, Backend, Counts, SensorConfig, Survey};
 use crate::grid::{GridGeometry, LayerSet};
 use crate::log::ReadOptions;
+use crate::methods::static_map::grf::{self, GrfConfig, GrfReport};
 use crate::methods::static_map::mrf::{self, MrfConfig};
 use crate::methods::static_map::{StaticMethod, ogm};
 use crate::output;
@@ -40,6 +41,8 @@ pub struct StaticConfig {
     pub ogm: ogm::OgmParams,
     /// Parameters of `mrf-filter` and `mrf-predict`.
     pub mrf: MrfConfig,
+    /// Parameters of `grf`.
+    pub grf: GrfConfig,
 }
 
 impl StaticConfig {
@@ -57,6 +60,7 @@ impl StaticConfig {
             max_tile_cells: None,
             ogm: ogm::OgmParams::default(),
             mrf: MrfConfig::default(),
+            grf: GrfConfig::default(),
         }
     }
 }
@@ -95,8 +99,8 @@ pub struct StaticRun {
     pub backend: &'static str,
     /// Adapter or CPU description.
     pub device: String,
-    /// The solver's report (MRF methods).
-    pub solve: Option<SolveReport>,
+    /// What the method did (solver report of the MRF methods, the GRF's counts).
+    pub method_report: MethodReport,
 }
 
 /// Fit a grid to survey bounds (plus margin) or use explicit bounds.
@@ -183,7 +187,7 @@ pub fn run_static_surveyed(
     timings.traverse_s = accumulate.traverse_s + t.elapsed().as_secs_f64();
 
     let t = Instant::now();
-    let (layers, solve) = apply_method(cfg.method, &counts, cfg, backend)?;
+    let (layers, method_report) = apply_method(cfg.method, &counts, cfg, backend)?;
     timings.method_s = t.elapsed().as_secs_f64();
     Ok(StaticRun {
         layers,
@@ -193,12 +197,21 @@ pub fn run_static_surveyed(
         timings,
         backend: backend.name(),
         device: backend.device_name(),
-        solve,
+        method_report,
     })
 }
 
 /// Grids up to this many cells get the exact variance of `mrf-predict` (about 0.5 s at 40 000).
 pub const VARIANCE_EXACT_CELLS: usize = 40_000;
+
+/// What a method reports besides its layers (`report.json`: `solver`, `grf`).
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct MethodReport {
+    /// The MRF methods' solver report.
+    pub solve: Option<SolveReport>,
+    /// The GRF method's counts and timings.
+    pub grf: Option<GrfReport>,
+}
 
 /// Run `method` on evidence `counts`: the method step of a static run, shared by `map static` and
 /// `demo` (which maps one simulation with every method from the same counts).
@@ -207,9 +220,26 @@ pub fn apply_method(
     counts: &Counts,
     cfg: &StaticConfig,
     backend: Backend,
-) -> Result<(LayerSet, Option<SolveReport>)> {
+) -> Result<(LayerSet, MethodReport)> {
     Ok(match method {
-        StaticMethod::Ogm => (ogm::ogm(counts, &cfg.ogm)?, None),
+        StaticMethod::Ogm => (ogm::ogm(counts, &cfg.ogm)?, MethodReport::default()),
+        StaticMethod::Grf => {
+            cfg.ogm.validate()?;
+            let (layers, rep) = grf::grf(
+                counts,
+                &cfg.ogm,
+                &cfg.grf,
+                backend,
+                &indicatif::ProgressBar::hidden(),
+            )?;
+            (
+                layers,
+                MethodReport {
+                    solve: None,
+                    grf: Some(rep),
+                },
+            )
+        }
         StaticMethod::MrfFilter | StaticMethod::MrfPredict => {
             cfg.ogm.validate()?;
             cfg.mrf.validate()?;
@@ -232,7 +262,13 @@ pub fn apply_method(
             } else {
                 None
             };
-            (mrf::layers(counts, &x, variance.as_deref()), Some(report))
+            (
+                mrf::layers(counts, &x, variance.as_deref()),
+                MethodReport {
+                    solve: Some(report),
+                    grf: None,
+                },
+            )
         }
     })
 }
@@ -308,7 +344,8 @@ pub fn write_static_outputs(
         "cell_visits": run.counts.hits.iter().map(|&v| v as u64).sum::<u64>() + run.counts.misses.iter().map(|&v| v as u64).sum::<u64>(),
         "backend": { "used": run.backend, "device": run.device, "tiles": run.accumulate.tiles },
         "timings_s": run.timings,
-        "solver": run.solve,
+        "solver": run.method_report.solve,
+        "grf": run.method_report.grf,
         "extra": extra,
     });
     output::report::write_json(&dir.join("report.json"), &report)

@@ -38,8 +38,8 @@ fn score_all() -> Vec<(StaticMethod, Scored)> {
         let mut c = cfg.clone();
         c.method = method;
         c.mrf = MrfConfig::for_method(method);
-        let (layers, solve) = apply_method(method, &run.counts, &c, Backend::Cpu).unwrap();
-        if let Some(s) = &solve {
+        let (layers, report) = apply_method(method, &run.counts, &c, Backend::Cpu).unwrap();
+        if let Some(s) = &report.solve {
             assert!(s.converged, "{method:?}: solver did not converge: {s:?}");
         }
         let m = eval::eval_truth(
@@ -123,7 +123,7 @@ fn mrf_solvers_match_the_exact_solution_on_a_real_map() {
             "{name}: exact solve"
         );
         let scale = x_exact.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-        for kind in [SolverKind::Cg, SolverKind::Sor] {
+        for kind in [SolverKind::Cg, SolverKind::Sor, SolverKind::Mg] {
             let opts = SolveOptions {
                 kind,
                 omega: 1.8,
@@ -196,6 +196,15 @@ fn mrf_gpu_solver_matches_the_exact_solution_on_a_real_map_across_tiles() {
             "{kind:?}: residual {rel:.2e}, max error {err:.2e} ({rep:?})"
         );
     }
+    let mg = SolveOptions {
+        kind: SolverKind::Mg,
+        ..SolveOptions::default()
+    };
+    let err = solve_on(gpu, &sys, None, &mg, tile).unwrap_err();
+    assert!(
+        err.to_string().contains("CPU backend only"),
+        "multigrid on the GPU is refused with a message: {err}"
+    );
 }
 
 /// Whole-grid and banded runs of `method` on the Intel log at 0.1 m: `(whole layers, banded layers

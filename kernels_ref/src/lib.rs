@@ -10,6 +10,7 @@
 
 pub mod beam_evidence;
 pub mod beams;
+pub mod grf_update;
 pub mod mrf_apply;
 pub mod mrf_cg_direction;
 pub mod mrf_cg_scalars;
@@ -22,6 +23,7 @@ pub mod rng;
 pub mod types;
 
 pub use beam_evidence::{beam_evidence, traverse};
+pub use grf_update::grf_update;
 pub use mrf_apply::mrf_apply;
 pub use mrf_cg_direction::mrf_cg_direction;
 pub use mrf_cg_scalars::mrf_cg_scalars;

@@ -93,3 +93,61 @@ pub struct MrfParams {
     /// Weight of diagonal pairs (0: first-order neighbourhood).
     pub w_diag: f32,
 }
+
+/// Covariance functions of the GRF method (ALGORITHMS.md E.1), `d` in cells, `ℓ` in cells.
+/// The codes are shared with `shaders/shared/grf.wgsl`.
+pub mod grf_kernel {
+    /// Squared exponential `s_f² exp(−d²/(2ℓ²))` (default).
+    pub const SE: u32 = 0;
+    /// Ornstein–Uhlenbeck `s_f² exp(−d/ℓ)`.
+    pub const OU: u32 = 1;
+    /// Triangle of the Euclidean distance `s_f² (1 − d/ℓ)₊`: positive definite in 1-D only.
+    pub const TRIANGLE: u32 = 2;
+    /// Tensor-product triangle `s_f² (1 − |dx|/ℓ)₊ (1 − |dy|/ℓ)₊`: compact and valid in 2-D.
+    pub const TENSOR_TRIANGLE: u32 = 3;
+    /// Wendland `s_f² (1 − d/ℓ)₊⁴ (4d/ℓ + 1)`: compact and valid in 2-D (and 3-D).
+    pub const WENDLAND: u32 = 4;
+}
+
+/// Per-dispatch parameters of `grf_update`. Keep in sync with `struct GrfParams` in
+/// `shaders/shared/grf.wgsl` (32 bytes).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct GrfParams {
+    /// Local maps (tiles) in this dispatch.
+    pub n_tiles: u32,
+    /// Covariance function, one of [`grf_kernel`].
+    pub kernel: u32,
+    /// Length-scale ℓ, in evidence cells.
+    pub ell: f32,
+    /// Signal variance `s_f²`.
+    pub sf2: f32,
+    /// Prior mean μ₀ (log odds).
+    pub mu0: f32,
+    /// Padding.
+    pub pad0: u32,
+    /// Padding.
+    pub pad1: u32,
+    /// Padding.
+    pub pad2: u32,
+}
+
+/// One local map of `grf_update`. Keep in sync with `struct GrfTile` in `shaders/shared/grf.wgsl`
+/// (16 bytes).
+///
+/// The tile's points are `points[point0 .. point0 + n_points]`: first its `n_train` training points
+/// (observed cells; their observations are `obs[point0 ..]`), then its test points (where the map is
+/// queried). The recursion's working rows live in `scratch[scratch0 .. scratch0 + n_train·n_points]`;
+/// test point `t` writes `mean[point0 + n_train + t]`, `var[...]` (the training slots are unused).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct GrfTile {
+    /// First point (and observation) of the tile.
+    pub point0: u32,
+    /// Training points (observations), first in the tile's points.
+    pub n_train: u32,
+    /// All points: training then test.
+    pub n_points: u32,
+    /// First scratch value of the tile.
+    pub scratch0: u32,
+}

@@ -11,6 +11,7 @@ use super::{
     SimStaticArgs, SimulateCommand,
 };
 use crate::banded;
+use crate::methods::static_map::grf::{self, GrfConfig};
 use crate::evidence::{Backend, BackendChoice, NoReturn, SensorConfig};
 use crate::log::ReadOptions;
 use crate::mapping::{
@@ -119,6 +120,17 @@ fn static_config(input: PathBuf, method: StaticMethod, e: &EvidenceArgs) -> Resu
         holdout_every: e.holdout,
         max_tile_cells: e.max_tile_cells,
         mrf: e.mrf.config(method),
+        grf: GrfConfig {
+            kernel: e.grf.kernel,
+            ell: e.grf.ell,
+            sf2: e.grf.sf2,
+            sigma2: e.mrf.sigma2,
+            noise: e.mrf.noise,
+            tile: e.grf.grf_tile,
+            margin_factor: e.grf.grf_margin,
+            refine: grf::refine_for(e.resolution, e.grf.query_resolution)?,
+            ..GrfConfig::default()
+        },
         ogm: OgmParams {
             p_occ: e.p_occ,
             p_free: e.p_free,
@@ -135,7 +147,7 @@ fn map_static(a: MapStaticArgs) -> Result<()> {
     let (survey, survey_s) = survey_for(&cfg).with_context(context)?;
     let geometry = geometry_for(&cfg, &survey).with_context(context)?;
     let band_rows = a.band_rows.or_else(|| {
-        (geometry.len() > banded::BANDED_ABOVE_CELLS && cfg.method != StaticMethod::MrfPredict)
+        (geometry.len() > banded::BANDED_ABOVE_CELLS && cfg.method.bands())
             .then(|| (banded::AUTO_BAND_CELLS / geometry.width as usize).max(1) as u32)
     });
     if let Some(rows) = band_rows {
@@ -403,10 +415,10 @@ fn demo(a: DemoArgs) -> Result<()> {
         mcfg.method = method;
         let t = Instant::now();
         mcfg.mrf = crate::methods::static_map::mrf::MrfConfig::for_method(method);
-        let (layers, solve) = crate::mapping::apply_method(method, &run.counts, &mcfg, backend)?;
+        let (layers, report) = crate::mapping::apply_method(method, &run.counts, &mcfg, backend)?;
         r.timings.method_s = t.elapsed().as_secs_f64();
         r.layers = layers;
-        r.solve = solve;
+        r.method_report = report;
         let p = r
             .layers
             .get("probability")

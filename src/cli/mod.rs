@@ -9,6 +9,7 @@ use clap::{Args, Parser, Subcommand};
 
 use crate::evidence::BackendChoice;
 use crate::methods::static_map::StaticMethod;
+use crate::methods::static_map::grf::GrfKernel;
 use crate::methods::static_map::mrf::{MrfConfig, NoiseModel};
 use crate::solver::{SolveOptions, SolverKind};
 
@@ -107,9 +108,39 @@ pub struct EvidenceArgs {
     /// No progress bar, no summary.
     #[arg(long, short)]
     pub quiet: bool,
-    /// MRF parameters (mrf-filter, mrf-predict).
+    /// MRF parameters (mrf-filter, mrf-predict; --sigma2 and --noise also for grf).
     #[command(flatten)]
     pub mrf: MrfArgs,
+    /// GRF parameters.
+    #[command(flatten)]
+    pub grf: GrfArgs,
+}
+
+/// Parameters of the GRF method (ALGORITHMS.md §E); `--sigma2` and `--noise` are shared with the MRF
+/// methods.
+#[derive(Debug, Clone, Args)]
+pub struct GrfArgs {
+    /// GRF covariance function (wendland and tensor-triangle are the compact kernels valid in 2-D;
+    /// triangle is not positive definite in 2-D).
+    #[arg(long, value_enum, default_value_t = GrfKernel::Se)]
+    pub kernel: GrfKernel,
+    /// GRF length-scale ℓ in metres (default: two cells).
+    #[arg(long)]
+    pub ell: Option<f64>,
+    /// GRF signal variance s_f² (default: max(1, variance of the observations)).
+    #[arg(long)]
+    pub sf2: Option<f64>,
+    /// GRF output resolution in metres: the evidence resolution divided by a whole number (e.g.
+    /// 0.01 from 0.05 m evidence). Default: the evidence resolution.
+    #[arg(long)]
+    pub query_resolution: Option<f64>,
+    /// Core side of a GRF local map, in evidence cells.
+    #[arg(long, default_value_t = 16)]
+    pub grf_tile: u32,
+    /// GRF margin factor c: training points within c·ℓ of a local map's core (default: 3 SE, 5 OU,
+    /// 1 compact kernels).
+    #[arg(long)]
+    pub grf_margin: Option<f64>,
 }
 
 /// Parameters of the MRF methods (ALGORITHMS.md §C–§D).

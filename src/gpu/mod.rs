@@ -5,6 +5,7 @@
 //! the pinned wgpu (30) touches few lines.
 
 pub mod evidence;
+pub mod grf;
 pub mod kernels;
 pub mod mrf;
 pub mod readback;

@@ -1,6 +1,7 @@
 //! Static-environment methods. `ogm` is the classical baseline; `mrf-filter`, `mrf-predict` and `grf`
 //! (ALGORITHMS.md §C–§E) plug in here with the same input (counts) and output (layers).
 
+pub mod grf;
 pub mod mrf;
 pub mod ogm;
 
@@ -14,6 +15,8 @@ pub enum StaticMethod {
     MrfFilter,
     /// MRF-based prediction of observed and unobserved cells (§D, Algorithm 2).
     MrfPredict,
+    /// GRF (Gaussian-process) prediction on local maps by the recursive update (§E, Algorithm 3).
+    Grf,
 }
 
 impl StaticMethod {
@@ -23,12 +26,18 @@ impl StaticMethod {
         !matches!(self, StaticMethod::Ogm)
     }
 
+    /// Can the method run in row bands (`crate::banded`)? Per-cell and short-range methods only.
+    pub fn bands(&self) -> bool {
+        matches!(self, StaticMethod::Ogm | StaticMethod::MrfFilter)
+    }
+
     /// The CLI spelling.
     pub fn name(&self) -> &'static str {
         match self {
             StaticMethod::Ogm => "ogm",
             StaticMethod::MrfFilter => "mrf-filter",
             StaticMethod::MrfPredict => "mrf-predict",
+            StaticMethod::Grf => "grf",
         }
     }
 }

@@ -1,0 +1,506 @@
+//! `grf` (ALGORITHMS.md §E, the thesis's Algorithm 3): the log-odds field as a Gaussian random field,
+//! observed at the observed cells with independent noise, predicted on local maps by the recursive
+//! inversion-free update (`grf_update`, E.3) — at the evidence resolution or finer.
+//!
+//! Choices where the spec is open:
+//! * Observations: the per-cell log-odds observation of §B and its noise (`--noise summed`: `y_i`
+//!   with σ²; `averaged`: `y_i/n_i` with σ²/n_i) — the same data the MRF methods see. Every observed
+//!   cell is one (fused) observation at its centre.
+//! * Local maps (E.4): cores of `tile × tile` evidence cells; training points are the observed cells
+//!   of the core dilated by `margin = ceil(c·ℓ/r)` cells (`c` = 3 SE, 5 OU, 1 for the compact
+//!   kernels, whose support then ends inside the margin: the tiling is exact). Test points are the
+//!   core's cells split `ρ × ρ` (`--query-resolution r/ρ`). A local map with more than
+//!   [`MAX_TRAIN`] observed cells keeps the ones nearest the core (counted in the report).
+//! * `s_f² = max(1, var(y))` over observed cells unless `--sf2`; μ₀ = 0 (p = 0.5); ℓ = 2r.
+//! * Tiles are processed one row of tiles at a time, so memory stays at one row of local maps.
+
+use faer::linalg::solvers::Solve as _;
+use faer::{Mat, Side};
+use kernels_ref::types::{GrfParams, GrfTile, grf_kernel};
+use rayon::prelude::*;
+
+use crate::error::{Error, Result};
+use crate::evidence::{Backend, Counts};
+use crate::grid::{GridGeometry, LayerSet};
+use crate::methods::static_map::mrf::{NoiseModel, observations};
+use crate::methods::static_map::ogm::{OgmParams, sigmoid};
+
+/// Most training points of one local map (the GPU kernel's workgroup staging array).
+pub const MAX_TRAIN: u32 = crate::gpu::grf::GRF_MAX_TRAIN;
+
+/// Covariance function (ALGORITHMS.md E.1).
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum GrfKernel {
+    /// Squared exponential `s_f² exp(−d²/2ℓ²)`.
+    Se,
+    /// Ornstein–Uhlenbeck `s_f² exp(−d/ℓ)`.
+    Ou,
+    /// Euclidean triangle `s_f² (1 − d/ℓ)₊`: NOT positive definite in 2-D (variances may go
+    /// negative; they are clamped at 0). Offered to reproduce the thesis; prefer `wendland`.
+    Triangle,
+    /// Tensor-product triangle `s_f² (1 − |dx|/ℓ)₊ (1 − |dy|/ℓ)₊`: compact, valid in 2-D.
+    TensorTriangle,
+    /// Wendland `s_f² (1 − d/ℓ)₊⁴ (4d/ℓ + 1)`: compact, valid in 2-D (the default compact kernel).
+    Wendland,
+}
+
+impl GrfKernel {
+    /// The code of `kernels_ref::types::grf_kernel`.
+    pub fn code(self) -> u32 {
+        match self {
+            GrfKernel::Se => grf_kernel::SE,
+            GrfKernel::Ou => grf_kernel::OU,
+            GrfKernel::Triangle => grf_kernel::TRIANGLE,
+            GrfKernel::TensorTriangle => grf_kernel::TENSOR_TRIANGLE,
+            GrfKernel::Wendland => grf_kernel::WENDLAND,
+        }
+    }
+
+    /// Margin factor `c` of E.4: training points beyond `c·ℓ` contribute (almost) nothing.
+    pub fn margin_factor(self) -> f64 {
+        match self {
+            GrfKernel::Se => 3.0,
+            GrfKernel::Ou => 5.0,
+            _ => 1.0,
+        }
+    }
+}
+
+/// Parameters of `grf`.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct GrfConfig {
+    /// Covariance function.
+    pub kernel: GrfKernel,
+    /// Length-scale ℓ in metres (`None`: two evidence cells).
+    pub ell: Option<f64>,
+    /// Signal variance `s_f²` (`None`: max(1, var(y)) over observed cells).
+    pub sf2: Option<f64>,
+    /// Observation noise variance σ².
+    pub sigma2: f64,
+    /// Observation noise model (as for the MRF methods).
+    pub noise: NoiseModel,
+    /// Prior mean μ₀ (log odds).
+    pub mu0: f64,
+    /// Core side of a local map, evidence cells.
+    pub tile: u32,
+    /// Margin factor `c` (`None`: the kernel's, see [`GrfKernel::margin_factor`]).
+    pub margin_factor: Option<f64>,
+    /// Test points per evidence cell side ρ (the query resolution is `r/ρ`).
+    pub refine: u32,
+}
+
+impl Default for GrfConfig {
+    fn default() -> Self {
+        GrfConfig {
+            kernel: GrfKernel::Se,
+            ell: None,
+            sf2: None,
+            sigma2: 1.0,
+            noise: NoiseModel::Summed,
+            mu0: 0.0,
+            tile: 16,
+            margin_factor: None,
+            refine: 1,
+        }
+    }
+}
+
+impl GrfConfig {
+    /// Reject parameters outside their domain.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::Param(m));
+        let pos = |v: Option<f64>| v.is_none_or(|v| v.is_finite() && v > 0.0);
+        if !pos(self.ell) || !pos(self.sf2) || !pos(Some(self.sigma2)) {
+            return bad(format!(
+                "--ell, --sf2 and --sigma2 must be positive, got {:?}, {:?}, {}",
+                self.ell, self.sf2, self.sigma2
+            ));
+        }
+        if !self.mu0.is_finite() || !self.margin_factor.is_none_or(|c| c.is_finite() && c >= 0.0)
+        {
+            return bad("μ₀ and the margin factor must be finite (margin ≥ 0)".into());
+        }
+        if !(1..=4096).contains(&self.tile) || !(1..=64).contains(&self.refine) {
+            return bad(format!(
+                "--grf-tile must be 1..=4096 and the refinement 1..=64, got {} and {}",
+                self.tile, self.refine
+            ));
+        }
+        Ok(())
+    }
+
+    /// Margin in evidence cells.
+    pub fn margin_cells(&self, resolution: f64) -> u32 {
+        let c = self
+            .margin_factor
+            .unwrap_or_else(|| self.kernel.margin_factor());
+        (c * self.ell_cells(resolution)).ceil() as u32
+    }
+
+    /// ℓ in evidence cells.
+    pub fn ell_cells(&self, resolution: f64) -> f64 {
+        self.ell.map_or(2.0, |l| l / resolution)
+    }
+}
+
+/// The refinement ρ for a query resolution: `r/q` must be a whole number (within 1e-6).
+pub fn refine_for(resolution: f64, query_resolution: Option<f64>) -> Result<u32> {
+    let Some(q) = query_resolution else {
+        return Ok(1);
+    };
+    let rho = resolution / q;
+    if !(q.is_finite() && q > 0.0) || rho < 1.0 - 1e-9 || (rho - rho.round()).abs() > 1e-6 * rho {
+        return Err(Error::Param(format!(
+            "--query-resolution {q} must divide the evidence resolution {resolution} a whole number of times"
+        )));
+    }
+    Ok(rho.round() as u32)
+}
+
+/// What a `grf` run did.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct GrfReport {
+    /// Local maps.
+    pub tiles: usize,
+    /// Local maps that had more than [`MAX_TRAIN`] observed cells (the farthest were left out).
+    pub tiles_truncated: usize,
+    /// Training points over all local maps (observations conditioned on).
+    pub observations: u64,
+    /// Rank-1 updates × points touched: `Σ_tiles Σ_k (M − k)·|P|`, the recursion's element updates.
+    pub element_updates: f64,
+    /// Floating-point operations of the recursion (≈ 2 per element update, + 4 per point and step).
+    pub flops: f64,
+    /// Seconds in the update kernel.
+    pub kernel_s: f64,
+    /// Margin, evidence cells.
+    pub margin_cells: u32,
+    /// ℓ, evidence cells.
+    pub ell_cells: f64,
+    /// `s_f²` used.
+    pub sf2: f64,
+    /// ρ.
+    pub refine: u32,
+}
+
+/// The local maps of one row of tiles: kernel inputs.
+struct TileBatch {
+    tiles: Vec<GrfTile>,
+    points: Vec<[f32; 2]>,
+    obs: Vec<[f32; 2]>,
+    /// Per tile: the core's first evidence column and row, and its size.
+    cores: Vec<(u32, u32, u32, u32)>,
+}
+
+/// Run `grf` on evidence `counts`: layers `probability`, `logodds`, `variance` on the query grid
+/// (evidence grid refined `cfg.refine` times), plus `hits`, `misses`, `observed` of the evidence
+/// cell each query cell lies in.
+pub fn grf(
+    counts: &Counts,
+    ogm: &OgmParams,
+    cfg: &GrfConfig,
+    backend: Backend,
+    progress: &indicatif::ProgressBar,
+) -> Result<(LayerSet, GrfReport)> {
+    cfg.validate()?;
+    let g = counts.geometry;
+    let (y, n) = observations(counts, ogm);
+    let data: Vec<Option<(f64, f64)>> = y
+        .iter()
+        .zip(&n)
+        .map(|(&y, &n)| match (n, cfg.noise) {
+            (0, _) => None,
+            (_, NoiseModel::Summed) => Some((y, cfg.sigma2)),
+            (n, NoiseModel::Averaged) => Some((y / n as f64, cfg.sigma2 / n as f64)),
+        })
+        .collect();
+    let sf2 = cfg.sf2.unwrap_or_else(|| {
+        let vals: Vec<f64> = data.iter().flatten().map(|d| d.0).collect();
+        let mean = vals.iter().sum::<f64>() / vals.len().max(1) as f64;
+        let var = vals.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / vals.len().max(1) as f64;
+        var.max(1.0)
+    });
+    let rho = cfg.refine;
+    let margin = cfg.margin_cells(g.resolution);
+    let ell = cfg.ell_cells(g.resolution);
+    let params = GrfParams {
+        n_tiles: 0,
+        kernel: cfg.kernel.code(),
+        ell: ell as f32,
+        sf2: sf2 as f32,
+        mu0: cfg.mu0 as f32,
+        ..GrfParams::default()
+    };
+    let q = GridGeometry {
+        resolution: g.resolution / rho as f64,
+        width: g.width.checked_mul(rho).ok_or_else(too_big)?,
+        height: g.height.checked_mul(rho).ok_or_else(too_big)?,
+        ..g
+    };
+    GridGeometry::new(q.origin_x, q.origin_y, q.resolution, q.width, q.height)?;
+    let mut mean_q = vec![0.0f32; q.len()];
+    let mut var_q = vec![0.0f32; q.len()];
+    let mut rep = GrfReport {
+        margin_cells: margin,
+        ell_cells: ell,
+        sf2,
+        refine: rho,
+        ..GrfReport::default()
+    };
+    let t = cfg.tile;
+    let tile_rows = g.height.div_ceil(t);
+    progress.set_length(tile_rows as u64);
+    for tr in 0..tile_rows {
+        let batch = tile_row(&g, &data, cfg, tr, margin, &mut rep);
+        let mut mean = vec![0.0f32; batch.points.len()];
+        let mut var = vec![0.0f32; batch.points.len()];
+        let p = GrfParams {
+            n_tiles: batch.tiles.len() as u32,
+            ..params
+        };
+        let clock = std::time::Instant::now();
+        match backend {
+            Backend::Cpu => {
+                kernels_ref::grf_update(&p, &batch.tiles, &batch.points, &batch.obs, &mut mean, &mut var)
+            }
+            Backend::Gpu(gpu) => crate::gpu::grf::grf_update_gpu(
+                gpu,
+                &p,
+                &batch.tiles,
+                &batch.points,
+                &batch.obs,
+                &mut mean,
+                &mut var,
+            )?,
+        }
+        rep.kernel_s += clock.elapsed().as_secs_f64();
+        // Scatter the test points (core cells × ρ², row-major over the core's query cells).
+        for (tile, &(c0, r0, cw, ch)) in batch.tiles.iter().zip(&batch.cores) {
+            let first = (tile.point0 + tile.n_train) as usize;
+            let qw = (cw * rho) as usize;
+            for (k, (m, v)) in mean[first..first + (cw * ch * rho * rho) as usize]
+                .iter()
+                .zip(&var[first..])
+                .enumerate()
+            {
+                let (qr, qc) = (k / qw, k % qw);
+                let ix = (r0 * rho) as usize * q.width as usize
+                    + qr * q.width as usize
+                    + (c0 * rho) as usize
+                    + qc;
+                mean_q[ix] = *m;
+                var_q[ix] = *v;
+            }
+        }
+        progress.inc(1);
+    }
+    let parent = |i: usize| {
+        let (qr, qc) = (i / q.width as usize, i % q.width as usize);
+        (qr / rho as usize) * g.width as usize + qc / rho as usize
+    };
+    let mut set = LayerSet::new(q);
+    set.push(
+        "probability",
+        mean_q.par_iter().map(|&m| sigmoid(m as f64) as f32).collect(),
+    );
+    set.push("logodds", mean_q);
+    set.push("variance", var_q);
+    let up = |src: &[u32]| -> Vec<f32> { (0..q.len()).into_par_iter().map(|i| src[parent(i)] as f32).collect() };
+    set.push("hits", up(&counts.hits));
+    set.push("misses", up(&counts.misses));
+    let observed: Vec<u32> = n.iter().map(|&n| (n > 0) as u32).collect();
+    set.push("observed", up(&observed));
+    Ok((set, rep))
+}
+
+fn too_big() -> Error {
+    Error::Grid("the refined query grid is larger than 2³² cells a side".into())
+}
+
+/// Build the local maps of tile row `tr`.
+fn tile_row(
+    g: &GridGeometry,
+    data: &[Option<(f64, f64)>],
+    cfg: &GrfConfig,
+    tr: u32,
+    margin: u32,
+    rep: &mut GrfReport,
+) -> TileBatch {
+    let (t, rho) = (cfg.tile, cfg.refine);
+    let mut b = TileBatch {
+        tiles: Vec::new(),
+        points: Vec::new(),
+        obs: Vec::new(),
+        cores: Vec::new(),
+    };
+    let r0 = tr * t;
+    let ch = t.min(g.height - r0);
+    for c0 in (0..g.width).step_by(t as usize) {
+        let cw = t.min(g.width - c0);
+        // Training points: observed cells of the dilated core, nearest the core's centre first.
+        let (rlo, rhi) = (r0.saturating_sub(margin), (r0 + ch + margin).min(g.height));
+        let (clo, chi) = (c0.saturating_sub(margin), (c0 + cw + margin).min(g.width));
+        let (cx, cy) = (cw as f32 / 2.0, ch as f32 / 2.0);
+        let mut train: Vec<([f32; 2], [f32; 2])> = Vec::new();
+        for r in rlo..rhi {
+            for c in clo..chi {
+                if let Some((y, s2)) = data[(r * g.width + c) as usize] {
+                    let s = [c as f32 - c0 as f32 + 0.5, r as f32 - r0 as f32 + 0.5];
+                    train.push((s, [y as f32, s2 as f32]));
+                }
+            }
+        }
+        if train.len() > MAX_TRAIN as usize {
+            let d = |s: &[f32; 2]| (s[0] - cx).powi(2) + (s[1] - cy).powi(2);
+            train.sort_by(|a, b| d(&a.0).total_cmp(&d(&b.0)));
+            train.truncate(MAX_TRAIN as usize);
+            rep.tiles_truncated += 1;
+        }
+        let point0 = b.points.len() as u32;
+        let m = train.len() as u32;
+        for (s, o) in &train {
+            b.points.push(*s);
+            b.obs.push(*o);
+        }
+        // Test points: the core's query cells, row-major, at their centres.
+        for qr in 0..ch * rho {
+            for qc in 0..cw * rho {
+                b.points.push([
+                    (qc as f32 + 0.5) / rho as f32,
+                    (qr as f32 + 0.5) / rho as f32,
+                ]);
+                b.obs.push([0.0, 0.0]);
+            }
+        }
+        let n = b.points.len() as u32 - point0;
+        b.tiles.push(GrfTile {
+            point0,
+            n_train: m,
+            n_points: n,
+            scratch0: 0,
+        });
+        b.cores.push((c0, r0, cw, ch));
+        rep.tiles += 1;
+        rep.observations += m as u64;
+        let (m, n) = (m as f64, n as f64);
+        rep.element_updates += m * (m - 1.0) / 2.0 * n;
+        rep.flops += m * (m - 1.0) * n + 4.0 * m * n;
+    }
+    b
+}
+
+/// The standard (batch) GP posterior of E.2 at `test` given `train` observations `(y, σ²)`, by a
+/// dense Cholesky factorisation (faer): the oracle of the recursion. `O(M³)`.
+pub fn batch_posterior(
+    p: &GrfParams,
+    train: &[[f32; 2]],
+    obs: &[[f32; 2]],
+    test: &[[f32; 2]],
+) -> Result<(Vec<f64>, Vec<f64>)> {
+    use kernels_ref::grf_update::grf_covariance;
+    let (m, t) = (train.len(), test.len());
+    let mu0 = p.mu0 as f64;
+    if m == 0 {
+        return Ok((
+            vec![mu0; t],
+            test.iter().map(|&s| grf_covariance(p, s, s)).collect(),
+        ));
+    }
+    let k = Mat::<f64>::from_fn(m, m, |i, j| {
+        grf_covariance(p, train[i], train[j]) + if i == j { obs[i][1] as f64 } else { 0.0 }
+    });
+    let llt = k
+        .llt(Side::Lower)
+        .map_err(|e| Error::Param(format!("batch GP: K + Σ is not positive definite ({e:?})")))?;
+    let ks = Mat::<f64>::from_fn(m, t, |i, j| grf_covariance(p, train[i], test[j]));
+    let resid = Mat::<f64>::from_fn(m, 1, |i, _| obs[i][0] as f64 - mu0);
+    let alpha = llt.solve(&resid);
+    let w = llt.solve(&ks);
+    let mean = (0..t)
+        .map(|j| mu0 + (0..m).map(|i| ks[(i, j)] * alpha[(i, 0)]).sum::<f64>())
+        .collect();
+    let var = (0..t)
+        .map(|j| {
+            grf_covariance(p, test[j], test[j])
+                - (0..m).map(|i| ks[(i, j)] * w[(i, j)]).sum::<f64>()
+        })
+        .collect();
+    Ok((mean, var))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use kernels_ref::grf_update::grf_update_main;
+    use kernels_ref::rng::SplitMix64;
+
+    /// A random local map: `m` training points with observations, `t` test points, in a 12-cell box.
+    pub(crate) fn random_tile(m: usize, t: usize, seed: u64) -> (Vec<[f32; 2]>, Vec<[f32; 2]>) {
+        let mut rng = SplitMix64::new(seed);
+        let mut pts = Vec::new();
+        let mut obs = Vec::new();
+        for i in 0..m + t {
+            pts.push([rng.range(0.0, 12.0) as f32, rng.range(0.0, 12.0) as f32]);
+            obs.push(if i < m {
+                [rng.range(-4.0, 4.0) as f32, rng.range(0.2, 2.0) as f32]
+            } else {
+                [0.0, 0.0]
+            });
+        }
+        (pts, obs)
+    }
+
+    #[test]
+    fn recursion_equals_the_batch_posterior() {
+        for (kernel, ell) in [
+            (grf_kernel::SE, 2.0),
+            (grf_kernel::OU, 3.0),
+            (grf_kernel::TENSOR_TRIANGLE, 4.0),
+            (grf_kernel::WENDLAND, 5.0),
+        ] {
+            for (m, t, seed) in [(0, 5, 1), (1, 3, 2), (37, 50, 3), (150, 77, 4)] {
+                let p = GrfParams {
+                    n_tiles: 1,
+                    kernel,
+                    ell,
+                    sf2: 2.5,
+                    mu0: -0.5,
+                    ..GrfParams::default()
+                };
+                let (pts, obs) = random_tile(m, t, seed);
+                let tile = GrfTile {
+                    point0: 0,
+                    n_train: m as u32,
+                    n_points: (m + t) as u32,
+                    scratch0: 0,
+                };
+                let (mr, vr) = grf_update_main(&p, &tile, &pts, &obs);
+                let (mb, vb) = batch_posterior(&p, &pts[..m], &obs[..m], &pts[m..]).unwrap();
+                for j in 0..t {
+                    let em = (mr[j] - mb[j]).abs() / (1.0 + mb[j].abs());
+                    let ev = (vr[j] - vb[j]).abs() / 2.5;
+                    assert!(
+                        em < 1e-9 && ev < 1e-9,
+                        "kernel {kernel}, M={m}: test point {j}: mean {} vs {}, var {} vs {}",
+                        mr[j],
+                        mb[j],
+                        vr[j],
+                        vb[j]
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn query_refinement_must_divide_the_resolution() {
+        assert_eq!(refine_for(0.05, None).unwrap(), 1);
+        assert_eq!(refine_for(0.05, Some(0.01)).unwrap(), 5);
+        assert_eq!(refine_for(0.05, Some(0.05)).unwrap(), 1);
+        assert!(refine_for(0.05, Some(0.03)).is_err());
+        assert!(refine_for(0.05, Some(0.1)).is_err());
+        assert!(refine_for(0.05, Some(-1.0)).is_err());
+    }
+}
