@@ -66,7 +66,8 @@ fn main(
     for (var k = 0u; k < m_train; k++) {
         let row = base + k * n;
         if lid == 0u {
-            q_wg = scratch[row + k] + obs[p0 + k].y;
+            // Rounding can drive a conditioned variance below 0 (E.3: clamp it).
+            q_wg = max(scratch[row + k], 0.0) + obs[p0 + k].y;
             e_wg = obs[p0 + k].x - mean[p0 + k];
         }
         // Stage the column of k in the rows still to come before they change.

@@ -14,7 +14,7 @@
 //! cell at most `ρ^k`, with `ρ` the decay rate of the slowest (row-constant) mode,
 //! `ρ + 1/ρ = 2 + a`, `a = (1/σ²) / (2β (1 + 2w_d))` ([`filter_halo`]). The halo is the `k` with
 //! `ρ^k ≤` [`HALO_EPSILON`], so a banded filter equals the whole-grid one to far below f32
-//! precision (14 rows at the defaults; tested against the whole-grid solve in `tests/methods.rs`).
+//! precision (18 rows at the defaults; tested against the whole-grid solve in `tests/methods.rs`).
 //! `mrf-predict` couples every cell to every other through the unobserved regions (that is its
 //! point), so it cannot be banded and is refused with a message.
 

@@ -81,7 +81,8 @@ pub fn grf_update_main(
     let mut col = vec![0.0; m_train];
     for k in 0..m_train {
         let (y, s2) = (obs[k][0] as f64, obs[k][1] as f64);
-        let q = r[k * n + k] + s2;
+        // Rounding can drive a conditioned variance below 0 (E.3: clamp it).
+        let q = r[k * n + k].max(0.0) + s2;
         let e = y - m[k];
         // The column of k in the rows still to come, before they change.
         for i in k + 1..m_train {

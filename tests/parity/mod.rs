@@ -1,4 +1,5 @@
 //! GPU kernels against their CPU references (`kernels_ref`), on seeded random inputs.
 
 mod beam_evidence;
+mod grf;
 mod mrf;

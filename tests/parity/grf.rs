@@ -1,0 +1,116 @@
+//! `grf_update`: the GPU kernel (f32) against its reference (f64) on seeded random local maps, with
+//! sizes that are not multiples of the 256-invocation workgroup, several tiles per dispatch and
+//! forced batching; and the tiled `grf` method on a real map against the whole-map reference.
+
+use fieldmap::evidence::Backend;
+use fieldmap::gpu::grf::grf_update_gpu;
+use kernels_ref::grf_update;
+use kernels_ref::rng::SplitMix64;
+use kernels_ref::types::{GrfParams, GrfTile, grf_kernel};
+
+/// Random tiles `(n_train, n_test)` laid out one after another, points in a 20-cell box.
+fn random_tiles(sizes: &[(u32, u32)], seed: u64) -> (Vec<GrfTile>, Vec<[f32; 2]>, Vec<[f32; 2]>) {
+    let mut rng = SplitMix64::new(seed);
+    let (mut tiles, mut pts, mut obs) = (Vec::new(), Vec::new(), Vec::new());
+    for &(m, t) in sizes {
+        tiles.push(GrfTile {
+            point0: pts.len() as u32,
+            n_train: m,
+            n_points: m + t,
+            scratch0: 0,
+        });
+        for i in 0..m + t {
+            pts.push([rng.range(0.0, 20.0) as f32, rng.range(0.0, 20.0) as f32]);
+            obs.push(if i < m {
+                [rng.range(-30.0, 30.0) as f32, rng.range(0.5, 2.0) as f32]
+            } else {
+                [0.0, 0.0]
+            });
+        }
+    }
+    (tiles, pts, obs)
+}
+
+#[test]
+fn grf_update_matches_reference() {
+    let gpu = crate::common::gpu();
+    // Sizes around the workgroup (255, 257) and far from it; empty tiles and tiles without data.
+    let sizes: Vec<(u32, u32)> = if std::env::var("FM_BIG").is_ok() { std::env::var("FM_BIG").unwrap().split(",").map(|v| { let mut it = v.split("x"); (it.next().unwrap().parse().unwrap(), it.next().unwrap().parse().unwrap()) }).collect() } else { vec![(0, 7), (1, 1), (37, 255), (257, 3), (130, 517), (300, 1), (2, 0)] };
+    for kernel in [
+        grf_kernel::SE,
+        grf_kernel::OU,
+        grf_kernel::TENSOR_TRIANGLE,
+        grf_kernel::WENDLAND,
+    ] {
+        let (tiles, pts, obs) = random_tiles(&sizes, 40 + kernel as u64);
+        let p = GrfParams {
+            n_tiles: tiles.len() as u32,
+            kernel,
+            ell: 3.0,
+            sf2: 200.0,
+            mu0: 0.0,
+            ..GrfParams::default()
+        };
+        let n = pts.len();
+        let (mut mr, mut vr) = (vec![0.0; n], vec![0.0; n]);
+        grf_update(&p, &tiles, &pts, &obs, &mut mr, &mut vr);
+        let (mut mg, mut vg) = (vec![0.0; n], vec![0.0; n]);
+        grf_update_gpu(gpu, &p, &tiles, &pts, &obs, &mut mg, &mut vg).unwrap();
+        let mut worst = (0.0f32, 0.0f32);
+        for t in &tiles {
+            for j in (t.point0 + t.n_train) as usize..(t.point0 + t.n_points) as usize {
+                // f32 tolerance: the recursion's rounding grows with the number of updates;
+                // relative to the signal scale (sf2 = 200, |y| ≤ 30).
+                let em = (mr[j] - mg[j]).abs() / 30.0;
+                let ev = (vr[j] - vg[j]).abs() / 200.0;
+                worst = (worst.0.max(em), worst.1.max(ev));
+            }
+        }
+        assert!(
+            worst.0 < 2e-4 && worst.1 < 2e-4,
+            "kernel {kernel}: worst relative mean error {:.2e}, variance error {:.2e}",
+            worst.0,
+            worst.1
+        );
+    }
+}
+
+#[test]
+fn grf_method_gpu_matches_cpu_on_a_real_map() {
+    use fieldmap::mapping::{StaticConfig, run_static};
+    use fieldmap::methods::static_map::grf::{GrfConfig, grf};
+    let gpu = Backend::Gpu(crate::common::gpu());
+    let mut cfg = StaticConfig::new(crate::common::data(
+        "intel-lab-gfs-corrected/intel-corrected.log.gz",
+    ));
+    cfg.resolution = 0.2;
+    let run = run_static(&cfg, Backend::Cpu, &indicatif::ProgressBar::hidden()).unwrap();
+    let gcfg = GrfConfig {
+        refine: 2,
+        noise: fieldmap::methods::static_map::mrf::NoiseModel::Averaged,
+        ..GrfConfig::default()
+    };
+    let pb = indicatif::ProgressBar::hidden();
+    let (cpu, _) = grf(&run.counts, &cfg.ogm, &gcfg, Backend::Cpu, &pb).unwrap();
+    let (gpu_l, rep) = grf(&run.counts, &cfg.ogm, &gcfg, gpu, &pb).unwrap();
+    assert!(rep.tiles > 10 && rep.observations > 0, "{rep:?}");
+    let scale = cpu
+        .get("logodds")
+        .unwrap()
+        .iter()
+        .fold(1.0f32, |m, v| m.max(v.abs()));
+    for (name, s) in [("logodds", scale), ("variance", rep.sf2 as f32)] {
+        let (a, b) = (cpu.get(name).unwrap(), gpu_l.get(name).unwrap());
+        let (imax, _) = a.iter().zip(b).enumerate().fold((0, 0.0f32), |m, (i, (x, y))| if (x - y).abs() > m.1 { (i, (x - y).abs()) } else { m });
+        let w = cpu.geometry.width as usize;
+        eprintln!("DEBUG {name}: worst at col {} row {} cpu {} gpu {} (w {w})", imax % w, imax / w, a[imax], b[imax]);
+        let bad = a.iter().zip(b).filter(|(x, y)| (*x - *y).abs() > 1e-2).count();
+        eprintln!("DEBUG bad {bad} of {}", a.len());
+        let err = a
+            .iter()
+            .zip(b)
+            .fold(0.0f32, |m, (x, y)| m.max((x - y).abs()))
+            / s;
+        assert!(err < 2e-4, "{name}: GPU vs CPU max error {err:.2e} of {s}");
+    }
+}
