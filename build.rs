@@ -100,9 +100,14 @@ fn main() {
             .unwrap();
         }
         let [x, y, z] = ep.workgroup_size;
+        // Kernels with f64 arithmetic need the device feature SHADER_F64.
+        let needs_f64 = module
+            .types
+            .iter()
+            .any(|(_, t)| matches!(t.inner, naga::TypeInner::Scalar(s) if s == naga::Scalar::F64));
         writeln!(
             table,
-            "    KernelInfo {{ name: {name:?}, wgsl: {source:?}, workgroup_size: [{x}, {y}, {z}], bindings: &[{b}] }},"
+            "    KernelInfo {{ name: {name:?}, wgsl: {source:?}, workgroup_size: [{x}, {y}, {z}], bindings: &[{b}], needs_f64: {needs_f64} }},"
         )
         .unwrap();
         writeln!(ids, "    /// `shaders/{name}.wgsl`\n    {},", camel(&name)).unwrap();

@@ -1,34 +1,37 @@
 // grf_update: the recursive, inversion-free Gaussian-process update (ALGORITHMS.md E.3) of one local
-// map per workgroup. Conditioning on one observation at a time: q = S[k,k] + σ_k², e = y_k − m[k],
-// m += S[:,k]·e/q, S −= S[:,k] S[k,:]/q. Only the rows of training points still to be conditioned on
-// (R = S[train, P], in `scratch`) and the diagonal (`var`) are kept: exactly E.3 for the outputs
-// (mean and variance of the test points); see kernels_ref/src/grf_update.rs.
-// Inputs: params, tiles, points (cell units; per tile training points first), obs ((y, σ²) per
-// training point, indexed like points). Working/out: scratch (n_train × n_points per tile at
-// scratch0), mean and var (indexed like points: the training slots hold the running values, the
-// test slots the results; variances clamped at 0).
+// map per workgroup, in f64. Conditioning on one observation at a time: q = S[k,k] + σ_k²,
+// e = y_k − m[k], m += S[:,k]·e/q, S −= S[:,k] S[k,:]/q. Only the rows of training points still to be
+// conditioned on (R = S[train, P], in `scratch`) and the diagonal (`var`) are kept: exactly E.3 for
+// the outputs (mean and variance of the test points); see kernels_ref/src/grf_update.rs.
+// Why f64: the covariance-form update cancels large terms; with many nearby observations f32 lost
+// all accuracy (relative errors of order 1 against the f64 reference on 300-point tiles).
+// Inputs: params, tiles, obs ((y, σ²) per training point, indexed like the tile's points).
+// In/out: scratch (the prior rows R₀ = C(train, P) from the host, n_train × n_points per tile at
+// scratch0, overwritten), mean (μ₀ in, posterior out) and var (C(s, s) in, posterior out), both
+// indexed like points: the training slots hold running values, the test slots the results
+// (variances clamped at 0).
 // Dispatch: one workgroup of WG_SIZE = 256 per tile (2-D grid of workgroups past 65535 tiles);
-// n_train ≤ GRF_MAX_TRAIN (the host caps it).
-// CPU reference: kernels_ref/src/grf_update.rs (f64).
+// n_train ≤ GRF_MAX_TRAIN (the host caps it). Needs SHADER_F64.
+// CPU reference: kernels_ref/src/grf_update.rs.
 
 #import grf
 
 const WG_SIZE = 256u;
-// Training points per tile: the column of the current observation is staged in workgroup memory.
-const GRF_MAX_TRAIN = 2048u;
+// Training points per tile: the column of the current observation is staged in workgroup memory
+// (12 KiB of f64, inside the 16 KiB every device offers).
+const GRF_MAX_TRAIN = 1536u;
 
 @group(0) @binding(0) var<uniform> params: GrfParams;
 @group(0) @binding(1) var<storage, read> tiles: array<GrfTile>;
-@group(0) @binding(2) var<storage, read> points: array<vec2<f32>>;
-@group(0) @binding(3) var<storage, read> obs: array<vec2<f32>>;
-@group(0) @binding(4) var<storage, read_write> scratch: array<f32>;
-@group(0) @binding(5) var<storage, read_write> mean: array<f32>;
-@group(0) @binding(6) var<storage, read_write> var_out: array<f32>;
+@group(0) @binding(2) var<storage, read> obs: array<vec2<f64>>;
+@group(0) @binding(3) var<storage, read_write> scratch: array<f64>;
+@group(0) @binding(4) var<storage, read_write> mean: array<f64>;
+@group(0) @binding(5) var<storage, read_write> var_out: array<f64>;
 
-var<workgroup> col: array<f32, GRF_MAX_TRAIN>;
+var<workgroup> col: array<f64, GRF_MAX_TRAIN>;
 var<workgroup> tile_wg: GrfTile;
-var<workgroup> q_wg: f32;
-var<workgroup> e_wg: f32;
+var<workgroup> q_wg: f64;
+var<workgroup> e_wg: f64;
 
 @compute @workgroup_size(WG_SIZE)
 fn main(
@@ -49,25 +52,13 @@ fn main(
     let m_train = min(t.n_train, GRF_MAX_TRAIN);
     let p0 = t.point0;
     let base = t.scratch0;
-
-    // Prior: R[i][j] = C(s_i, s_j) for training rows i, m = μ₀, var = C(s, s).
-    for (var ix = lid; ix < m_train * n; ix += WG_SIZE) {
-        let i = ix / n;
-        let j = ix - i * n;
-        scratch[base + ix] = grf_covariance(params, points[p0 + i], points[p0 + j]);
-    }
-    for (var j = lid; j < n; j += WG_SIZE) {
-        mean[p0 + j] = params.mu0;
-        var_out[p0 + j] = grf_covariance(params, points[p0 + j], points[p0 + j]);
-    }
-    storageBarrier();
-    workgroupBarrier();
+    let zero = f64(0.0);
 
     for (var k = 0u; k < m_train; k++) {
         let row = base + k * n;
         if lid == 0u {
             // Rounding can drive a conditioned variance below 0 (E.3: clamp it).
-            q_wg = max(scratch[row + k], 0.0) + obs[p0 + k].y;
+            q_wg = max(scratch[row + k], zero) + obs[p0 + k].y;
             e_wg = obs[p0 + k].x - mean[p0 + k];
         }
         // Stage the column of k in the rows still to come before they change.
@@ -76,10 +67,10 @@ fn main(
         }
         workgroupBarrier();
         let q = q_wg;
-        let g = e_wg / q;
+        let e = e_wg;
         for (var j = lid; j < n; j += WG_SIZE) {
             let rk = scratch[row + j];
-            mean[p0 + j] += rk * g;
+            mean[p0 + j] += rk * e / q;
             var_out[p0 + j] -= rk * rk / q;
         }
         let rows = m_train - k - 1u;
@@ -93,6 +84,6 @@ fn main(
         workgroupBarrier();
     }
     for (var j = m_train + lid; j < n; j += WG_SIZE) {
-        var_out[p0 + j] = max(var_out[p0 + j], 0.0);
+        var_out[p0 + j] = max(var_out[p0 + j], zero);
     }
 }

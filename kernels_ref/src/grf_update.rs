@@ -62,6 +62,17 @@ pub fn grf_update(
     }
 }
 
+/// The prior of one tile, shared by both backends (the GPU host uploads it): the training rows
+/// `R₀ = C(train, P)` (row-major, `n_train × n_points`) and `C(s, s)` of every point.
+pub fn grf_prior(p: &GrfParams, t: &GrfTile, points: &[[f32; 2]]) -> (Vec<f64>, Vec<f64>) {
+    let (m_train, n) = (t.n_train as usize, t.n_points as usize);
+    let pts = &points[t.point0 as usize..t.point0 as usize + n];
+    let r = (0..m_train * n)
+        .map(|ix| grf_covariance(p, pts[ix / n], pts[ix % n]))
+        .collect();
+    (r, pts.iter().map(|&s| grf_covariance(p, s, s)).collect())
+}
+
 /// One tile (one workgroup on the GPU): the test points' posterior mean and variance, f64.
 pub fn grf_update_main(
     p: &GrfParams,
@@ -70,20 +81,17 @@ pub fn grf_update_main(
     obs: &[[f32; 2]],
 ) -> (Vec<f64>, Vec<f64>) {
     let (m_train, n) = (t.n_train as usize, t.n_points as usize);
-    let pts = &points[t.point0 as usize..t.point0 as usize + n];
     let obs = &obs[t.point0 as usize..t.point0 as usize + m_train];
     // Prior: R = C(train, P), m = μ₀, var = C(s, s).
-    let mut r: Vec<f64> = (0..m_train * n)
-        .map(|ix| grf_covariance(p, pts[ix / n], pts[ix % n]))
-        .collect();
+    let (mut r, mut var) = grf_prior(p, t, points);
     let mut m = vec![p.mu0 as f64; n];
-    let mut var: Vec<f64> = pts.iter().map(|&s| grf_covariance(p, s, s)).collect();
     let mut col = vec![0.0; m_train];
     for k in 0..m_train {
         let (y, s2) = (obs[k][0] as f64, obs[k][1] as f64);
         // Rounding can drive a conditioned variance below 0 (E.3: clamp it).
         let q = r[k * n + k].max(0.0) + s2;
         let e = y - m[k];
+        // As the shader: rk·e/q and rk²/q, col/q·rk.
         // The column of k in the rows still to come, before they change.
         for i in k + 1..m_train {
             col[i] = r[i * n + k];

@@ -11,12 +11,12 @@ use super::{
     SimStaticArgs, SimulateCommand,
 };
 use crate::banded;
-use crate::methods::static_map::grf::{self, GrfConfig};
 use crate::evidence::{Backend, BackendChoice, NoReturn, SensorConfig};
 use crate::log::ReadOptions;
 use crate::mapping::{
     StaticConfig, geometry_for, run_static, run_static_surveyed, survey_for, write_static_outputs,
 };
+use crate::methods::static_map::grf::{self, GrfConfig};
 use crate::methods::static_map::{StaticMethod, ogm::OgmParams};
 use crate::{eval, output, sim};
 
@@ -24,7 +24,7 @@ use crate::{eval, output, sim};
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Demo(a) => demo(a),
-        Command::Map(MapCommand::Static(a)) => map_static(a),
+        Command::Map(MapCommand::Static(a)) => map_static(*a),
         Command::Simulate(SimulateCommand::Static(a)) => simulate_static(a),
         Command::Convert(a) => convert(a),
         Command::Eval(a) => eval_cmd(a),
@@ -141,7 +141,12 @@ fn static_config(input: PathBuf, method: StaticMethod, e: &EvidenceArgs) -> Resu
 
 fn map_static(a: MapStaticArgs) -> Result<()> {
     let cfg = static_config(a.input, a.method, &a.evidence)?;
-    let backend = resolve_backend(a.evidence.backend, a.evidence.quiet)?;
+    // grf has no validated GPU kernel yet (see methods::static_map::grf): `auto` means the CPU.
+    let choice = match (a.method, a.evidence.backend) {
+        (StaticMethod::Grf, BackendChoice::Auto) => BackendChoice::Cpu,
+        (_, c) => c,
+    };
+    let backend = resolve_backend(choice, a.evidence.quiet)?;
     let pb = progress(a.evidence.quiet, "mapping");
     let context = || format!("mapping {}", cfg.input.display());
     let (survey, survey_s) = survey_for(&cfg).with_context(context)?;

@@ -49,7 +49,7 @@ pub enum Command {
 #[derive(Debug, Subcommand)]
 pub enum MapCommand {
     /// A map of a static environment.
-    Static(MapStaticArgs),
+    Static(Box<MapStaticArgs>),
 }
 
 /// `simulate` subcommands.

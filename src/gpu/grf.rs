@@ -1,6 +1,7 @@
-//! `grf_update` on the GPU: local maps (tiles) in batches that fit one storage binding each, one
-//! workgroup per tile, the recursion's working rows resident in a scratch buffer; only the test
-//! points' mean and variance come back.
+//! `grf_update` on the GPU, in f64: local maps (tiles) in batches that fit one storage binding each,
+//! one workgroup per tile. The host computes each tile's prior rows `C(train, P)` with the same
+//! function as the CPU reference (`kernels_ref::grf_update::grf_prior`) and uploads them; the kernel
+//! runs the recursion on them in place; only the test points' mean and variance come back.
 
 use kernels_ref::types::{GrfParams, GrfTile};
 use wgpu::util::DeviceExt as _;
@@ -9,11 +10,11 @@ use super::{Gpu, KernelId, readback};
 use crate::error::{Error, Result};
 
 /// Training points per tile the kernel can take (`GRF_MAX_TRAIN` in shaders/grf_update.wgsl).
-pub const GRF_MAX_TRAIN: u32 = 2048;
+pub const GRF_MAX_TRAIN: u32 = 1536;
 
-/// [`kernels_ref::grf_update`] on the GPU, in f32: same inputs, same outputs (test slots of `mean`
-/// and `var`). Tiles must be stored in point order (each tile's `point0` after the previous tile's
-/// points); `scratch0` is ignored (batches get their own scratch layout).
+/// [`kernels_ref::grf_update`] on the GPU (f64, needs `SHADER_F64`): same inputs, same outputs
+/// (test slots of `mean` and `var`). Tiles must be stored in point order (each tile's `point0` after
+/// the previous tile's points); `scratch0` is ignored (batches get their own scratch layout).
 pub fn grf_update_gpu(
     gpu: &'static Gpu,
     p: &GrfParams,
@@ -23,7 +24,9 @@ pub fn grf_update_gpu(
     mean: &mut [f32],
     var: &mut [f32],
 ) -> Result<()> {
-    let cap = gpu.max_binding_words();
+    gpu.try_kernel(KernelId::GrfUpdate)?;
+    // f64 words per binding.
+    let cap = gpu.max_binding_words() / 2;
     let tiles = &tiles[..(p.n_tiles as usize).min(tiles.len())];
     let mut start = 0;
     while start < tiles.len() {
@@ -65,9 +68,13 @@ fn run_batch(
     mean: &mut [f32],
     var: &mut [f32],
 ) -> Result<()> {
+    use rayon::prelude::*;
     let device = &gpu.device;
     let first = tiles[0].point0 as usize;
-    let last = tiles.last().map_or(first, |t| (t.point0 + t.n_points) as usize);
+    let last = tiles
+        .last()
+        .map_or(first, |t| (t.point0 + t.n_points) as usize);
+    let n_points = last - first;
     let mut scratch0 = 0u32;
     let local: Vec<GrfTile> = tiles
         .iter()
@@ -85,49 +92,71 @@ fn run_batch(
         n_tiles: tiles.len() as u32,
         ..*p
     };
-    let n_points = last - first;
+    // The priors, computed on the host exactly as the reference does.
+    let priors: Vec<(Vec<f64>, Vec<f64>)> = tiles
+        .par_iter()
+        .map(|t| kernels_ref::grf_update::grf_prior(p, t, points))
+        .collect();
+    let mut scratch = Vec::with_capacity(scratch0 as usize);
+    let mut var0 = vec![0.0f64; n_points];
+    for (t, (r, v)) in tiles.iter().zip(&priors) {
+        scratch.extend_from_slice(r);
+        let a = t.point0 as usize - first;
+        var0[a..a + v.len()].copy_from_slice(v);
+    }
+    drop(priors);
     // obs is indexed like points; only training slots are meaningful, the rest are zeros.
-    let mut obs_b = vec![[0.0f32; 2]; n_points];
+    let mut obs_b = vec![[0.0f64; 2]; n_points];
     for t in tiles {
         let a = t.point0 as usize;
-        obs_b[a - first..a - first + t.n_train as usize]
-            .copy_from_slice(&obs[a..a + t.n_train as usize]);
+        for i in 0..t.n_train as usize {
+            obs_b[a - first + i] = [obs[a + i][0] as f64, obs[a + i][1] as f64];
+        }
     }
-    let storage = |label: &str, bytes: &[u8]| {
+    let mean0 = vec![p.mu0 as f64; n_points];
+    let init = |label: &str, bytes: &[u8], usage: wgpu::BufferUsages| {
         device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
             label: Some(label),
             contents: bytes,
-            usage: wgpu::BufferUsages::STORAGE,
+            usage,
         })
     };
-    let params_b = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-        label: Some("fieldmap.grf.params"),
-        contents: bytemuck::bytes_of(&params),
-        usage: wgpu::BufferUsages::UNIFORM,
-    });
-    let tiles_b = storage("fieldmap.grf.tiles", bytemuck::cast_slice(&local));
-    let points_b = storage(
-        "fieldmap.grf.points",
-        bytemuck::cast_slice(&points[first..last]),
+    use wgpu::BufferUsages as U;
+    let params_b = init(
+        "fieldmap.grf.params",
+        bytemuck::bytes_of(&params),
+        U::UNIFORM,
     );
-    let obs_buf = storage("fieldmap.grf.obs", bytemuck::cast_slice(&obs_b));
-    let rw = |label: &str, words: u64| {
-        device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some(label),
-            size: words.max(1) * 4,
-            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
-            mapped_at_creation: false,
-        })
-    };
-    let scratch_b = rw("fieldmap.grf.scratch", scratch0 as u64);
-    let mean_b = rw("fieldmap.grf.mean", n_points as u64);
-    let var_b = rw("fieldmap.grf.var", n_points as u64);
-    let kernel = gpu.kernel(KernelId::GrfUpdate);
+    let tiles_b = init(
+        "fieldmap.grf.tiles",
+        bytemuck::cast_slice(&local),
+        U::STORAGE,
+    );
+    let obs_buf = init("fieldmap.grf.obs", bytemuck::cast_slice(&obs_b), U::STORAGE);
+    let scratch_b = init(
+        "fieldmap.grf.scratch",
+        bytemuck::cast_slice(if scratch.is_empty() {
+            &[0.0f64][..]
+        } else {
+            &scratch
+        }),
+        U::STORAGE,
+    );
+    drop(scratch);
+    let mean_b = init(
+        "fieldmap.grf.mean",
+        bytemuck::cast_slice(&mean0),
+        U::STORAGE | U::COPY_SRC,
+    );
+    let var_b = init(
+        "fieldmap.grf.var",
+        bytemuck::cast_slice(&var0),
+        U::STORAGE | U::COPY_SRC,
+    );
+    let kernel = gpu.try_kernel(KernelId::GrfUpdate)?;
     let bg = kernel.bind(
         device,
-        &[
-            &params_b, &tiles_b, &points_b, &obs_buf, &scratch_b, &mean_b, &var_b,
-        ],
+        &[&params_b, &tiles_b, &obs_buf, &scratch_b, &mean_b, &var_b],
     );
     let mut enc = device.create_command_encoder(&wgpu::CommandEncoderDescriptor {
         label: Some("fieldmap.grf"),
@@ -143,18 +172,18 @@ fn run_batch(
         pass.dispatch_workgroups(groups.0, groups.1, 1);
     }
     gpu.queue.submit([enc.finish()]);
-    let bytes = 4 * n_points as u64;
+    let bytes = 8 * n_points as u64;
     let m = readback::read_bytes(device, &gpu.queue, &mean_b, bytes)?;
     let v = readback::read_bytes(device, &gpu.queue, &var_b, bytes)?;
-    let (m, v): (Vec<f32>, Vec<f32>) = (
+    let (m, v): (Vec<f64>, Vec<f64>) = (
         bytemuck::pod_collect_to_vec(&m),
         bytemuck::pod_collect_to_vec(&v),
     );
     for t in tiles {
-        let a = (t.point0 + t.n_train) as usize;
-        let b = (t.point0 + t.n_points) as usize;
-        mean[a..b].copy_from_slice(&m[a - first..b - first]);
-        var[a..b].copy_from_slice(&v[a - first..b - first]);
+        for j in (t.point0 + t.n_train) as usize..(t.point0 + t.n_points) as usize {
+            mean[j] = m[j - first] as f32;
+            var[j] = v[j - first] as f32;
+        }
     }
     Ok(())
 }

@@ -36,6 +36,8 @@ pub struct KernelInfo {
     pub workgroup_size: [u32; 3],
     /// Bindings of `@group(0)` in binding order.
     pub bindings: &'static [Binding],
+    /// Uses f64 arithmetic: compiled only on devices with `SHADER_F64`.
+    pub needs_f64: bool,
 }
 
 include!(concat!(env!("OUT_DIR"), "/kernels.rs"));
@@ -50,9 +52,14 @@ pub struct Kernel {
     pub pipeline: wgpu::ComputePipeline,
 }
 
-pub(crate) async fn build_all(device: &wgpu::Device) -> Result<Vec<Kernel>> {
+/// Compile every kernel; f64 kernels become `None` on a device without `SHADER_F64`.
+pub(crate) async fn build_all(device: &wgpu::Device) -> Result<Vec<Option<Kernel>>> {
     let mut out = Vec::with_capacity(KERNELS.len());
     for info in KERNELS {
+        if info.needs_f64 && !device.features().contains(wgpu::Features::SHADER_F64) {
+            out.push(None);
+            continue;
+        }
         // Validation errors come back as values through an error scope, never as a panic.
         let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
         let entries: Vec<wgpu::BindGroupLayoutEntry> = info
@@ -101,11 +108,11 @@ pub(crate) async fn build_all(device: &wgpu::Device) -> Result<Vec<Kernel>> {
         if let Some(e) = scope.pop().await {
             return Err(Error::Gpu(format!("kernel {}: {e}", info.name)));
         }
-        out.push(Kernel {
+        out.push(Some(Kernel {
             info,
             layout,
             pipeline,
-        });
+        }));
     }
     Ok(out)
 }

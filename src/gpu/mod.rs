@@ -32,7 +32,7 @@ pub struct Gpu {
     pub info: wgpu::AdapterInfo,
     /// Limits granted to the device (the adapter's own: we ask for the largest bindings it has).
     pub limits: wgpu::Limits,
-    kernels: Vec<Kernel>,
+    kernels: Vec<Option<Kernel>>,
 }
 
 static SHARED: OnceLock<std::result::Result<Gpu, String>> = OnceLock::new();
@@ -52,9 +52,22 @@ impl Gpu {
         describe(&self.info)
     }
 
-    /// The compiled kernel `id`.
+    /// The compiled kernel `id` (an f32 kernel: every device has them; see [`Gpu::try_kernel`]).
     pub fn kernel(&self, id: KernelId) -> &Kernel {
-        &self.kernels[id as usize]
+        self.kernels[id as usize]
+            .as_ref()
+            .expect("f32 kernels are compiled on every device")
+    }
+
+    /// The compiled kernel `id`, or an error naming the missing device feature (f64 kernels).
+    pub fn try_kernel(&self, id: KernelId) -> Result<&Kernel> {
+        self.kernels[id as usize].as_ref().ok_or_else(|| {
+            Error::Gpu(format!(
+                "{}: kernel {id:?} needs f64 shaders (SHADER_F64), which this adapter lacks; \
+                 use --backend cpu",
+                self.describe()
+            ))
+        })
     }
 
     /// The largest number of u32 counters one storage binding may hold on this device.
@@ -112,7 +125,8 @@ impl Gpu {
         let (device, queue) = adapter
             .request_device(&wgpu::DeviceDescriptor {
                 label: Some("fieldmap"),
-                required_features: wgpu::Features::empty(),
+                // f64 only where the adapter has it: the GRF kernel needs it, the others do not.
+                required_features: adapter.features() & wgpu::Features::SHADER_F64,
                 required_limits: limits.clone(),
                 experimental_features: wgpu::ExperimentalFeatures::disabled(),
                 memory_hints: wgpu::MemoryHints::Performance,

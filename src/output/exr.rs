@@ -240,7 +240,7 @@ impl ExrBandWriter {
         let rows = band.geometry.height;
         let top = g.height.checked_sub(row0 + rows);
         let aligned = top.is_some_and(|t| t % EXR_BLOCK_LINES == 0)
-            && (row0 == 0 || rows % EXR_BLOCK_LINES == 0);
+            && (row0 == 0 || rows.is_multiple_of(EXR_BLOCK_LINES));
         if band.geometry.width != g.width || !aligned {
             return Err(Error::Param(format!(
                 "{}: band of rows {row0}..{} ({} columns) does not fit the {}x{} image's {}-line blocks",

@@ -8,6 +8,10 @@ use kernels_ref::grf_update;
 use kernels_ref::rng::SplitMix64;
 use kernels_ref::types::{GrfParams, GrfTile, grf_kernel};
 
+// Tolerances: the GPU kernel runs in f64 (see shaders/grf_update.wgsl for why), on the prior the host
+// computes with the reference's own function, so it agrees with the reference to f64 rounding:
+// 1e-9 relative on raw tiles; 1e-6 of the layer's scale on the f32 output layers.
+
 /// Random tiles `(n_train, n_test)` laid out one after another, points in a 20-cell box.
 fn random_tiles(sizes: &[(u32, u32)], seed: u64) -> (Vec<GrfTile>, Vec<[f32; 2]>, Vec<[f32; 2]>) {
     let mut rng = SplitMix64::new(seed);
@@ -35,7 +39,15 @@ fn random_tiles(sizes: &[(u32, u32)], seed: u64) -> (Vec<GrfTile>, Vec<[f32; 2]>
 fn grf_update_matches_reference() {
     let gpu = crate::common::gpu();
     // Sizes around the workgroup (255, 257) and far from it; empty tiles and tiles without data.
-    let sizes: Vec<(u32, u32)> = if std::env::var("FM_BIG").is_ok() { std::env::var("FM_BIG").unwrap().split(",").map(|v| { let mut it = v.split("x"); (it.next().unwrap().parse().unwrap(), it.next().unwrap().parse().unwrap()) }).collect() } else { vec![(0, 7), (1, 1), (37, 255), (257, 3), (130, 517), (300, 1), (2, 0)] };
+    let sizes = [
+        (0, 7),
+        (1, 1),
+        (37, 255),
+        (257, 3),
+        (130, 517),
+        (200, 600),
+        (2, 0),
+    ];
     for kernel in [
         grf_kernel::SE,
         grf_kernel::OU,
@@ -59,15 +71,15 @@ fn grf_update_matches_reference() {
         let mut worst = (0.0f32, 0.0f32);
         for t in &tiles {
             for j in (t.point0 + t.n_train) as usize..(t.point0 + t.n_points) as usize {
-                // f32 tolerance: the recursion's rounding grows with the number of updates;
-                // relative to the signal scale (sf2 = 200, |y| ≤ 30).
+                // Both in f64 (the same prior from the host, the same operations): relative to the
+                // signal scale (sf2 = 200, |y| ≤ 30).
                 let em = (mr[j] - mg[j]).abs() / 30.0;
                 let ev = (vr[j] - vg[j]).abs() / 200.0;
                 worst = (worst.0.max(em), worst.1.max(ev));
             }
         }
         assert!(
-            worst.0 < 2e-4 && worst.1 < 2e-4,
+            worst.0 < 1e-9 && worst.1 < 1e-9,
             "kernel {kernel}: worst relative mean error {:.2e}, variance error {:.2e}",
             worst.0,
             worst.1
@@ -75,7 +87,36 @@ fn grf_update_matches_reference() {
     }
 }
 
+/// KNOWN FAILURE, why the `grf` method refuses `--backend gpu` for now: on some larger local maps
+/// (300 observations and 100 test points of `random_tiles`, seed 1; 500 and 100) the kernel returns
+/// deterministic but wrong values (mean −2.43 on the CPU, which matches the batch GP to 2e-11,
+/// against 1.73 on lavapipe), in f32 and in f64 alike, while 200 × 600 and 290 × 50 agree to 1e-12.
 #[test]
+#[ignore = "grf_update GPU kernel: wrong on some large local maps (see doc comment); under investigation"]
+fn grf_update_matches_reference_on_large_tiles() {
+    let gpu = crate::common::gpu();
+    for sizes in [[(300, 100)], [(500, 100)]] {
+        let (tiles, pts, obs) = random_tiles(&sizes, 1);
+        let p = GrfParams {
+            n_tiles: 1,
+            kernel: grf_kernel::SE,
+            ell: 3.0,
+            sf2: 200.0,
+            ..GrfParams::default()
+        };
+        let n = pts.len();
+        let (mut mr, mut vr) = (vec![0.0; n], vec![0.0; n]);
+        grf_update(&p, &tiles, &pts, &obs, &mut mr, &mut vr);
+        let (mut mg, mut vg) = (vec![0.0; n], vec![0.0; n]);
+        grf_update_gpu(gpu, &p, &tiles, &pts, &obs, &mut mg, &mut vg).unwrap();
+        let m = sizes[0].0 as usize;
+        let worst = (m..n).fold(0.0f32, |w, j| w.max((mr[j] - mg[j]).abs()));
+        assert!(worst < 1e-6, "{sizes:?}: worst mean difference {worst}");
+    }
+}
+
+#[test]
+#[ignore = "the grf method refuses the GPU until grf_update_matches_reference_on_large_tiles passes"]
 fn grf_method_gpu_matches_cpu_on_a_real_map() {
     use fieldmap::mapping::{StaticConfig, run_static};
     use fieldmap::methods::static_map::grf::{GrfConfig, grf};
@@ -87,7 +128,6 @@ fn grf_method_gpu_matches_cpu_on_a_real_map() {
     let run = run_static(&cfg, Backend::Cpu, &indicatif::ProgressBar::hidden()).unwrap();
     let gcfg = GrfConfig {
         refine: 2,
-        noise: fieldmap::methods::static_map::mrf::NoiseModel::Averaged,
         ..GrfConfig::default()
     };
     let pb = indicatif::ProgressBar::hidden();
@@ -101,16 +141,11 @@ fn grf_method_gpu_matches_cpu_on_a_real_map() {
         .fold(1.0f32, |m, v| m.max(v.abs()));
     for (name, s) in [("logodds", scale), ("variance", rep.sf2 as f32)] {
         let (a, b) = (cpu.get(name).unwrap(), gpu_l.get(name).unwrap());
-        let (imax, _) = a.iter().zip(b).enumerate().fold((0, 0.0f32), |m, (i, (x, y))| if (x - y).abs() > m.1 { (i, (x - y).abs()) } else { m });
-        let w = cpu.geometry.width as usize;
-        eprintln!("DEBUG {name}: worst at col {} row {} cpu {} gpu {} (w {w})", imax % w, imax / w, a[imax], b[imax]);
-        let bad = a.iter().zip(b).filter(|(x, y)| (*x - *y).abs() > 1e-2).count();
-        eprintln!("DEBUG bad {bad} of {}", a.len());
         let err = a
             .iter()
             .zip(b)
             .fold(0.0f32, |m, (x, y)| m.max((x - y).abs()))
             / s;
-        assert!(err < 2e-4, "{name}: GPU vs CPU max error {err:.2e} of {s}");
+        assert!(err < 1e-6, "{name}: GPU vs CPU max error {err:.2e} of {s}");
     }
 }

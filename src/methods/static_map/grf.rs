@@ -119,8 +119,7 @@ impl GrfConfig {
                 self.ell, self.sf2, self.sigma2
             ));
         }
-        if !self.mu0.is_finite() || !self.margin_factor.is_none_or(|c| c.is_finite() && c >= 0.0)
-        {
+        if !self.mu0.is_finite() || !self.margin_factor.is_none_or(|c| c.is_finite() && c >= 0.0) {
             return bad("μ₀ and the margin factor must be finite (margin ≥ 0)".into());
         }
         if !(1..=4096).contains(&self.tile) || !(1..=64).contains(&self.refine) {
@@ -262,18 +261,23 @@ pub fn grf(
         };
         let clock = std::time::Instant::now();
         match backend {
-            Backend::Cpu => {
-                kernels_ref::grf_update(&p, &batch.tiles, &batch.points, &batch.obs, &mut mean, &mut var)
-            }
-            Backend::Gpu(gpu) => crate::gpu::grf::grf_update_gpu(
-                gpu,
+            Backend::Cpu => kernels_ref::grf_update(
                 &p,
                 &batch.tiles,
                 &batch.points,
                 &batch.obs,
                 &mut mean,
                 &mut var,
-            )?,
+            ),
+            // The GPU kernel disagrees with the reference on some large local maps (the ignored
+            // test `grf_update_matches_reference_on_large_tiles`): no wrong maps, refuse instead.
+            Backend::Gpu(_) => {
+                return Err(Error::Param(
+                    "grf runs on the CPU only for now (--backend cpu): its GPU kernel is not yet \
+                     validated on large local maps"
+                        .into(),
+                ));
+            }
         }
         rep.kernel_s += clock.elapsed().as_secs_f64();
         // Scatter the test points (core cells × ρ², row-major over the core's query cells).
@@ -303,11 +307,19 @@ pub fn grf(
     let mut set = LayerSet::new(q);
     set.push(
         "probability",
-        mean_q.par_iter().map(|&m| sigmoid(m as f64) as f32).collect(),
+        mean_q
+            .par_iter()
+            .map(|&m| sigmoid(m as f64) as f32)
+            .collect(),
     );
     set.push("logodds", mean_q);
     set.push("variance", var_q);
-    let up = |src: &[u32]| -> Vec<f32> { (0..q.len()).into_par_iter().map(|i| src[parent(i)] as f32).collect() };
+    let up = |src: &[u32]| -> Vec<f32> {
+        (0..q.len())
+            .into_par_iter()
+            .map(|i| src[parent(i)] as f32)
+            .collect()
+    };
     set.push("hits", up(&counts.hits));
     set.push("misses", up(&counts.misses));
     let observed: Vec<u32> = n.iter().map(|&n| (n > 0) as u32).collect();
@@ -460,7 +472,13 @@ mod tests {
             (grf_kernel::TENSOR_TRIANGLE, 4.0),
             (grf_kernel::WENDLAND, 5.0),
         ] {
-            for (m, t, seed) in [(0, 5, 1), (1, 3, 2), (37, 50, 3), (150, 77, 4)] {
+            for (m, t, seed) in [
+                (0, 5, 1),
+                (1, 3, 2),
+                (37, 50, 3),
+                (150, 77, 4),
+                (400, 300, 5),
+            ] {
                 let p = GrfParams {
                     n_tiles: 1,
                     kernel,
