@@ -9,9 +9,13 @@
 // In/out: scratch (the prior rows R₀ = C(train, P) from the host, n_train × n_points per tile at
 // scratch0, overwritten), mean (μ₀ in, posterior out) and var (C(s, s) in, posterior out), both
 // indexed like points: the training slots hold running values, the test slots the results
-// (variances clamped at 0).
-// Dispatch: one workgroup of WG_SIZE = 256 per tile (2-D grid of workgroups past 65535 tiles);
-// n_train ≤ GRF_MAX_TRAIN (the host caps it). Needs SHADER_F64.
+
+// Dispatch: one workgroup of WG_SIZE = 256 per tile (2-D grid of workgroups past 65535 tiles),
+// observation steps params.k0 .. params.k1 per dispatch: the host splits the recursion into chunks
+// so that no loop runs more than ~60 000 iterations per invocation (llvmpipe, i.e. lavapipe, stops
+// any loop after 65 535 iterations per invocation, counting every entry of a nested loop; without
+// chunks larger local maps came back half-conditioned). n_train ≤ GRF_MAX_TRAIN (the host caps it).
+// The host clamps the variances at 0 after the last chunk. Needs SHADER_F64.
 // CPU reference: kernels_ref/src/grf_update.rs.
 
 #import grf
@@ -54,7 +58,7 @@ fn main(
     let base = t.scratch0;
     let zero = f64(0.0);
 
-    for (var k = 0u; k < m_train; k++) {
+    for (var k = params.k0; k < min(params.k1, m_train); k++) {
         let row = base + k * n;
         if lid == 0u {
             // Rounding can drive a conditioned variance below 0 (E.3: clamp it).
@@ -82,8 +86,5 @@ fn main(
         }
         storageBarrier();
         workgroupBarrier();
-    }
-    for (var j = m_train + lid; j < n; j += WG_SIZE) {
-        var_out[p0 + j] = max(var_out[p0 + j], zero);
     }
 }

@@ -124,12 +124,13 @@ pub struct GrfParams {
     pub sf2: f32,
     /// Prior mean μ₀ (log odds).
     pub mu0: f32,
+    /// First observation step of this dispatch (the GPU splits the recursion into chunks of steps;
+    /// the CPU reference runs all steps and ignores `k0`/`k1`).
+    pub k0: u32,
+    /// One past the last observation step of this dispatch.
+    pub k1: u32,
     /// Padding.
-    pub pad0: u32,
-    /// Padding.
-    pub pad1: u32,
-    /// Padding.
-    pub pad2: u32,
+    pub pad: u32,
 }
 
 /// One local map of `grf_update`. Keep in sync with `struct GrfTile` in `shaders/shared/grf.wgsl`

@@ -9,9 +9,9 @@ struct GrfParams {
     ell: f32,
     sf2: f32,
     mu0: f32,
-    pad0: u32,
-    pad1: u32,
-    pad2: u32,
+    k0: u32,
+    k1: u32,
+    pad: u32,
 }
 
 // Keep in sync with `GrfTile` in kernels_ref/src/types.rs (16 bytes).

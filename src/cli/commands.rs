@@ -141,12 +141,7 @@ fn static_config(input: PathBuf, method: StaticMethod, e: &EvidenceArgs) -> Resu
 
 fn map_static(a: MapStaticArgs) -> Result<()> {
     let cfg = static_config(a.input, a.method, &a.evidence)?;
-    // grf has no validated GPU kernel yet (see methods::static_map::grf): `auto` means the CPU.
-    let choice = match (a.method, a.evidence.backend) {
-        (StaticMethod::Grf, BackendChoice::Auto) => BackendChoice::Cpu,
-        (_, c) => c,
-    };
-    let backend = resolve_backend(choice, a.evidence.quiet)?;
+    let backend = resolve_backend(a.evidence.backend, a.evidence.quiet)?;
     let pb = progress(a.evidence.quiet, "mapping");
     let context = || format!("mapping {}", cfg.input.display());
     let (survey, survey_s) = survey_for(&cfg).with_context(context)?;

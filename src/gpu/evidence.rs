@@ -24,6 +24,10 @@ pub struct GpuEvidence {
     beam_capacity: u32,
 }
 
+/// Iterations after which llvmpipe ends a shader loop silently (measured on lavapipe here: Mesa bounds
+/// every loop of its LLVM shaders).
+pub const LLVMPIPE_LOOP_LIMIT: u32 = 65_535;
+
 /// Beams per upload: 1 Mi beams = 52 MiB, well inside a 128 MiB binding.
 pub const BEAM_BATCH: usize = 1 << 20;
 
@@ -104,6 +108,17 @@ impl GpuEvidence {
 
     /// Count the cells of `beams`; blocks until the GPU has consumed them (the beam buffer is reused).
     pub fn add(&mut self, beams: &[Beam]) -> Result<()> {
+        // llvmpipe (lavapipe) stops any shader loop after 65 535 iterations; the traversal loop runs
+        // once per cell of a beam, so longer beams would be cut short silently there.
+        if self.gpu.info.device_type == wgpu::DeviceType::Cpu
+            && let Some(b) = beams.iter().find(|b| b.n_cells > LLVMPIPE_LOOP_LIMIT)
+        {
+            return Err(crate::Error::Param(format!(
+                "a beam crosses up to {} cells, more than lavapipe's shader loop limit of \
+                 {LLVMPIPE_LOOP_LIMIT}: use --backend cpu (or a coarser --resolution) on this adapter",
+                b.n_cells
+            )));
+        }
         let kernel = self.gpu.kernel(KernelId::BeamEvidence);
         let (device, queue) = (&self.gpu.device, &self.gpu.queue);
         for chunk in beams.chunks(self.beam_capacity as usize) {

@@ -9,6 +9,9 @@ use wgpu::util::DeviceExt as _;
 use super::{Gpu, KernelId, readback};
 use crate::error::{Error, Result};
 
+/// Loop iterations one invocation may run per dispatch: under llvmpipe's 65 535 (see the shader).
+const LOOP_BUDGET: u64 = 60_000;
+
 /// Training points per tile the kernel can take (`GRF_MAX_TRAIN` in shaders/grf_update.wgsl).
 pub const GRF_MAX_TRAIN: u32 = 1536;
 
@@ -122,11 +125,6 @@ fn run_batch(
         })
     };
     use wgpu::BufferUsages as U;
-    let params_b = init(
-        "fieldmap.grf.params",
-        bytemuck::bytes_of(&params),
-        U::UNIFORM,
-    );
     let tiles_b = init(
         "fieldmap.grf.tiles",
         bytemuck::cast_slice(&local),
@@ -154,14 +152,37 @@ fn run_batch(
         U::STORAGE | U::COPY_SRC,
     );
     let kernel = gpu.try_kernel(KernelId::GrfUpdate)?;
-    let bg = kernel.bind(
-        device,
-        &[&params_b, &tiles_b, &obs_buf, &scratch_b, &mean_b, &var_b],
-    );
+    // Chunks of observation steps, each within the loop budget of one invocation (see the shader).
+    let m_max = tiles.iter().map(|t| t.n_train).max().unwrap_or(0) as u64;
+    let n_max = tiles.iter().map(|t| t.n_points).max().unwrap_or(0) as u64;
+    let wg = kernel.info.workgroup_size[0] as u64;
+    let per_step = (m_max * n_max).div_ceil(wg) + n_max.div_ceil(wg) + m_max.div_ceil(wg) + 1;
+    if per_step > LOOP_BUDGET {
+        return Err(Error::Param(format!(
+            "grf: a local map of {m_max} observations and {n_max} points exceeds one GPU step's \
+             loop budget; use a smaller --grf-tile or --query-resolution"
+        )));
+    }
+    let steps = (LOOP_BUDGET / per_step).max(1) as u32;
     let mut enc = device.create_command_encoder(&wgpu::CommandEncoderDescriptor {
         label: Some("fieldmap.grf"),
     });
-    {
+    let mut k0 = 0u32;
+    while k0 < m_max as u32 {
+        let chunk = GrfParams {
+            k0,
+            k1: k0.saturating_add(steps),
+            ..params
+        };
+        let params_b = init(
+            "fieldmap.grf.params",
+            bytemuck::bytes_of(&chunk),
+            U::UNIFORM,
+        );
+        let bg = kernel.bind(
+            device,
+            &[&params_b, &tiles_b, &obs_buf, &scratch_b, &mean_b, &var_b],
+        );
         let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
             label: Some("fieldmap.grf_update"),
             timestamp_writes: None,
@@ -170,6 +191,8 @@ fn run_batch(
         pass.set_bind_group(0, &bg, &[]);
         let groups = kernel.workgroups_for(tiles.len() as u32 * kernel.info.workgroup_size[0]);
         pass.dispatch_workgroups(groups.0, groups.1, 1);
+        drop(pass);
+        k0 = chunk.k1;
     }
     gpu.queue.submit([enc.finish()]);
     let bytes = 8 * n_points as u64;
@@ -182,7 +205,7 @@ fn run_batch(
     for t in tiles {
         for j in (t.point0 + t.n_train) as usize..(t.point0 + t.n_points) as usize {
             mean[j] = m[j - first] as f32;
-            var[j] = v[j - first] as f32;
+            var[j] = v[j - first].max(0.0) as f32;
         }
     }
     Ok(())

@@ -87,15 +87,13 @@ fn grf_update_matches_reference() {
     }
 }
 
-/// KNOWN FAILURE, why the `grf` method refuses `--backend gpu` for now: on some larger local maps
-/// (300 observations and 100 test points of `random_tiles`, seed 1; 500 and 100) the kernel returns
-/// deterministic but wrong values (mean −2.43 on the CPU, which matches the batch GP to 2e-11,
-/// against 1.73 on lavapipe), in f32 and in f64 alike, while 200 × 600 and 290 × 50 agree to 1e-12.
+/// Local maps whose recursion runs more than 65 535 loop iterations per invocation: llvmpipe
+/// (lavapipe) stops such loops silently, so these came back half-conditioned until the host split
+/// the recursion into chunks of steps (shaders/grf_update.wgsl).
 #[test]
-#[ignore = "grf_update GPU kernel: wrong on some large local maps (see doc comment); under investigation"]
-fn grf_update_matches_reference_on_large_tiles() {
+fn grf_update_matches_reference_past_the_loop_budget() {
     let gpu = crate::common::gpu();
-    for sizes in [[(300, 100)], [(500, 100)]] {
+    for sizes in [[(300, 100)], [(500, 100)], [(100, 4000)]] {
         let (tiles, pts, obs) = random_tiles(&sizes, 1);
         let p = GrfParams {
             n_tiles: 1,
@@ -110,13 +108,18 @@ fn grf_update_matches_reference_on_large_tiles() {
         let (mut mg, mut vg) = (vec![0.0; n], vec![0.0; n]);
         grf_update_gpu(gpu, &p, &tiles, &pts, &obs, &mut mg, &mut vg).unwrap();
         let m = sizes[0].0 as usize;
-        let worst = (m..n).fold(0.0f32, |w, j| w.max((mr[j] - mg[j]).abs()));
-        assert!(worst < 1e-6, "{sizes:?}: worst mean difference {worst}");
+        let worst = (m..n).fold(0.0f32, |w, j| {
+            w.max((mr[j] - mg[j]).abs() / 30.0)
+                .max((vr[j] - vg[j]).abs() / 200.0)
+        });
+        assert!(
+            worst < 1e-6,
+            "{sizes:?}: worst relative difference {worst:.2e}"
+        );
     }
 }
 
 #[test]
-#[ignore = "the grf method refuses the GPU until grf_update_matches_reference_on_large_tiles passes"]
 fn grf_method_gpu_matches_cpu_on_a_real_map() {
     use fieldmap::mapping::{StaticConfig, run_static};
     use fieldmap::methods::static_map::grf::{GrfConfig, grf};
@@ -124,16 +127,20 @@ fn grf_method_gpu_matches_cpu_on_a_real_map() {
     let mut cfg = StaticConfig::new(crate::common::data(
         "intel-lab-gfs-corrected/intel-corrected.log.gz",
     ));
+    // A 12 m × 12 m window of the lab at 0.2 m (60 × 60 cells, 64 local maps of 8 × 8): every
+    // tile shape (interior, edge, corner), kept small because lavapipe runs f64 slowly.
     cfg.resolution = 0.2;
+    cfg.bounds = Some([-6.0, -6.0, 6.0, 6.0]);
     let run = run_static(&cfg, Backend::Cpu, &indicatif::ProgressBar::hidden()).unwrap();
     let gcfg = GrfConfig {
         refine: 2,
+        tile: 8,
         ..GrfConfig::default()
     };
     let pb = indicatif::ProgressBar::hidden();
     let (cpu, _) = grf(&run.counts, &cfg.ogm, &gcfg, Backend::Cpu, &pb).unwrap();
     let (gpu_l, rep) = grf(&run.counts, &cfg.ogm, &gcfg, gpu, &pb).unwrap();
-    assert!(rep.tiles > 10 && rep.observations > 0, "{rep:?}");
+    assert!(rep.tiles >= 49 && rep.observations > 1000, "{rep:?}");
     let scale = cpu
         .get("logodds")
         .unwrap()

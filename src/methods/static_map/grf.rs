@@ -269,15 +269,15 @@ pub fn grf(
                 &mut mean,
                 &mut var,
             ),
-            // The GPU kernel disagrees with the reference on some large local maps (the ignored
-            // test `grf_update_matches_reference_on_large_tiles`): no wrong maps, refuse instead.
-            Backend::Gpu(_) => {
-                return Err(Error::Param(
-                    "grf runs on the CPU only for now (--backend cpu): its GPU kernel is not yet \
-                     validated on large local maps"
-                        .into(),
-                ));
-            }
+            Backend::Gpu(gpu) => crate::gpu::grf::grf_update_gpu(
+                gpu,
+                &p,
+                &batch.tiles,
+                &batch.points,
+                &batch.obs,
+                &mut mean,
+                &mut var,
+            )?,
         }
         rep.kernel_s += clock.elapsed().as_secs_f64();
         // Scatter the test points (core cells × ρ², row-major over the core's query cells).
