@@ -34,6 +34,7 @@ fn score_all() -> Vec<(StaticMethod, Scored)> {
         StaticMethod::Ogm,
         StaticMethod::MrfFilter,
         StaticMethod::MrfPredict,
+        StaticMethod::Grf,
     ] {
         let mut c = cfg.clone();
         c.method = method;
@@ -65,12 +66,24 @@ fn score_all() -> Vec<(StaticMethod, Scored)> {
 fn mrf_filter_beats_ogm_on_observed_cells_and_prediction_beats_half_on_unobserved() {
     let s = score_all();
     let get = |m: StaticMethod| &s.iter().find(|(k, _)| *k == m).unwrap().1;
-    let (ogm, filter, predict) = (
+    let (ogm, filter, predict, grf) = (
         get(StaticMethod::Ogm),
         get(StaticMethod::MrfFilter),
         get(StaticMethod::MrfPredict),
+        get(StaticMethod::Grf),
     );
-    // Measured (README): ogm 0.0196, mrf-filter 0.0124 on observed cells; mrf-predict 0.135 vs 0.25.
+    // Measured (README): ogm 0.0196, mrf-filter 0.0124 on observed cells; mrf-predict 0.135 and
+    // grf 0.221 vs 0.25 on unobserved cells.
+    assert!(
+        grf.unobserved < 0.25 * 0.95,
+        "grf {} vs 0.25 (unknown = 0.5) on unobserved cells",
+        grf.unobserved
+    );
+    assert!(
+        grf.observed < 0.25 * 0.1,
+        "grf {} on observed cells",
+        grf.observed
+    );
     assert!(
         filter.observed < ogm.observed,
         "filter {} vs ogm {} on observed cells",
@@ -312,4 +325,68 @@ fn mrf_predict_refuses_to_band_and_writes_nothing() {
     .unwrap_err();
     assert!(err.to_string().contains("cannot run in bands"), "{err}");
     assert!(!out.exists());
+}
+
+/// E.4's "choice of local map": a local map sees the observed cells within its margin only, so the
+/// tile size may change a result by the margin's truncation error and no more. Measured on the
+/// simulated scene (summed log odds up to ±96), tiles 4 and 8 against 16: Wendland at its default
+/// margin 3ℓ differs by ≤ 0.0089 log odds, ≤ 2.2e-3 in p (the spec's support-wide margin c = 1 is
+/// not exact with noisy data: 0.28); SE truncated at 3ℓ differs by up to 3.5 log odds, 0.70 in p
+/// (p99 0.63), in unobserved cells where SE extrapolates, and still 0.25 at 8ℓ — which is why the
+/// default kernel is Wendland.
+#[test]
+fn grf_does_not_depend_on_the_local_map_size_beyond_the_margin_error() {
+    use fieldmap::methods::static_map::grf::{GrfConfig, GrfKernel, grf};
+    let dir = tempfile::tempdir().unwrap();
+    let cfg_sim = sim::SimConfig::default();
+    let (scene, scans) = sim::simulate_static(&cfg_sim).unwrap();
+    let log = dir.path().join("sim.log");
+    sim::write_carmen_robotlaser(&log, &scans, cfg_sim.seed).unwrap();
+    let g = scene.geometry;
+    let (mx, my) = g.max_corner();
+    let eps = g.resolution * 1e-3;
+    let mut cfg = StaticConfig::new(&log);
+    cfg.resolution = g.resolution;
+    cfg.bounds = Some([g.origin_x + eps, g.origin_y + eps, mx - eps, my - eps]);
+    cfg.sensor.max_range_is_free = true;
+    let pb = indicatif::ProgressBar::hidden();
+    let run = run_static(&cfg, Backend::Cpu, &pb).unwrap();
+    let sigmoid = |x: f32| 1.0 / (1.0 + (-x).exp());
+    // (kernel, margin factor, bound on max |Δ log odds| / max |x|, bound on max |Δp|)
+    let cases = [
+        (GrfKernel::Wendland, None, 2e-4, 4e-3),
+        (GrfKernel::Wendland, Some(1.0), 4e-3, 0.07),
+        (GrfKernel::Se, None, 0.06, 0.75),
+    ];
+    for (kernel, margin_factor, tol_x, tol_p) in cases {
+        let maps: Vec<Vec<f32>> = [4, 8, 16]
+            .iter()
+            .map(|&tile| {
+                let c = GrfConfig {
+                    kernel,
+                    tile,
+                    margin_factor,
+                    ..GrfConfig::default()
+                };
+                let (l, _) = grf(&run.counts, &cfg.ogm, &c, Backend::Cpu, &pb).unwrap();
+                l.get("logodds").unwrap().to_vec()
+            })
+            .collect();
+        let scale = maps[2].iter().fold(1.0f32, |m, v| m.max(v.abs()));
+        for other in &maps[..2] {
+            let (mut dx, mut dp) = (0.0f32, 0.0f32);
+            for (a, b) in other.iter().zip(&maps[2]) {
+                dx = dx.max((a - b).abs());
+                dp = dp.max((sigmoid(*a) - sigmoid(*b)).abs());
+            }
+            eprintln!(
+                "{kernel:?} c={margin_factor:?}: max |Δ log odds| {dx:.3e} of {scale}, max |Δp| {dp:.3e}"
+            );
+            assert!(
+                dx <= tol_x * scale && dp <= tol_p,
+                "{kernel:?} (margin factor {margin_factor:?}): tile sizes differ by {dx} log odds \
+                 (max |x| {scale}), {dp} in p"
+            );
+        }
+    }
 }

@@ -409,13 +409,19 @@ fn demo(a: DemoArgs) -> Result<()> {
         StaticMethod::Ogm,
         StaticMethod::MrfFilter,
         StaticMethod::MrfPredict,
+        StaticMethod::Grf,
     ] {
         let mut r = run.clone();
         let mut mcfg = cfg.clone();
         mcfg.method = method;
         let t = Instant::now();
         mcfg.mrf = crate::methods::static_map::mrf::MrfConfig::for_method(method);
-        let (layers, report) = crate::mapping::apply_method(method, &run.counts, &mcfg, backend)?;
+        let (layers, report) = crate::mapping::apply_method(
+            method,
+            &run.counts,
+            &mcfg,
+            demo_backend(method, backend),
+        )?;
         r.timings.method_s = t.elapsed().as_secs_f64();
         r.layers = layers;
         r.method_report = report;
@@ -493,12 +499,27 @@ fn demo(a: DemoArgs) -> Result<()> {
     Ok(())
 }
 
-/// One parameter sweep: `(value, MSE observed, MSE unobserved)` per setting.
-type Sweep = (&'static str, Vec<(f64, f64, f64)>);
+/// The backend the demo runs `method` on: `grf` on the CPU when the GPU is lavapipe, whose f64
+/// arithmetic (the GRF kernel's) is emulated and far slower than the CPU reference; a real GPU
+/// keeps it.
+fn demo_backend(method: StaticMethod, backend: Backend) -> Backend {
+    match backend {
+        Backend::Gpu(g)
+            if method == StaticMethod::Grf && g.info.device_type == wgpu::DeviceType::Cpu =>
+        {
+            Backend::Cpu
+        }
+        b => b,
+    }
+}
 
-/// The thesis's parameter sweeps on the simulated scene (Figs 4.10–4.12): `mrf-filter` over the
-/// coupling J (σ² = 1) and over σ² (J = 0.1), `mrf-predict` over σ² (J = 1). Each sweep is written
-/// as a PNG panel (one map per value, left to right) and returned as a table.
+/// One parameter sweep: `(setting, MSE observed, MSE unobserved)` per setting.
+type Sweep = (&'static str, Vec<(String, f64, f64)>);
+
+/// The thesis's parameter sweeps on the simulated scene: `mrf-filter` over the coupling J (σ² = 1)
+/// and over σ² (J = 0.1), `mrf-predict` over σ² (J = 1) (Figs 4.10–4.12); `grf` over the covariance
+/// function (Fig. 4.14) and over ℓ ∈ {0.5, 1, 2, 3, 5}·r (Fig. 4.16). Each sweep is written as a PNG
+/// panel (one map per setting, left to right) and returned as a table.
 fn demo_sweeps(
     dir: &Path,
     counts: &crate::evidence::Counts,
@@ -508,45 +529,117 @@ fn demo_sweeps(
     truth: &[f32],
     inside: &[f32],
 ) -> Result<Vec<Sweep>> {
+    use crate::methods::static_map::grf::GrfKernel;
     use crate::methods::static_map::mrf::MrfConfig;
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let with = |method: StaticMethod, f: &dyn Fn(&mut StaticConfig)| {
+        let mut c = cfg.clone();
+        c.method = method;
+        c.mrf = MrfConfig::for_method(method);
+        f(&mut c);
+        c
+    };
     let sigmas = [0.1, 0.5, 1.0, 2.0, 5.0, 10.0];
-    let plans: [(&'static str, StaticMethod, &[f64], bool); 3] = [
+    let r = counts.geometry.resolution;
+    let plans: Vec<(&'static str, Vec<(String, StaticConfig)>)> = vec![
         (
             "mrf_filter_j",
-            StaticMethod::MrfFilter,
-            &[0.01, 0.03, 0.1, 0.3, 1.0, 3.0],
-            true,
+            [0.01, 0.03, 0.1, 0.3, 1.0, 3.0]
+                .iter()
+                .map(|&v| {
+                    (
+                        format!("{v}"),
+                        with(StaticMethod::MrfFilter, &|c| c.mrf.j = v),
+                    )
+                })
+                .collect(),
         ),
-        ("mrf_filter_sigma2", StaticMethod::MrfFilter, &sigmas, false),
+        (
+            "mrf_filter_sigma2",
+            sigmas
+                .iter()
+                .map(|&v| {
+                    (
+                        format!("{v}"),
+                        with(StaticMethod::MrfFilter, &|c| c.mrf.sigma2 = v),
+                    )
+                })
+                .collect(),
+        ),
         (
             "mrf_predict_sigma2",
-            StaticMethod::MrfPredict,
-            &sigmas,
-            false,
+            sigmas
+                .iter()
+                .map(|&v| {
+                    (
+                        format!("{v}"),
+                        with(StaticMethod::MrfPredict, &|c| c.mrf.sigma2 = v),
+                    )
+                })
+                .collect(),
+        ),
+        (
+            "grf_kernel",
+            [
+                GrfKernel::Se,
+                GrfKernel::Ou,
+                GrfKernel::Wendland,
+                GrfKernel::TensorTriangle,
+                GrfKernel::Triangle,
+            ]
+            .iter()
+            .map(|&k| {
+                // ℓ = 3r for every kernel: the compact ones need a support of a few cells.
+                let c = with(StaticMethod::Grf, &|c| {
+                    c.grf.kernel = k;
+                    c.grf.ell = Some(3.0 * r);
+                });
+                (format!("{k:?}"), c)
+            })
+            .collect(),
+        ),
+        // Fig. 4.16's ℓ sweep (SE), and the support radius of the default Wendland kernel.
+        (
+            "grf_ell_se",
+            [0.5, 1.0, 2.0, 3.0, 5.0]
+                .iter()
+                .map(|&v| {
+                    let c = with(StaticMethod::Grf, &|c| {
+                        c.grf.kernel = GrfKernel::Se;
+                        c.grf.ell = Some(v * r);
+                    });
+                    (format!("{v}r"), c)
+                })
+                .collect(),
+        ),
+        (
+            "grf_ell_wendland",
+            [2.0, 3.0, 4.0, 5.0, 7.0]
+                .iter()
+                .map(|&v| {
+                    let c = with(StaticMethod::Grf, &|c| {
+                        c.grf.kernel = GrfKernel::Wendland;
+                        c.grf.ell = Some(v * r);
+                    });
+                    (format!("{v}r"), c)
+                })
+                .collect(),
         ),
     ];
     let mut out = Vec::new();
-    for (name, method, values, is_j) in plans {
+    for (name, settings) in plans {
         let mut maps = Vec::new();
         let mut rows = Vec::new();
-        for &v in values {
-            let mut c = cfg.clone();
-            c.method = method;
-            c.mrf = MrfConfig::for_method(method);
-            if is_j {
-                c.mrf.j = v;
-            } else {
-                c.mrf.sigma2 = v;
-            }
-            let (layers, _) = crate::mapping::apply_method(method, counts, &c, backend)?;
+        for (label, c) in settings {
+            let b = demo_backend(c.method, backend);
+            let (layers, _) = crate::mapping::apply_method(c.method, counts, &c, b)?;
             let p = layers
                 .get("probability")
-                .expect("MRF methods write probability")
+                .expect("every method writes probability")
                 .to_vec();
             let m = eval::eval_truth(&p, observed, truth, inside, 0.05)?;
             rows.push((
-                v,
+                label,
                 m.mse_observed.unwrap_or(f64::NAN),
                 m.mse_unobserved.unwrap_or(f64::NAN),
             ));

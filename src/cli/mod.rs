@@ -121,10 +121,12 @@ pub struct EvidenceArgs {
 #[derive(Debug, Clone, Args)]
 pub struct GrfArgs {
     /// GRF covariance function (wendland and tensor-triangle are the compact kernels valid in 2-D;
-    /// triangle is not positive definite in 2-D).
-    #[arg(long, value_enum, default_value_t = GrfKernel::Se)]
+    /// triangle is not positive definite in 2-D). Default wendland: its tiling is exact, and SE
+    /// (the thesis's default) extrapolates poorly into unobserved space (see the README).
+    #[arg(long, value_enum, default_value_t = GrfKernel::Wendland)]
     pub kernel: GrfKernel,
-    /// GRF length-scale ℓ in metres (default: two cells).
+    /// GRF length-scale ℓ in metres (default: two cells for se and ou, three for the compact
+    /// kernels, whose ℓ is the support radius).
     #[arg(long)]
     pub ell: Option<f64>,
     /// GRF signal variance s_f² (default: max(1, variance of the observations)).
@@ -135,10 +137,10 @@ pub struct GrfArgs {
     #[arg(long)]
     pub query_resolution: Option<f64>,
     /// Core side of a GRF local map, in evidence cells.
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, default_value_t = 8)]
     pub grf_tile: u32,
-    /// GRF margin factor c: training points within c·ℓ of a local map's core (default: 3 SE, 5 OU,
-    /// 1 compact kernels).
+    /// GRF margin factor c: training points within c·ℓ of a local map's core (default: 3, and 5 for
+    /// ou; the error it leaves is measured in the README).
     #[arg(long)]
     pub grf_margin: Option<f64>,
 }
