@@ -4,9 +4,10 @@
 //! they still work (the numbers from a smoke run mean nothing).
 
 mod beam_evidence;
+mod grf_update;
 mod mrf;
 
-criterion::criterion_main!(beam_evidence::benches, mrf::benches);
+criterion::criterion_main!(beam_evidence::benches, grf_update::benches, mrf::benches);
 
 /// True when the benches should only smoke-test.
 pub(crate) fn smoke() -> bool {

@@ -343,3 +343,119 @@ pub fn run_mrf(n: u32, gs_budget_factor: usize, passes: usize) -> Result<()> {
     }
     Ok(())
 }
+
+/// What this build's CPU code can reach in f64 flops/s on all cores: independent multiply–add
+/// chains (2 flops each) that the compiler vectorises with the baseline SIMD of the target (SSE2
+/// on generic x86-64: this build does not use AVX or FMA, which the hardware may have).
+pub fn peak_flops() -> f64 {
+    const LANES: usize = 32;
+    const STEPS: usize = 1 << 22;
+    let threads = rayon::current_num_threads();
+    let clock = Instant::now();
+    let sum: f64 = (0..threads)
+        .into_par_iter()
+        .map(|t| {
+            let mut acc = [1.0f64 + t as f64 * 1e-9; LANES];
+            let (a, b) = (std::hint::black_box(0.999_999), std::hint::black_box(1e-6));
+            for _ in 0..STEPS {
+                for x in acc.iter_mut() {
+                    *x = *x * a + b;
+                }
+            }
+            acc.iter().sum::<f64>()
+        })
+        .sum();
+    std::hint::black_box(sum);
+    (threads * LANES * STEPS * 2) as f64 / clock.elapsed().as_secs_f64()
+}
+
+/// `fieldmap bench --grf`: the `grf_update` kernel (the recursive GP update of ALGORITHMS.md E.3)
+/// on real local maps of `path` at `resolution`, refined `refine` times, with the default `grf`
+/// parameters: local updates/s and flops/s CPU vs GPU in one run, against [`peak_flops`].
+pub fn run_grf(path: &Path, resolution: f64, refine: u32, min_tiles: usize) -> Result<()> {
+    use crate::methods::static_map::grf::{GrfConfig, local_maps};
+    let mut cfg = StaticConfig::new(path);
+    cfg.resolution = resolution;
+    let run = crate::mapping::run_static(&cfg, Backend::Cpu, &indicatif::ProgressBar::hidden())
+        .with_context(|| format!("mapping {}", path.display()))?;
+    let grf_cfg = GrfConfig {
+        refine,
+        ..GrfConfig::default()
+    };
+    let lm = local_maps(&run.counts, &cfg.ogm, &grf_cfg, min_tiles)?;
+    let r = &lm.report;
+    let peak = peak_flops();
+    println!(
+        "grf_update on {} at {resolution} m, ρ = {refine}: {} local maps (T = {}, margin {} cells, \
+         {:?} ℓ = {} cells), {} observations, {:.3e} element updates, {:.3e} flops",
+        path.display(),
+        r.tiles,
+        r.tile,
+        r.margin_cells,
+        grf_cfg.kernel,
+        r.ell_cells,
+        r.observations,
+        r.element_updates,
+        r.flops
+    );
+    println!(
+        "this build's f64 peak (multiply–add chains, {} threads): {:.2} GFLOP/s",
+        rayon::current_num_threads(),
+        peak / 1e9
+    );
+    println!(
+        "{:<6} {:>10} {:>16} {:>14} {:>12} {:>10}",
+        "backend", "time s", "obs. updates/s", "element upd/s", "GFLOP/s", "of peak"
+    );
+    let n = lm.points.len();
+    let row = |name: &str, s: f64| {
+        println!(
+            "{:<6} {:>10.3} {:>16.3e} {:>14.3e} {:>12.2} {:>9.1}%",
+            name,
+            s,
+            r.observations as f64 / s,
+            r.element_updates / s,
+            r.flops / s / 1e9,
+            100.0 * r.flops / s / peak
+        );
+    };
+    let (mut mean, mut var) = (vec![0.0f32; n], vec![0.0f32; n]);
+    let cpu_s = median(3, || {
+        kernels_ref::grf_update(
+            &lm.params, &lm.tiles, &lm.points, &lm.obs, &mut mean, &mut var,
+        );
+        Ok(())
+    })?;
+    row("cpu", cpu_s);
+    match Backend::resolve(crate::evidence::BackendChoice::Gpu) {
+        Ok((Backend::Gpu(gpu), _)) if gpu.try_kernel(crate::gpu::KernelId::GrfUpdate).is_ok() => {
+            let (mut gm, mut gv) = (vec![0.0f32; n], vec![0.0f32; n]);
+            let gpu_s = median(3, || {
+                crate::gpu::grf::grf_update_gpu(
+                    gpu, &lm.params, &lm.tiles, &lm.points, &lm.obs, &mut gm, &mut gv,
+                )?;
+                Ok(())
+            })?;
+            row("gpu", gpu_s);
+            let diff = mean
+                .iter()
+                .zip(&gm)
+                .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+            println!(
+                "GPU/CPU throughput ratio: {:.3} (GPU: {}); max |mean difference| {diff:.2e}",
+                cpu_s / gpu_s,
+                Backend::Gpu(gpu).device_name()
+            );
+        }
+        Ok(_) => {
+            println!("gpu: not measured (the adapter lacks SHADER_F64, which grf_update needs)")
+        }
+        Err(e) => println!("gpu: not measured ({e})"),
+    }
+    println!(
+        "flops per observation update: {:.0} (2 per element update: the rank-1 downdate of the \
+         training rows, plus the mean update)",
+        r.flops / r.observations as f64
+    );
+    Ok(())
+}

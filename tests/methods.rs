@@ -364,7 +364,7 @@ fn grf_does_not_depend_on_the_local_map_size_beyond_the_margin_error() {
             .map(|&tile| {
                 let c = GrfConfig {
                     kernel,
-                    tile,
+                    tile: Some(tile),
                     margin_factor,
                     ..GrfConfig::default()
                 };

@@ -28,6 +28,12 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Simulate(SimulateCommand::Static(a)) => simulate_static(a),
         Command::Convert(a) => convert(a),
         Command::Eval(a) => eval_cmd(a),
+        Command::Bench(a) if a.grf => crate::bench::run_grf(
+            &a.input.unwrap_or_else(crate::bench::default_log),
+            a.resolution,
+            a.grf_refine.clamp(1, 64),
+            a.grf_tiles.max(1),
+        ),
         Command::Bench(a) => match a.mrf {
             Some(n) if (2..=16384).contains(&n) => {
                 crate::bench::run_mrf(n, a.gs_budget.max(1), a.passes.max(1))

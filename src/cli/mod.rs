@@ -137,8 +137,9 @@ pub struct GrfArgs {
     #[arg(long)]
     pub query_resolution: Option<f64>,
     /// Core side of a GRF local map, in evidence cells.
-    #[arg(long, default_value_t = 8)]
-    pub grf_tile: u32,
+    /// Default: the cheapest by the recursion's cost model (8 at the evidence resolution, 4 at 5×).
+    #[arg(long)]
+    pub grf_tile: Option<u32>,
     /// GRF margin factor c: training points within c·ℓ of a local map's core (default: 3, and 5 for
     /// ou; the error it leaves is measured in the README).
     #[arg(long)]
@@ -315,4 +316,13 @@ pub struct BenchArgs {
     /// With --mrf: passes per timed run.
     #[arg(long, default_value_t = 10)]
     pub passes: usize,
+    /// Instead: benchmark the GRF local update (`grf_update`) on real local maps of the log.
+    #[arg(long, conflicts_with = "mrf")]
+    pub grf: bool,
+    /// With --grf: test points per evidence cell side ρ (5: a 0.01 m map from 0.05 m evidence).
+    #[arg(long, default_value_t = 1)]
+    pub grf_refine: u32,
+    /// With --grf: local maps in the timed batch.
+    #[arg(long, default_value_t = 256)]
+    pub grf_tiles: usize,
 }

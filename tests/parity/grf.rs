@@ -134,7 +134,7 @@ fn grf_method_gpu_matches_cpu_on_a_real_map() {
     let run = run_static(&cfg, Backend::Cpu, &indicatif::ProgressBar::hidden()).unwrap();
     let gcfg = GrfConfig {
         refine: 2,
-        tile: 8,
+        tile: Some(8),
         ..GrfConfig::default()
     };
     let pb = indicatif::ProgressBar::hidden();

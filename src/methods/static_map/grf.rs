@@ -25,10 +25,10 @@
 //!   odds (0.70 in p; p99 0.63 log odds) between tile sizes, still 0.25 at 8ℓ; Wendland's error
 //!   at its margin is 0.009 log odds (below). (2) At the spec defaults SE scores 0.264 MSE on
 //!   unobserved cells, worse than "unknown = 0.5" (0.25); Wendland at 3r scores 0.221.
-//! * Core side `T = 8` (the spec suggests 16): the tile size only trades work, not results (up to
-//!   the margin's error). Per query cell the recursion costs about `M²·|P| / T²ρ²` element updates
-//!   with `M ≈ (T + 2·margin)²·(observed fraction)`: at ℓ = 2r, SE, 37 % observed, that is 178 k at
-//!   T = 16 and 73 k at T = 8 (ρ = 1), 88 k and 24 k at ρ = 5.
+//! * Core side `T` chosen by a cost model ([`auto_tile`]; the spec suggests 16): the tile size only
+//!   trades work, not results (up to the margin's error). Per query cell the recursion costs about
+//!   `M²·|P| / T²ρ²` element updates with `M ≈ (T + 2·margin)²·(observed fraction)`; at the
+//!   defaults and 37 % observed that picks T = 8 at ρ = 1 and T = 4 at ρ = 5.
 //! * Tiles are processed one row of tiles at a time, so memory stays at one row of local maps.
 
 use faer::linalg::solvers::Solve as _;
@@ -110,8 +110,9 @@ pub struct GrfConfig {
     pub noise: NoiseModel,
     /// Prior mean μ₀ (log odds).
     pub mu0: f64,
-    /// Core side of a local map, evidence cells.
-    pub tile: u32,
+    /// Core side of a local map, evidence cells (`None`: [`auto_tile`], the cheapest by the cost
+    /// model).
+    pub tile: Option<u32>,
     /// Margin factor `c` (`None`: the kernel's, see [`GrfKernel::margin_factor`]).
     pub margin_factor: Option<f64>,
     /// Test points per evidence cell side ρ (the query resolution is `r/ρ`).
@@ -127,7 +128,7 @@ impl Default for GrfConfig {
             sigma2: 1.0,
             noise: NoiseModel::Summed,
             mu0: 0.0,
-            tile: 8,
+            tile: None,
             margin_factor: None,
             refine: 1,
         }
@@ -148,9 +149,9 @@ impl GrfConfig {
         if !self.mu0.is_finite() || !self.margin_factor.is_none_or(|c| c.is_finite() && c >= 0.0) {
             return bad("μ₀ and the margin factor must be finite (margin ≥ 0)".into());
         }
-        if !(1..=4096).contains(&self.tile) || !(1..=64).contains(&self.refine) {
+        if !self.tile.is_none_or(|t| (1..=4096).contains(&t)) || !(1..=64).contains(&self.refine) {
             return bad(format!(
-                "--grf-tile must be 1..=4096 and the refinement 1..=64, got {} and {}",
+                "--grf-tile must be 1..=4096 and the refinement 1..=64, got {:?} and {}",
                 self.tile, self.refine
             ));
         }
@@ -170,6 +171,24 @@ impl GrfConfig {
         self.ell
             .map_or(self.kernel.default_ell_cells(), |l| l / resolution)
     }
+}
+
+/// The core side `T` of the local maps that makes the recursion cheapest, by its cost model: a
+/// local map conditions on `M ≈ f·(T + 2·margin)²` training points (`f` the observed fraction,
+/// capped at [`MAX_TRAIN`]) and each step touches `M` rows of `|P| = M + T²ρ²` points, so the work
+/// per query cell is `M²·(M + T²ρ²) / (T²ρ²)`. Small tiles repeat the margin's training points;
+/// large ones pay for `M²` growing faster than the core. Typical answers: 8 at ρ = 1, 4 at ρ = 5.
+pub fn auto_tile(observed_fraction: f64, margin: u32, refine: u32) -> u32 {
+    let f = observed_fraction.clamp(0.01, 1.0);
+    let cost = |t: u32| {
+        let m = (f * ((t + 2 * margin) as f64).powi(2)).min(MAX_TRAIN as f64);
+        let nq = ((t * refine) as f64).powi(2);
+        m * m * (m + nq) / nq
+    };
+    [2u32, 4, 8, 16, 32, 64]
+        .into_iter()
+        .min_by(|a, b| cost(*a).total_cmp(&cost(*b)))
+        .expect("non-empty")
 }
 
 /// The refinement ρ for a query resolution: `r/q` must be a whole number (within 1e-6).
@@ -209,6 +228,8 @@ pub struct GrfReport {
     pub sf2: f64,
     /// ρ.
     pub refine: u32,
+    /// Core side of the local maps, evidence cells.
+    pub tile: u32,
 }
 
 /// The local maps of one row of tiles: kernel inputs.
@@ -230,35 +251,16 @@ pub fn grf(
     backend: Backend,
     progress: &indicatif::ProgressBar,
 ) -> Result<(LayerSet, GrfReport)> {
-    cfg.validate()?;
+    let Prepared {
+        data,
+        n,
+        params,
+        margin,
+        tile: t,
+        mut rep,
+    } = prepare(counts, ogm, cfg)?;
     let g = counts.geometry;
-    let (y, n) = observations(counts, ogm);
-    let data: Vec<Option<(f64, f64)>> = y
-        .iter()
-        .zip(&n)
-        .map(|(&y, &n)| match (n, cfg.noise) {
-            (0, _) => None,
-            (_, NoiseModel::Summed) => Some((y, cfg.sigma2)),
-            (n, NoiseModel::Averaged) => Some((y / n as f64, cfg.sigma2 / n as f64)),
-        })
-        .collect();
-    let sf2 = cfg.sf2.unwrap_or_else(|| {
-        let vals: Vec<f64> = data.iter().flatten().map(|d| d.0).collect();
-        let mean = vals.iter().sum::<f64>() / vals.len().max(1) as f64;
-        let var = vals.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / vals.len().max(1) as f64;
-        var.max(1.0)
-    });
     let rho = cfg.refine;
-    let margin = cfg.margin_cells(g.resolution);
-    let ell = cfg.ell_cells(g.resolution);
-    let params = GrfParams {
-        n_tiles: 0,
-        kernel: cfg.kernel.code(),
-        ell: ell as f32,
-        sf2: sf2 as f32,
-        mu0: cfg.mu0 as f32,
-        ..GrfParams::default()
-    };
     let q = GridGeometry {
         resolution: g.resolution / rho as f64,
         width: g.width.checked_mul(rho).ok_or_else(too_big)?,
@@ -268,18 +270,10 @@ pub fn grf(
     GridGeometry::new(q.origin_x, q.origin_y, q.resolution, q.width, q.height)?;
     let mut mean_q = vec![0.0f32; q.len()];
     let mut var_q = vec![0.0f32; q.len()];
-    let mut rep = GrfReport {
-        margin_cells: margin,
-        ell_cells: ell,
-        sf2,
-        refine: rho,
-        ..GrfReport::default()
-    };
-    let t = cfg.tile;
     let tile_rows = g.height.div_ceil(t);
     progress.set_length(tile_rows as u64);
     for tr in 0..tile_rows {
-        let batch = tile_row(&g, &data, cfg, tr, margin, &mut rep);
+        let batch = tile_row(&g, &data, (t, rho), tr, margin, &mut rep);
         let mut mean = vec![0.0f32; batch.points.len()];
         let mut var = vec![0.0f32; batch.points.len()];
         let p = GrfParams {
@@ -354,6 +348,136 @@ pub fn grf(
     Ok((set, rep))
 }
 
+/// What every tile row needs: the observations, the kernel parameters, margin and tile side.
+struct Prepared {
+    /// Per evidence cell: `(y, σ²)` of its observation, `None` where unobserved.
+    data: Vec<Option<(f64, f64)>>,
+    /// Per evidence cell: beams that observed it.
+    n: Vec<u32>,
+    params: GrfParams,
+    margin: u32,
+    tile: u32,
+    rep: GrfReport,
+}
+
+fn prepare(counts: &Counts, ogm: &OgmParams, cfg: &GrfConfig) -> Result<Prepared> {
+    cfg.validate()?;
+    let g = counts.geometry;
+    let (y, n) = observations(counts, ogm);
+    let data: Vec<Option<(f64, f64)>> = y
+        .iter()
+        .zip(&n)
+        .map(|(&y, &n)| match (n, cfg.noise) {
+            (0, _) => None,
+            (_, NoiseModel::Summed) => Some((y, cfg.sigma2)),
+            (n, NoiseModel::Averaged) => Some((y / n as f64, cfg.sigma2 / n as f64)),
+        })
+        .collect();
+    let sf2 = cfg.sf2.unwrap_or_else(|| {
+        let vals: Vec<f64> = data.iter().flatten().map(|d| d.0).collect();
+        let mean = vals.iter().sum::<f64>() / vals.len().max(1) as f64;
+        let var = vals.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / vals.len().max(1) as f64;
+        var.max(1.0)
+    });
+    let margin = cfg.margin_cells(g.resolution);
+    let ell = cfg.ell_cells(g.resolution);
+    let params = GrfParams {
+        n_tiles: 0,
+        kernel: cfg.kernel.code(),
+        ell: ell as f32,
+        sf2: sf2 as f32,
+        mu0: cfg.mu0 as f32,
+        ..GrfParams::default()
+    };
+    let observed_fraction = n.iter().filter(|&&n| n > 0).count() as f64 / n.len().max(1) as f64;
+    let tile = cfg
+        .tile
+        .unwrap_or_else(|| auto_tile(observed_fraction, margin, cfg.refine));
+    let rep = GrfReport {
+        margin_cells: margin,
+        ell_cells: ell,
+        sf2,
+        refine: cfg.refine,
+        tile,
+        ..GrfReport::default()
+    };
+    Ok(Prepared {
+        data,
+        n,
+        params,
+        margin,
+        tile,
+        rep,
+    })
+}
+
+/// The `grf_update` inputs of real local maps, for benchmarks: the first tile rows of `grf` on
+/// `counts` until `min_tiles` local maps with training points are collected.
+pub struct LocalMaps {
+    /// Kernel parameters (`n_tiles` set).
+    pub params: GrfParams,
+    /// The local maps.
+    pub tiles: Vec<GrfTile>,
+    /// Their points (training, then test).
+    pub points: Vec<[f32; 2]>,
+    /// Their observations `(y, σ²)`.
+    pub obs: Vec<[f32; 2]>,
+    /// Tile side, margin, element updates and flops of the batch (as in [`GrfReport`]).
+    pub report: GrfReport,
+}
+
+/// See [`LocalMaps`]. Tile rows are taken from the middle of the map, where the data are.
+pub fn local_maps(
+    counts: &Counts,
+    ogm: &OgmParams,
+    cfg: &GrfConfig,
+    min_tiles: usize,
+) -> Result<LocalMaps> {
+    let Prepared {
+        data,
+        params,
+        margin,
+        tile,
+        mut rep,
+        ..
+    } = prepare(counts, ogm, cfg)?;
+    let g = counts.geometry;
+    let rows = g.height.div_ceil(tile);
+    let mut out = LocalMaps {
+        params,
+        tiles: Vec::new(),
+        points: Vec::new(),
+        obs: Vec::new(),
+        report: GrfReport::default(),
+    };
+    for tr in (rows / 3..rows).chain(0..rows / 3) {
+        let b = tile_row(&g, &data, (tile, cfg.refine), tr, margin, &mut rep);
+        for t in b.tiles.iter().filter(|t| t.n_train > 0) {
+            let base = out.points.len() as u32;
+            let range = t.point0 as usize..(t.point0 + t.n_points) as usize;
+            out.points.extend_from_slice(&b.points[range.clone()]);
+            out.obs.extend_from_slice(&b.obs[range]);
+            out.tiles.push(GrfTile { point0: base, ..*t });
+        }
+        if out.tiles.len() >= min_tiles {
+            break;
+        }
+    }
+    // Count exactly the batch's work.
+    rep.tiles = out.tiles.len();
+    rep.observations = out.tiles.iter().map(|t| t.n_train as u64).sum();
+    (rep.element_updates, rep.flops) = out.tiles.iter().fold((0.0, 0.0), |(e, f), t| {
+        let (m, n) = (t.n_train as f64, t.n_points as f64);
+        (
+            e + m * (m - 1.0) / 2.0 * n,
+            f + m * (m - 1.0) * n + 4.0 * m * n,
+        )
+    });
+    out.params.n_tiles = out.tiles.len() as u32;
+    out.report = rep;
+    Ok(out)
+}
+
 fn too_big() -> Error {
     Error::Grid("the refined query grid is larger than 2³² cells a side".into())
 }
@@ -362,12 +486,11 @@ fn too_big() -> Error {
 fn tile_row(
     g: &GridGeometry,
     data: &[Option<(f64, f64)>],
-    cfg: &GrfConfig,
+    (t, rho): (u32, u32),
     tr: u32,
     margin: u32,
     rep: &mut GrfReport,
 ) -> TileBatch {
-    let (t, rho) = (cfg.tile, cfg.refine);
     let mut b = TileBatch {
         tiles: Vec::new(),
         points: Vec::new(),
