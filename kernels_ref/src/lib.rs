@@ -11,6 +11,7 @@
 pub mod beam_evidence;
 pub mod beams;
 pub mod grf_update;
+pub mod hmm_em;
 pub mod mrf_apply;
 pub mod mrf_cg_direction;
 pub mod mrf_cg_scalars;
@@ -24,6 +25,7 @@ pub mod types;
 
 pub use beam_evidence::{beam_evidence, traverse};
 pub use grf_update::grf_update;
+pub use hmm_em::hmm_em;
 pub use mrf_apply::mrf_apply;
 pub use mrf_cg_direction::mrf_cg_direction;
 pub use mrf_cg_scalars::mrf_cg_scalars;

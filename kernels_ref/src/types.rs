@@ -152,3 +152,71 @@ pub struct GrfTile {
     /// First scratch value of the tile.
     pub scratch0: u32,
 }
+
+/// Observation codes of the dynamic maps (ALGORITHMS.md F.1), 2 bits each, 16 per `u32` word,
+/// time-major: the code of cell `i` at step `t` is bits `2·(i % 16) ..` of word
+/// `t·words_per_step + i / 16`, so the invocations of neighbouring cells read the same word.
+pub mod hmm_code {
+    /// Seen free.
+    pub const FREE: u32 = 0;
+    /// Seen occupied.
+    pub const OCCUPIED: u32 = 1;
+    /// Not observed (or ambiguous).
+    pub const NONE: u32 = 2;
+    /// Cells per word.
+    pub const PER_WORD: u32 = 16;
+}
+
+/// Per-dispatch parameters of `hmm_em`. Keep in sync with `struct HmmParams` in
+/// `shaders/shared/hmm.wgsl` (32 bytes).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct HmmParams {
+    /// Cells in this dispatch (the code words hold `words_per_step·16 ≥ n_cells` cells per step).
+    pub n_cells: u32,
+    /// Time steps `ζ + 1`.
+    pub n_steps: u32,
+    /// Code words per time step.
+    pub words_per_step: u32,
+    /// Which slot of the `active` counters this iteration counts unconverged cells in.
+    pub slot: u32,
+    /// `P(seen free | free)` (B of F.2).
+    pub p_free: f32,
+    /// `P(seen occupied | occupied)`.
+    pub p_occ: f32,
+    /// Convergence: `|ΔlogL| ≤ tol_ll·|logL|` and …
+    pub tol_ll: f32,
+    /// … `max(|Δa|, |Δb|) ≤ tol_param`.
+    pub tol_param: f32,
+}
+
+/// One cell's HMM state across EM iterations. Keep in sync with `struct HmmCell` in
+/// `shaders/shared/hmm.wgsl` (32 bytes).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct HmmCell {
+    /// `a = p01 = P(free → occupied)`.
+    pub a: f32,
+    /// `b = p10 = P(occupied → free)`.
+    pub b: f32,
+    /// `ρ₁ = P(s₀ = occupied)`.
+    pub rho1: f32,
+    /// Log-likelihood of the cell's observations at the parameters *before* the last iteration.
+    pub loglik: f32,
+    /// EM iterations run.
+    pub iters: u32,
+    /// Bits of [`hmm_flag`].
+    pub flags: u32,
+    /// Observed steps (`o ≠ N`).
+    pub n_obs: u32,
+    /// Padding.
+    pub pad: u32,
+}
+
+/// [`HmmCell::flags`].
+pub mod hmm_flag {
+    /// EM has converged (the cell is frozen).
+    pub const CONVERGED: u32 = 1;
+    /// Never observed: not estimated.
+    pub const UNOBSERVED: u32 = 2;
+}

@@ -7,8 +7,8 @@ use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use super::{
-    Cli, Command, ConvertArgs, DemoArgs, EvalArgs, EvidenceArgs, MapCommand, MapStaticArgs,
-    SimStaticArgs, SimulateCommand,
+    Cli, Command, ConvertArgs, DemoArgs, EvalArgs, EvidenceArgs, MapCommand, MapDynamicArgs,
+    MapStaticArgs, SimStaticArgs, SimulateCommand,
 };
 use crate::banded;
 use crate::evidence::{Backend, BackendChoice, NoReturn, SensorConfig};
@@ -25,6 +25,7 @@ pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Demo(a) => demo(a),
         Command::Map(MapCommand::Static(a)) => map_static(*a),
+        Command::Map(MapCommand::Dynamic(a)) => map_dynamic(*a),
         Command::Simulate(SimulateCommand::Static(a)) => simulate_static(a),
         Command::Convert(a) => convert(a),
         Command::Eval(a) => eval_cmd(a),
@@ -143,6 +144,52 @@ fn static_config(input: PathBuf, method: StaticMethod, e: &EvidenceArgs) -> Resu
             ..OgmParams::default()
         },
     })
+}
+
+fn map_dynamic(a: MapDynamicArgs) -> Result<()> {
+    use crate::methods::dynamic::{self, DynamicConfig, hmm::HmmConfig};
+    let base = static_config(a.input, StaticMethod::Ogm, &a.evidence)?;
+    let cfg = DynamicConfig {
+        base,
+        method: a.method,
+        step: a.step,
+        hmm: HmmConfig {
+            p_free: a.p_seen_free,
+            p_occ: a.p_seen_occupied,
+            max_iter: a.em_max_iters,
+            d_th: a.duration_threshold,
+            ..HmmConfig::default()
+        },
+    };
+    let backend = resolve_backend(a.evidence.backend, a.evidence.quiet)?;
+    let pb = progress(a.evidence.quiet, "dynamic map");
+    let context = || format!("mapping {}", cfg.base.input.display());
+    let run = dynamic::run_dynamic(&cfg, backend, &pb).with_context(context)?;
+    pb.finish_and_clear();
+    dynamic::write_dynamic_outputs(&a.out, &cfg, &run, backend, serde_json::Value::Null)
+        .with_context(|| format!("writing outputs to {}", a.out.display()))?;
+    if !a.evidence.quiet {
+        let g = run.layers.geometry;
+        let e = &run.em;
+        eprintln!(
+            "{}: {} steps × {}×{} cells at {} m, {} observations; EM: {} cells, {} converged, \
+             {:.1} iterations on average (max {}), {:.1} s; sequences {:.1} s → {}",
+            cfg.base.input.display(),
+            run.sequences.n_steps,
+            g.width,
+            g.height,
+            g.resolution,
+            e.observations,
+            e.cells_estimated,
+            e.cells_converged,
+            e.iterations_mean,
+            e.iterations_max,
+            e.em_s,
+            run.sequences_s,
+            a.out.display()
+        );
+    }
+    Ok(())
 }
 
 fn map_static(a: MapStaticArgs) -> Result<()> {

@@ -50,6 +50,8 @@ pub enum Command {
 pub enum MapCommand {
     /// A map of a static environment.
     Static(Box<MapStaticArgs>),
+    /// A map of a dynamic environment: per-cell transition probabilities, expected durations, classes.
+    Dynamic(Box<MapDynamicArgs>),
 }
 
 /// `simulate` subcommands.
@@ -219,6 +221,39 @@ pub struct MapStaticArgs {
     #[arg(long)]
     pub band_rows: Option<u32>,
     /// Evidence flags.
+    #[command(flatten)]
+    pub evidence: EvidenceArgs,
+}
+
+/// `map dynamic` flags.
+#[derive(Debug, Args)]
+pub struct MapDynamicArgs {
+    /// Method.
+    #[arg(long, value_enum, default_value_t = crate::methods::dynamic::DynamicMethod::Hmm)]
+    pub method: crate::methods::dynamic::DynamicMethod,
+    /// The log (as for `map static`); its timestamps or scan order define the time steps.
+    #[arg(long)]
+    pub input: PathBuf,
+    /// Output folder (created if missing).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Length of a time step: seconds (`30s`) or scans (`400scans`). Each cell gets one observation
+    /// code per step (free / occupied / none).
+    #[arg(long)]
+    pub step: crate::methods::dynamic::sequence::Step,
+    /// P(seen free | free) of the HMM's emission matrix.
+    #[arg(long, default_value_t = 0.9)]
+    pub p_seen_free: f64,
+    /// P(seen occupied | occupied).
+    #[arg(long, default_value_t = 0.9)]
+    pub p_seen_occupied: f64,
+    /// Most EM iterations per cell.
+    #[arg(long, default_value_t = 1000)]
+    pub em_max_iters: u32,
+    /// Expected-duration threshold (steps) below which a cell is dynamic (default max(10, ζ/5)).
+    #[arg(long)]
+    pub duration_threshold: Option<f64>,
+    /// Evidence flags (grid, sensor, backend; the static methods' parameters are unused).
     #[command(flatten)]
     pub evidence: EvidenceArgs,
 }

@@ -6,6 +6,7 @@
 
 pub mod evidence;
 pub mod grf;
+pub mod hmm;
 pub mod kernels;
 pub mod mrf;
 pub mod readback;

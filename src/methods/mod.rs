@@ -1,4 +1,5 @@
 //! Methods: pure functions of evidence + parameters → named layers (DESIGN.md). Static methods live
-//! in [`static_map`]; dynamic ones (HMM and its priors) will live in `dynamic_map`.
+//! in [`static_map`]; dynamic ones (HMM and its priors) in [`dynamic`].
 
+pub mod dynamic;
 pub mod static_map;

@@ -306,6 +306,123 @@ pub fn write_panel_png(
     })
 }
 
+/// A 5 × 7 bitmap font for legend labels: the letters the class names use, and space. Each glyph
+/// is 7 rows of 5 bits (bit 4 = leftmost column). Other characters render as a box.
+fn glyph(ch: char) -> [u8; 7] {
+    match ch {
+        'a' => [0, 0, 14, 1, 15, 17, 15],
+        'b' => [16, 16, 22, 25, 17, 17, 30],
+        'c' => [0, 0, 14, 16, 16, 17, 14],
+        'd' => [1, 1, 13, 19, 17, 17, 15],
+        'e' => [0, 0, 14, 17, 31, 16, 14],
+        'f' => [6, 9, 8, 28, 8, 8, 8],
+        'i' => [4, 0, 12, 4, 4, 4, 14],
+        'm' => [0, 0, 26, 21, 21, 17, 17],
+        'n' => [0, 0, 22, 25, 17, 17, 17],
+        'o' => [0, 0, 14, 17, 17, 17, 14],
+        'p' => [0, 0, 30, 17, 30, 16, 16],
+        'r' => [0, 0, 22, 25, 16, 16, 16],
+        's' => [0, 0, 15, 16, 14, 1, 30],
+        't' => [8, 8, 28, 8, 8, 9, 6],
+        'u' => [0, 0, 17, 17, 17, 19, 13],
+        'v' => [0, 0, 17, 17, 17, 10, 4],
+        'y' => [0, 0, 17, 17, 15, 1, 14],
+        ' ' => [0; 7],
+        _ => [31, 17, 17, 17, 17, 17, 31],
+    }
+}
+
+/// Write a class map (`class[i]` indexes `colours`; codes past the end are [`UNKNOWN_RGB`]) as a
+/// north-up PNG with a legend strip below it: one swatch and label per `(name, colour)`. Each cell
+/// is drawn as an `s × s` block so that the map is at least ~400 pixels wide; grids over
+/// [`MAX_PNG_SIDE`] are subsampled (every f-th cell).
+pub fn write_class_png(
+    path: &Path,
+    geometry: &GridGeometry,
+    class: &[u8],
+    colours: &[[u8; 3]],
+    legend: &[(&str, [u8; 3])],
+) -> Result<()> {
+    if class.len() != geometry.len() {
+        return Err(Error::Param(format!(
+            "{}: class layer has {} cells, the grid {}",
+            path.display(),
+            class.len(),
+            geometry.len()
+        )));
+    }
+    let (w, h) = (geometry.width as usize, geometry.height as usize);
+    let f = downsample_factor(geometry) as usize;
+    let (mw, mh) = (w.div_ceil(f), h.div_ceil(f));
+    let s = (400 / mw.max(1)).clamp(1, 8);
+    let (text_scale, line) = (2usize, 20usize);
+    let label_w = |n: &str| n.chars().count() * 6 * text_scale;
+    let legend_w = legend
+        .iter()
+        .map(|(n, _)| 24 + label_w(n))
+        .max()
+        .unwrap_or(0)
+        + 8;
+    let out_w = (mw * s).max(legend_w);
+    let out_h = mh * s + 8 + legend.len() * line;
+    let mut img = vec![255u8; 3 * out_w * out_h];
+    let mut put = |x: usize, y: usize, rgb: [u8; 3]| {
+        if x < out_w && y < out_h {
+            let o = 3 * (y * out_w + x);
+            img[o..o + 3].copy_from_slice(&rgb);
+        }
+    };
+    for mk in 0..mh {
+        for mc in 0..mw {
+            let c = class[(mk * f).min(h - 1) * w + (mc * f).min(w - 1)] as usize;
+            let rgb = colours.get(c).copied().unwrap_or(UNKNOWN_RGB);
+            for dy in 0..s {
+                for dx in 0..s {
+                    // Row 0 of the grid is south: it goes to the bottom of the map.
+                    put(mc * s + dx, (mh - 1 - mk) * s + dy, rgb);
+                }
+            }
+        }
+    }
+    for (n, (name, rgb)) in legend.iter().enumerate() {
+        let y0 = mh * s + 8 + n * line;
+        for dy in 0..14 {
+            for dx in 0..14 {
+                // A dark frame, so the white swatch shows.
+                let edge = dy == 0 || dx == 0 || dy == 13 || dx == 13;
+                put(4 + dx, y0 + dy, if edge { [60, 60, 60] } else { *rgb });
+            }
+        }
+        for (k, ch) in name.chars().enumerate() {
+            for (gy, bits) in glyph(ch).iter().enumerate() {
+                for gx in 0..5 {
+                    if bits & (16 >> gx) != 0 {
+                        for sy in 0..text_scale {
+                            for sx in 0..text_scale {
+                                put(
+                                    24 + (k * 6 + gx) * text_scale + sx,
+                                    y0 + gy * text_scale + sy,
+                                    [0, 0, 0],
+                                );
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+    write_atomic(path, |file| {
+        let mut encoder = ::png::Encoder::new(&mut *file, out_w as u32, out_h as u32);
+        encoder.set_color(::png::ColorType::Rgb);
+        encoder.set_depth(::png::BitDepth::Eight);
+        let mut writer = encoder.write_header().map_err(|e| png_error(path, e))?;
+        writer
+            .write_image_data(&img)
+            .map_err(|e| png_error(path, e))?;
+        writer.finish().map_err(|e| png_error(path, e))
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

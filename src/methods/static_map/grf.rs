@@ -178,15 +178,21 @@ impl GrfConfig {
 /// capped at [`MAX_TRAIN`]) and each step touches `M` rows of `|P| = M + T²ρ²` points, so the work
 /// per query cell is `M²·(M + T²ρ²) / (T²ρ²)`. Small tiles repeat the margin's training points;
 /// large ones pay for `M²` growing faster than the core. Typical answers: 8 at ρ = 1, 4 at ρ = 5.
+///
+/// Only sides whose whole dilated region fits [`MAX_TRAIN`] are candidates (local maps past it drop
+/// their farthest training points, which changes the result): the observed fraction of a region
+/// can be far above the map's.
 pub fn auto_tile(observed_fraction: f64, margin: u32, refine: u32) -> u32 {
     let f = observed_fraction.clamp(0.01, 1.0);
+    let region = |t: u32| ((t + 2 * margin) as f64).powi(2);
     let cost = |t: u32| {
-        let m = (f * ((t + 2 * margin) as f64).powi(2)).min(MAX_TRAIN as f64);
+        let m = f * region(t);
         let nq = ((t * refine) as f64).powi(2);
         m * m * (m + nq) / nq
     };
     [2u32, 4, 8, 16, 32, 64]
         .into_iter()
+        .filter(|&t| t == 2 || region(t) <= MAX_TRAIN as f64)
         .min_by(|a, b| cost(*a).total_cmp(&cost(*b)))
         .expect("non-empty")
 }
@@ -596,6 +602,18 @@ pub fn batch_posterior(
 mod tests {
     use super::*;
     use kernels_ref::grf_update::grf_update_main;
+
+    #[test]
+    fn auto_tile_picks_the_cost_minimum_without_truncating_local_maps() {
+        // Intel-like (37 % observed), default margin 9: 8 at ρ = 1, 4 at ρ = 5.
+        assert_eq!(auto_tile(0.37, 9, 1), 8);
+        assert_eq!(auto_tile(0.37, 9, 5), 4);
+        // A densely observed map must not get tiles whose regions pass MAX_TRAIN points.
+        for f in [0.5, 0.85, 1.0] {
+            let t = auto_tile(f, 9, 1);
+            assert!((t + 18).pow(2) <= MAX_TRAIN, "f {f}: tile {t}");
+        }
+    }
     use kernels_ref::rng::SplitMix64;
 
     /// A random local map: `m` training points with observations, `t` test points, in a 12-cell box.

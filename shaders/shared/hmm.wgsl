@@ -1,0 +1,32 @@
+// The structs of the dynamic-map kernel (hmm_em). CPU twins: `HmmParams`, `HmmCell`, `hmm_code`
+// and `hmm_flag` in kernels_ref/src/types.rs.
+
+// Keep in sync with `HmmParams` in kernels_ref/src/types.rs (32 bytes).
+struct HmmParams {
+    n_cells: u32,
+    n_steps: u32,
+    words_per_step: u32,
+    slot: u32,
+    p_free: f32,
+    p_occ: f32,
+    tol_ll: f32,
+    tol_param: f32,
+}
+
+// Keep in sync with `HmmCell` in kernels_ref/src/types.rs (32 bytes).
+struct HmmCell {
+    a: f32,
+    b: f32,
+    rho1: f32,
+    loglik: f32,
+    iters: u32,
+    flags: u32,
+    n_obs: u32,
+    pad: u32,
+}
+
+const HMM_FREE = 0u;
+const HMM_OCCUPIED = 1u;
+const HMM_NONE = 2u;
+const HMM_CONVERGED = 1u;
+const HMM_UNOBSERVED = 2u;

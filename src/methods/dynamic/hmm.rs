@@ -1,0 +1,276 @@
+//! `hmm` (ALGORITHMS.md §F, the thesis's Algorithm 4): every cell a 2-state Markov chain seen
+//! through the sensor model, its transition probabilities fitted by Baum–Welch EM from the cell's
+//! observation sequence (kernel `hmm_em`: CPU reference `kernels_ref::hmm_em`, WGSL
+//! `shaders/hmm_em.wgsl`), then the derived maps of F.5 and the classes of F.7.
+//!
+//! Choices where the spec is open (also in the README):
+//! * Emission matrix fixed from the sensor model, `p_F = p_O = 0.9` (F.2), not re-estimated.
+//! * Start `a = b = 0.1`, `ρ = (0.5, 0.5)`; stop per cell when `|ΔlogL| ≤ 1e-6·|logL|` and
+//!   `max(|Δa|, |Δb|) ≤ 1e-5`, or after 1000 iterations. F.4's `1e-8`/`1e-6` are below what the GPU's
+//!   f32 log-likelihood resolves (≈ 6e-8 relative), and the same rule must hold on both backends.
+//! * Unobserved cells (no observation at all) are not estimated: their parameter layers are NaN and
+//!   their class is `unobserved`.
+//! * `D_th = max(10, ζ/5)` steps (F.7); "dynamic" if `E(d) < D_th`, else static free/occupied by the
+//!   stationary occupancy `a/(a + b)` against 0.5.
+
+use kernels_ref::types::{HmmCell, HmmParams, hmm_flag};
+
+use crate::error::{Error, Result};
+use crate::evidence::Backend;
+use crate::grid::LayerSet;
+use crate::methods::dynamic::sequence::Sequences;
+
+/// Class codes of the `class` layer (Table 5.4; shared with the dynamic simulator's truth).
+pub mod class {
+    /// Never observed.
+    pub const UNOBSERVED: u8 = 0;
+    /// Static free: long expected duration, mostly free.
+    pub const STATIC_FREE: u8 = 1;
+    /// Static occupied: long expected duration, mostly occupied.
+    pub const STATIC_OCCUPIED: u8 = 2;
+    /// Dynamic: short expected duration.
+    pub const DYNAMIC: u8 = 3;
+    /// Names, indexed by code.
+    pub const NAMES: [&str; 4] = ["unobserved", "static free", "static occupied", "dynamic"];
+}
+
+/// Parameters of `hmm`.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct HmmConfig {
+    /// `P(seen free | free)`.
+    pub p_free: f64,
+    /// `P(seen occupied | occupied)`.
+    pub p_occ: f64,
+    /// Initial `a = p01`.
+    pub a0: f64,
+    /// Initial `b = p10`.
+    pub b0: f64,
+    /// Relative log-likelihood tolerance.
+    pub tol_ll: f64,
+    /// Parameter tolerance.
+    pub tol_param: f64,
+    /// Most EM iterations.
+    pub max_iter: u32,
+    /// GPU: EM iterations per submission between convergence checks.
+    pub check_every: u32,
+    /// Dynamic/static duration threshold in steps (`None`: `max(10, ζ/5)`).
+    pub d_th: Option<f64>,
+}
+
+impl Default for HmmConfig {
+    fn default() -> Self {
+        HmmConfig {
+            p_free: 0.9,
+            p_occ: 0.9,
+            a0: 0.1,
+            b0: 0.1,
+            tol_ll: 1e-6,
+            tol_param: 1e-5,
+            max_iter: 1000,
+            check_every: 8,
+            d_th: None,
+        }
+    }
+}
+
+impl HmmConfig {
+    /// Reject parameters outside their domain.
+    pub fn validate(&self) -> Result<()> {
+        let prob = |v: f64| v.is_finite() && v > 0.5 && v < 1.0;
+        let open = |v: f64| v.is_finite() && v > 0.0 && v < 1.0;
+        if !prob(self.p_free) || !prob(self.p_occ) {
+            return Err(Error::Param(format!(
+                "--p-seen-free and --p-seen-occupied must be in (0.5, 1), got {} and {}",
+                self.p_free, self.p_occ
+            )));
+        }
+        if !open(self.a0) || !open(self.b0) {
+            return Err(Error::Param(format!(
+                "the initial transition probabilities must be in (0, 1), got {} and {}",
+                self.a0, self.b0
+            )));
+        }
+        if !(self.tol_ll >= 0.0 && self.tol_param >= 0.0) || self.max_iter == 0 {
+            return Err(Error::Param(
+                "EM tolerances must be ≥ 0 and --em-max-iters ≥ 1".into(),
+            ));
+        }
+        if self.d_th.is_some_and(|d| !(d.is_finite() && d > 0.0)) {
+            return Err(Error::Param("--duration-threshold must be positive".into()));
+        }
+        Ok(())
+    }
+
+    /// The kernel's parameters for `seqs` (`n_cells` and `slot` are filled per dispatch).
+    pub fn params(&self, seqs: &Sequences) -> HmmParams {
+        HmmParams {
+            n_cells: seqs.geometry.len() as u32,
+            n_steps: seqs.n_steps,
+            words_per_step: seqs.words_per_step,
+            slot: 0,
+            p_free: self.p_free as f32,
+            p_occ: self.p_occ as f32,
+            tol_ll: self.tol_ll as f32,
+            tol_param: self.tol_param as f32,
+        }
+    }
+
+    /// `D_th` for `n_steps` steps.
+    pub fn duration_threshold(&self, n_steps: u32) -> f64 {
+        self.d_th
+            .unwrap_or_else(|| (n_steps.saturating_sub(1) as f64 / 5.0).max(10.0))
+    }
+}
+
+/// What EM did (`report.json` → `em`).
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct EmReport {
+    /// Cells estimated (observed at least once).
+    pub cells_estimated: u64,
+    /// Of those, converged within `max_iter`.
+    pub cells_converged: u64,
+    /// EM iterations of the slowest cell.
+    pub iterations_max: u32,
+    /// Mean iterations per estimated cell.
+    pub iterations_mean: f64,
+    /// Σ over cells of the final log-likelihood.
+    pub loglik_total: f64,
+    /// Observations (cell-steps with a code) in the sequences.
+    pub observations: u64,
+    /// Cell-steps (cells × steps).
+    pub cell_steps: u64,
+    /// Seconds in EM.
+    pub em_s: f64,
+}
+
+/// Initial cell states for `seqs`.
+pub fn initial_cells(seqs: &Sequences, cfg: &HmmConfig) -> Vec<HmmCell> {
+    seqs.observed
+        .iter()
+        .map(|&n| HmmCell {
+            a: cfg.a0 as f32,
+            b: cfg.b0 as f32,
+            rho1: 0.5,
+            flags: if n == 0 { hmm_flag::UNOBSERVED } else { 0 },
+            ..HmmCell::default()
+        })
+        .collect()
+}
+
+/// Run EM on every cell of `seqs` until each converges (or `max_iter`), on `backend`.
+pub fn run_em(
+    seqs: &Sequences,
+    cfg: &HmmConfig,
+    backend: Backend,
+    progress: &indicatif::ProgressBar,
+) -> Result<(Vec<HmmCell>, EmReport)> {
+    cfg.validate()?;
+    let clock = std::time::Instant::now();
+    let p = cfg.params(seqs);
+    let mut cells = initial_cells(seqs, cfg);
+    progress.set_length(cfg.max_iter as u64);
+    match backend {
+        Backend::Cpu => {
+            for _ in 0..cfg.max_iter {
+                let active = kernels_ref::hmm_em(&p, &seqs.codes, &mut cells);
+                progress.inc(1);
+                if active == 0 {
+                    break;
+                }
+            }
+        }
+        Backend::Gpu(gpu) => {
+            crate::gpu::hmm::hmm_em_gpu(
+                gpu,
+                &p,
+                &seqs.codes,
+                &mut cells,
+                cfg.max_iter,
+                cfg.check_every,
+            )?;
+        }
+    }
+    progress.finish_and_clear();
+    let est: Vec<&HmmCell> = cells
+        .iter()
+        .filter(|c| c.flags & hmm_flag::UNOBSERVED == 0)
+        .collect();
+    let rep = EmReport {
+        cells_estimated: est.len() as u64,
+        cells_converged: est
+            .iter()
+            .filter(|c| c.flags & hmm_flag::CONVERGED != 0)
+            .count() as u64,
+        iterations_max: est.iter().map(|c| c.iters).max().unwrap_or(0),
+        iterations_mean: est.iter().map(|c| c.iters as f64).sum::<f64>() / est.len().max(1) as f64,
+        loglik_total: est.iter().map(|c| c.loglik as f64).sum(),
+        observations: seqs.observed.iter().map(|&n| n as u64).sum(),
+        cell_steps: seqs.geometry.len() as u64 * seqs.n_steps as u64,
+        em_s: clock.elapsed().as_secs_f64(),
+    };
+    Ok((cells, rep))
+}
+
+/// Stationary occupancy `a/(a + b)` (F.5).
+pub fn occupancy(a: f64, b: f64) -> f64 {
+    a / (a + b)
+}
+
+/// Overall expected duration `G_free/a + G_occ/b` in steps (eq. 3.21, F.5).
+pub fn expected_duration(a: f64, b: f64) -> f64 {
+    let s = a + b;
+    (b / s) / a + (a / s) / b
+}
+
+/// The class of a cell (F.7).
+pub fn classify(a: f64, b: f64, d_th: f64) -> u8 {
+    if expected_duration(a, b) < d_th {
+        class::DYNAMIC
+    } else if occupancy(a, b) >= 0.5 {
+        class::STATIC_OCCUPIED
+    } else {
+        class::STATIC_FREE
+    }
+}
+
+/// The output layers (DESIGN.md names): `p01`, `p10`, `occupancy`, `expected_duration`, `class`,
+/// `observations` (NaN parameters where unobserved).
+pub fn layers(seqs: &Sequences, cells: &[HmmCell], cfg: &HmmConfig) -> LayerSet {
+    let d_th = cfg.duration_threshold(seqs.n_steps);
+    let est = |c: &HmmCell| c.flags & hmm_flag::UNOBSERVED == 0;
+    let map = |f: &dyn Fn(f64, f64) -> f64| -> Vec<f32> {
+        cells
+            .iter()
+            .map(|c| {
+                if est(c) {
+                    f(c.a as f64, c.b as f64) as f32
+                } else {
+                    f32::NAN
+                }
+            })
+            .collect()
+    };
+    let mut set = LayerSet::new(seqs.geometry);
+    set.push("p01", map(&|a, _| a));
+    set.push("p10", map(&|_, b| b));
+    set.push("occupancy", map(&occupancy));
+    set.push("expected_duration", map(&expected_duration));
+    set.push(
+        "class",
+        cells
+            .iter()
+            .map(|c| {
+                if est(c) {
+                    classify(c.a as f64, c.b as f64, d_th) as f32
+                } else {
+                    class::UNOBSERVED as f32
+                }
+            })
+            .collect(),
+    );
+    set.push(
+        "observations",
+        seqs.observed.iter().map(|&n| n as f32).collect(),
+    );
+    set
+}

@@ -1,0 +1,180 @@
+//! Dynamic-environment methods (ALGORITHMS.md §F–§H): per-cell observation sequences
+//! ([`sequence`]) and the per-cell HMM ([`hmm`]); `fieldmap map dynamic` runs them and writes the
+//! layers of DESIGN.md with previews and a report.
+
+pub mod hmm;
+pub mod sequence;
+
+use std::path::Path;
+use std::time::Instant;
+
+use crate::error::{Error, Result};
+use crate::evidence::Backend;
+use crate::grid::LayerSet;
+use crate::mapping::StaticConfig;
+use crate::output;
+use crate::output::png::ColorScale;
+
+use hmm::{EmReport, HmmConfig};
+use sequence::{Sequences, Step};
+
+/// The dynamic methods the CLI offers (`--method`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum DynamicMethod {
+    /// A 2-state HMM per cell fitted by Baum–Welch EM (§F, Algorithm 4).
+    Hmm,
+}
+
+/// A dynamic run's configuration: the grid, log and sensor as for static maps, plus the time step
+/// and the HMM's parameters.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct DynamicConfig {
+    /// Log, grid, sensor and inverse-sensor parameters (its `method` is unused).
+    pub base: StaticConfig,
+    /// Method.
+    pub method: DynamicMethod,
+    /// Time step.
+    pub step: Step,
+    /// HMM parameters.
+    pub hmm: HmmConfig,
+}
+
+/// What a dynamic run produced.
+pub struct DynamicRun {
+    /// The sequences (kept for experiments and tests).
+    pub sequences: Sequences,
+    /// Layers of the output.
+    pub layers: LayerSet,
+    /// EM's report.
+    pub em: EmReport,
+    /// Seconds building the sequences.
+    pub sequences_s: f64,
+}
+
+/// Build the sequences of `cfg` and fit the method.
+pub fn run_dynamic(
+    cfg: &DynamicConfig,
+    backend: Backend,
+    progress: &indicatif::ProgressBar,
+) -> Result<DynamicRun> {
+    cfg.hmm.validate()?;
+    let t = Instant::now();
+    let sequences = sequence::build_sequences(&cfg.base, cfg.step, backend, progress)?;
+    let sequences_s = t.elapsed().as_secs_f64();
+    progress.reset();
+    let (cells, em) = hmm::run_em(&sequences, &cfg.hmm, backend, progress)?;
+    let layers = hmm::layers(&sequences, &cells, &cfg.hmm);
+    Ok(DynamicRun {
+        sequences,
+        layers,
+        em,
+        sequences_s,
+    })
+}
+
+/// Class colours of `class.png`, indexed by code: unobserved blue-grey (as in every preview), static
+/// free white, static occupied black, dynamic orange.
+pub const CLASS_RGB: [[u8; 3]; 4] = [
+    output::png::UNKNOWN_RGB,
+    [255, 255, 255],
+    [0, 0, 0],
+    [230, 120, 20],
+];
+
+/// Write `map.exr` (every layer), the previews (`p01.png`, `p10.png`, `occupancy.png`,
+/// `expected_duration.png` on a log scale, `observations.png`, `class.png` with a legend) and
+/// `report.json` into `dir`, each atomically.
+pub fn write_dynamic_outputs(
+    dir: &Path,
+    cfg: &DynamicConfig,
+    run: &DynamicRun,
+    backend: Backend,
+    extra: serde_json::Value,
+) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    let t = Instant::now();
+    let set = &run.layers;
+    let g = set.geometry;
+    let layer = |name: &str| {
+        set.get(name)
+            .ok_or_else(|| Error::Param(format!("the method produced no {name} layer")))
+    };
+    output::exr::write_exr(&dir.join("map.exr"), set)?;
+    let unit = ColorScale::Viridis {
+        min: 0.0,
+        max: 1.0,
+        log: false,
+    };
+    for name in ["p01", "p10", "occupancy"] {
+        output::png::write_layer_png(&dir.join(format!("{name}.png")), &g, layer(name)?, unit)?;
+    }
+    // Durations span from 1 step to "forever" (static cells): log scale clipped at 10·ζ (F.5).
+    let zeta = run.sequences.n_steps.max(2) as f32;
+    let dur: Vec<f32> = layer("expected_duration")?
+        .iter()
+        .map(|&d| {
+            if d.is_nan() {
+                d
+            } else {
+                d.clamp(1.0, 10.0 * zeta)
+            }
+        })
+        .collect();
+    output::png::write_layer_png(
+        &dir.join("expected_duration.png"),
+        &g,
+        &dur,
+        ColorScale::Viridis {
+            min: 1.0,
+            max: 10.0 * zeta,
+            log: true,
+        },
+    )?;
+    let obs = layer("observations")?;
+    let obs_max = obs.iter().copied().fold(1.0f32, f32::max);
+    output::png::write_layer_png(
+        &dir.join("observations.png"),
+        &g,
+        obs,
+        ColorScale::Viridis {
+            min: 0.0,
+            max: obs_max,
+            log: false,
+        },
+    )?;
+    let classes: Vec<u8> = layer("class")?.iter().map(|&c| c as u8).collect();
+    let legend: Vec<(&str, [u8; 3])> = hmm::class::NAMES
+        .iter()
+        .zip(CLASS_RGB)
+        .map(|(n, c)| (*n, c))
+        .collect();
+    output::png::write_class_png(&dir.join("class.png"), &g, &classes, &CLASS_RGB, &legend)?;
+    let mut counts = [0u64; 4];
+    for &c in &classes {
+        counts[(c as usize).min(3)] += 1;
+    }
+    let write_s = t.elapsed().as_secs_f64();
+    let report = serde_json::json!({
+        "fieldmap_version": env!("CARGO_PKG_VERSION"),
+        "command": std::env::args().collect::<Vec<_>>(),
+        "inputs": [{ "path": cfg.base.input }],
+        "method": cfg.method,
+        "parameters": cfg,
+        "geometry": g,
+        "steps": {
+            "count": run.sequences.n_steps,
+            "step": cfg.step,
+            "scans_per_step": run.sequences.scans_per_step,
+            "scans_out_of_order": run.sequences.scans_out_of_order,
+        },
+        "beams_used": run.sequences.beams,
+        "duration_threshold_steps": cfg.hmm.duration_threshold(run.sequences.n_steps),
+        "classes": hmm::class::NAMES.iter().zip(counts).map(|(n, c)| (n.to_string(), c)).collect::<std::collections::BTreeMap<_, _>>(),
+        "em": run.em,
+        "backend": { "used": backend.name(), "device": backend.device_name() },
+        "timings_s": { "sequences": run.sequences_s, "em": run.em.em_s, "write": write_s },
+        "extra": extra,
+    });
+    output::report::write_json(&dir.join("report.json"), &report)
+}

@@ -1,0 +1,242 @@
+//! Per-cell observation sequences (ALGORITHMS.md F.1): the log cut into time steps of `--step`
+//! (seconds or scans), one code per cell and step — free, occupied or none — packed 2 bits each,
+//! time-major (`kernels_ref::types::hmm_code`), so a GPU invocation per cell reads coalesced words.
+//!
+//! Rule for several beams in one step: the step's evidence of a cell is summed as in the static map
+//! (`Δy = hits·(l_occ − l₀) + misses·(l_free − l₀)`); `Δy > δ_o` is occupied, `Δy < −δ_o` free,
+//! and no beam or `|Δy| ≤ δ_o` (as many hits as misses weigh) is "none" (`δ_o = 0`, F.1).
+//! Each step's counts come from the same beam traversal as the static maps (either backend).
+//! Memory: 2 bits × cells × steps (1 M cells × 1000 steps = 250 MB); the GPU EM streams ranges of
+//! cells that fit a binding (`crate::gpu::hmm`).
+
+use kernels_ref::beams::BeamFrame;
+use kernels_ref::types::{Beam, hmm_code};
+
+use crate::error::{Error, Result};
+use crate::evidence::{self, Accumulator, Backend};
+use crate::grid::GridGeometry;
+use crate::log::open_scans;
+use crate::mapping::{StaticConfig, geometry_for, survey_for};
+use crate::methods::static_map::ogm::{OgmParams, logit};
+
+/// The length of a time step.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub enum Step {
+    /// Seconds of log time (from the first scan's timestamp).
+    Seconds(f64),
+    /// Scans (in log order).
+    Scans(u64),
+}
+
+impl std::str::FromStr for Step {
+    type Err = String;
+    /// `38.4s` (seconds) or `384scans` / `384` (scans).
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let s = s.trim();
+        let bad = || format!("--step takes seconds like `30s` or scans like `400scans`, got `{s}`");
+        if let Some(v) = s.strip_suffix("scans").or_else(|| s.strip_suffix("scan")) {
+            let n: u64 = v.trim().parse().map_err(|_| bad())?;
+            return (n > 0).then_some(Step::Scans(n)).ok_or_else(bad);
+        }
+        if let Some(v) = s.strip_suffix('s') {
+            let x: f64 = v.trim().parse().map_err(|_| bad())?;
+            return (x.is_finite() && x > 0.0)
+                .then_some(Step::Seconds(x))
+                .ok_or_else(bad);
+        }
+        let n: u64 = s.parse().map_err(|_| bad())?;
+        (n > 0).then_some(Step::Scans(n)).ok_or_else(bad)
+    }
+}
+
+/// Observation sequences of every cell.
+#[derive(Debug, Clone)]
+pub struct Sequences {
+    /// The grid.
+    pub geometry: GridGeometry,
+    /// Time steps.
+    pub n_steps: u32,
+    /// Code words per step (`cells.div_ceil(16)`).
+    pub words_per_step: u32,
+    /// `n_steps × words_per_step` words, time-major.
+    pub codes: Vec<u32>,
+    /// Per cell: steps with a code other than none ("total observed times", Fig. 5.4).
+    pub observed: Vec<u32>,
+    /// Per step: scans in it.
+    pub scans_per_step: Vec<u32>,
+    /// Scans whose timestamp went backwards (counted into the current step).
+    pub scans_out_of_order: u64,
+    /// Beams traversed.
+    pub beams: u64,
+}
+
+impl Sequences {
+    /// All-"none" sequences of `cells` cells × `n_steps` steps (tests, simulators).
+    pub fn empty(geometry: GridGeometry, n_steps: u32) -> Self {
+        let wps = (geometry.len() as u32).div_ceil(hmm_code::PER_WORD);
+        Sequences {
+            geometry,
+            n_steps,
+            words_per_step: wps,
+            codes: vec![none_word(); (n_steps * wps) as usize],
+            observed: vec![0; geometry.len()],
+            scans_per_step: vec![0; n_steps as usize],
+            scans_out_of_order: 0,
+            beams: 0,
+        }
+    }
+
+    /// The code of `cell` at step `t`.
+    pub fn code(&self, cell: u32, t: u32) -> u32 {
+        kernels_ref::hmm_em::code_at(&self.codes, self.words_per_step, cell, t)
+    }
+
+    /// Set the code of `cell` at step `t` (the word must hold "none" there before).
+    pub fn set(&mut self, cell: u32, t: u32, code: u32) {
+        let ix = (t * self.words_per_step + cell / hmm_code::PER_WORD) as usize;
+        let sh = 2 * (cell % hmm_code::PER_WORD);
+        let old = (self.codes[ix] >> sh) & 3;
+        self.codes[ix] = (self.codes[ix] & !(3 << sh)) | (code << sh);
+        self.observed[cell as usize] += (code != hmm_code::NONE) as u32;
+        self.observed[cell as usize] -= (old != hmm_code::NONE) as u32;
+    }
+
+    /// Append one step from its counts.
+    fn push_step(&mut self, hits: &[u32], misses: &[u32], ogm: &OgmParams, scans: u32) {
+        let (l0, lo, lf) = (logit(ogm.p0), logit(ogm.p_occ), logit(ogm.p_free));
+        let base = self.codes.len();
+        self.codes
+            .resize(base + self.words_per_step as usize, none_word());
+        for (i, (&h, &m)) in hits.iter().zip(misses).enumerate() {
+            if h == 0 && m == 0 {
+                continue;
+            }
+            let dy = h as f64 * (lo - l0) + m as f64 * (lf - l0);
+            let code = if dy > DELTA_O {
+                hmm_code::OCCUPIED
+            } else if dy < -DELTA_O {
+                hmm_code::FREE
+            } else {
+                continue;
+            };
+            let (w, sh) = (i / 16, 2 * (i % 16));
+            self.codes[base + w] = (self.codes[base + w] & !(3 << sh)) | (code << sh);
+            self.observed[i] += 1;
+        }
+        self.scans_per_step.push(scans);
+        self.n_steps += 1;
+    }
+}
+
+/// F.1's `δ_o`.
+const DELTA_O: f64 = 0.0;
+
+/// A word of 16 "none" codes.
+fn none_word() -> u32 {
+    (0..16).fold(0u32, |w, i| w | (hmm_code::NONE << (2 * i)))
+}
+
+/// Build the sequences of `cfg.input` on the grid `cfg` describes (bounds, resolution, sensor and
+/// inverse-sensor parameters as for static maps), steps of `step`. `progress` advances per scan.
+pub fn build_sequences(
+    cfg: &StaticConfig,
+    step: Step,
+    backend: Backend,
+    progress: &indicatif::ProgressBar,
+) -> Result<Sequences> {
+    let (survey, _) = survey_for(cfg)?;
+    let geometry = geometry_for(cfg, &survey)?;
+    let frame = BeamFrame {
+        origin_x: geometry.origin_x,
+        origin_y: geometry.origin_y,
+        resolution: geometry.resolution,
+    };
+    let mut seqs = Sequences::empty(geometry, 0);
+    progress.set_length(survey.scans);
+    let mut reader = open_scans(&cfg.input, &cfg.read)?;
+    let mut current: Option<u64> = None;
+    let mut acc: Option<Accumulator> = None;
+    let mut scans_in_step = 0u32;
+    let mut beams: Vec<Beam> = Vec::new();
+    let (mut t0, mut index) = (None::<f64>, 0u64);
+    // Beams are handed to the counters in batches (one GPU submission each), flushed at step ends.
+    let flush = |seqs: &mut Sequences, mut acc: Accumulator, beams: &mut Vec<Beam>, scans: u32| {
+        acc.add(beams)?;
+        beams.clear();
+        let counts = acc.finish()?;
+        seqs.push_step(&counts.hits, &counts.misses, &cfg.ogm, scans);
+        Ok::<(), Error>(())
+    };
+    for scan in reader.by_ref() {
+        let scan = scan?;
+        let s = match step {
+            Step::Scans(n) => index / n,
+            Step::Seconds(dt) => {
+                let t0 = *t0.get_or_insert(scan.timestamp);
+                let s = ((scan.timestamp - t0) / dt).floor();
+                if !(s.is_finite() && s >= 0.0) {
+                    seqs.scans_out_of_order += 1;
+                    current.unwrap_or(0)
+                } else {
+                    s as u64
+                }
+            }
+        };
+        index += 1;
+        progress.inc(1);
+        let s = match current {
+            Some(c) if s < c => {
+                seqs.scans_out_of_order += 1;
+                c
+            }
+            _ => s,
+        };
+        if current != Some(s) {
+            if let Some(a) = acc.take() {
+                flush(&mut seqs, a, &mut beams, scans_in_step)?;
+            }
+            // Steps with no scan at all are all-"none".
+            let next = seqs.n_steps as u64;
+            let missing = s - current.map_or(0, |c| c + 1);
+            if next + missing + 1 > MAX_STEPS {
+                return Err(Error::Param(format!(
+                    "{}: more than {MAX_STEPS} time steps of {step:?}; use a longer --step",
+                    cfg.input.display()
+                )));
+            }
+            for _ in 0..missing {
+                seqs.push_step(&[], &[], &cfg.ogm, 0);
+            }
+            current = Some(s);
+            acc = Some(Accumulator::new(backend, geometry, cfg.max_tile_cells)?);
+            scans_in_step = 0;
+        }
+        let before = beams.len();
+        evidence::scan_beams(&scan, &frame, &cfg.sensor, &survey.no_return, &mut beams);
+        seqs.beams += (beams.len() - before) as u64;
+        scans_in_step += 1;
+        if beams.len() >= BEAM_BATCH
+            && let Some(a) = acc.as_mut()
+        {
+            a.add(&beams)?;
+            beams.clear();
+        }
+    }
+    if let Some(a) = acc.take() {
+        flush(&mut seqs, a, &mut beams, scans_in_step)?;
+    }
+    if seqs.n_steps < 2 {
+        return Err(Error::Param(format!(
+            "{}: the log spans {} time step(s) of {step:?}; a dynamic map needs at least 2",
+            cfg.input.display(),
+            seqs.n_steps
+        )));
+    }
+    Ok(seqs)
+}
+
+/// Most time steps a run may have (the codes of one cell must fit a GPU loop and memory).
+pub const MAX_STEPS: u64 = 1 << 20;
+
+/// Beams per hand-over to the counters.
+const BEAM_BATCH: usize = 1 << 16;
