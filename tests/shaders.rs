@@ -131,3 +131,23 @@ fn mrf_bindings_match_rust_structs() {
     }
     assert_eq!(kernel("mrf_cg_scalars").workgroup_size, [1, 1, 1]);
 }
+
+#[test]
+fn hmm_bindings_match_rust_structs() {
+    use kernels_ref::types::{HmmCell, HmmParams};
+    let k = KERNELS
+        .iter()
+        .find(|k| k.name == "hmm_em")
+        .expect("hmm_em kernel");
+    assert_eq!(
+        k.bindings[0].size,
+        size_of::<HmmParams>() as u32,
+        "HmmParams"
+    );
+    assert_eq!(
+        k.bindings[2].size,
+        size_of::<HmmCell>() as u32,
+        "HmmCell stride"
+    );
+    assert_eq!(k.bindings[3].size, 4, "active counters are u32");
+}

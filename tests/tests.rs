@@ -2,6 +2,7 @@
 
 mod cli;
 mod common;
+mod dynamic;
 mod log_errors;
 mod methods;
 mod output_formats;

@@ -8,7 +8,7 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use super::{
     Cli, Command, ConvertArgs, DemoArgs, EvalArgs, EvidenceArgs, MapCommand, MapDynamicArgs,
-    MapStaticArgs, SimStaticArgs, SimulateCommand,
+    MapStaticArgs, SimDynamicArgs, SimStaticArgs, SimulateCommand,
 };
 use crate::banded;
 use crate::evidence::{Backend, BackendChoice, NoReturn, SensorConfig};
@@ -27,6 +27,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Map(MapCommand::Static(a)) => map_static(*a),
         Command::Map(MapCommand::Dynamic(a)) => map_dynamic(*a),
         Command::Simulate(SimulateCommand::Static(a)) => simulate_static(a),
+        Command::Simulate(SimulateCommand::Dynamic(a)) => simulate_dynamic(a),
         Command::Convert(a) => convert(a),
         Command::Eval(a) => eval_cmd(a),
         Command::Bench(a) if a.grf => crate::bench::run_grf(
@@ -301,6 +302,34 @@ fn simulate_static(a: SimStaticArgs) -> Result<()> {
             "{} scans of {} beams → {}",
             scans.len(),
             cfg.beams,
+            a.out.join("sim.log").display()
+        );
+    }
+    Ok(())
+}
+
+fn simulate_dynamic(a: SimDynamicArgs) -> Result<()> {
+    let cfg = sim::DynamicConfig {
+        sim: sim::SimConfig {
+            seed: a.seed,
+            beams: a.beams,
+            laps: a.laps,
+            ..sim::SimConfig::default()
+        },
+    };
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let (scene, scans) = sim::simulate_dynamic(&cfg)?;
+    sim::write_carmen_robotlaser(&a.out.join("sim.log"), &scans, cfg.sim.seed)?;
+    sim::write_dynamic_truth(&a.out, &scene, &cfg)?;
+    if !a.quiet {
+        eprintln!(
+            "{} scans of {} beams, {} laps of {} scans ({} s: use --step {}scans) → {}",
+            scans.len(),
+            cfg.sim.beams,
+            cfg.sim.laps,
+            sim::scans_per_lap(&cfg),
+            sim::lap_seconds(&cfg),
+            sim::scans_per_lap(&cfg),
             a.out.join("sim.log").display()
         );
     }

@@ -59,6 +59,9 @@ pub enum MapCommand {
 pub enum SimulateCommand {
     /// The static scene (ALGORITHMS.md J.1): CARMEN log + ground truth.
     Static(SimStaticArgs),
+    /// The dynamic scene: the static one plus a door, boxes and furniture that appear and disappear
+    /// by known 2-state Markov chains (one step per lap); CARMEN log + per-cell truth.
+    Dynamic(SimDynamicArgs),
 }
 
 /// Flags shared by every command that reads a log and builds evidence.
@@ -256,6 +259,26 @@ pub struct MapDynamicArgs {
     /// Evidence flags (grid, sensor, backend; the static methods' parameters are unused).
     #[command(flatten)]
     pub evidence: EvidenceArgs,
+}
+
+/// `simulate dynamic` flags.
+#[derive(Debug, Args)]
+pub struct SimDynamicArgs {
+    /// Output folder: sim.log, truth.{exr,pgm,yaml} (the static scene), truth_dynamic.{exr,json}.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Random seed (beam noise and object histories).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Beams per scan over the field of view.
+    #[arg(long, default_value_t = 19)]
+    pub beams: usize,
+    /// Laps of the trajectory = time steps of the objects' Markov chains.
+    #[arg(long, default_value_t = 100)]
+    pub laps: usize,
+    /// No summary.
+    #[arg(long, short)]
+    pub quiet: bool,
 }
 
 /// `simulate static` flags.

@@ -1,5 +1,6 @@
 //! Metrics of ALGORITHMS.md K for static maps made by any method: against a ground truth
-//! ([`eval_truth`]) and against held-out beams of a log ([`eval_heldout`]).
+//! ([`eval_truth`]) and against held-out beams of a log ([`eval_heldout`]); and of dynamic maps
+//! against the dynamic simulator's truth ([`eval_dynamic`]).
 //!
 //! Why both: a simulated scene has a truth, so its maps are scored cell by cell, split into what the
 //! robot observed and what it did not (the prediction methods are judged on the latter). Real logs
@@ -13,9 +14,11 @@
 //!   occupied), coverage is the fraction decided.
 //! * A metric over an empty set is `None` (`null` in JSON), never NaN.
 
+mod dynamic;
 mod heldout;
 mod truth;
 
+pub use dynamic::{DynamicMetrics, eval_dynamic};
 pub use heldout::{HeldoutMetrics, auc, eval_heldout};
 pub use truth::{TruthMetrics, eval_truth};
 

@@ -38,14 +38,29 @@ pub fn hmm_em_gpu(
             p.n_steps
         )));
     }
+    // Words per step of one range, so that codes (steps × words) and cells fit one binding each.
+    let cap = gpu.max_binding_words() as usize;
+    let per_word = hmm_code::PER_WORD as usize;
+    let words = (cap / (p.n_steps as usize).max(1)).min(cap / (8 * per_word));
+    hmm_em_gpu_ranges(gpu, p, codes, cells, max_iter, check_every, words)
+}
+
+/// [`hmm_em_gpu`] with ranges of at most `words_per_range` code words per step
+/// (`16·words_per_range` cells); tests force small ranges with it.
+pub fn hmm_em_gpu_ranges(
+    gpu: &'static Gpu,
+    p: &HmmParams,
+    codes: &[u32],
+    cells: &mut [HmmCell],
+    max_iter: u32,
+    check_every: u32,
+    words_per_range: usize,
+) -> Result<EmRun> {
     let kernel = gpu.kernel(KernelId::HmmEm);
     let per_word = hmm_code::PER_WORD as usize;
     let wps = p.words_per_step as usize;
     let steps = p.n_steps as usize;
-    // Words per step of one range, so that codes (steps × words) and cells fit one binding each.
-    let cap = gpu.max_binding_words();
-    let words_per_range =
-        ((cap as usize / steps.max(1)).min(cap as usize / (8 * per_word))).clamp(1, wps.max(1));
+    let words_per_range = words_per_range.clamp(1, wps.max(1));
     let check_every = check_every.clamp(1, 64);
     let mut run = EmRun::default();
     for w0 in (0..wps).step_by(words_per_range) {

@@ -53,10 +53,17 @@
 //!   `z_max` must therefore be a whole number of millimetres.
 //! * The sensor sits at the robot's pose (no mounting offset); scans are 0.1 s apart.
 
+mod dynamic;
 mod io;
 mod raycast;
 mod scene;
 
+pub use dynamic::{
+    CellRange, DynamicConfig, DynamicObject, DynamicScene, DynamicTruth, EmpiricalRates,
+    ObjectTruth, STATE_SEED_XOR, class, dynamic_objects, dynamic_truth, lap_seconds,
+    read_dynamic_truth, scans_per_lap, simulate_dynamic, simulate_object_states,
+    write_dynamic_truth,
+};
 pub use io::{read_truth, write_carmen_robotlaser, write_truth};
 pub use raycast::ray_cast;
 pub use scene::{

@@ -1,4 +1,4 @@
-//! `grf_update`: the GPU kernel (f32) against its reference (f64) on seeded random local maps, with
+//! `grf_update`: the GPU kernel (f64) against its reference (f64) on seeded random local maps, with
 //! sizes that are not multiples of the 256-invocation workgroup, several tiles per dispatch and
 //! forced batching; and the tiled `grf` method on a real map against the whole-map reference.
 

@@ -2,4 +2,5 @@
 
 mod beam_evidence;
 mod grf;
+mod hmm_em;
 mod mrf;

@@ -20,16 +20,9 @@ use crate::evidence::Backend;
 use crate::grid::LayerSet;
 use crate::methods::dynamic::sequence::Sequences;
 
-/// Class codes of the `class` layer (Table 5.4; shared with the dynamic simulator's truth).
+/// Class codes of the `class` layer (Table 5.4): the simulator's truth codes, plus their names.
 pub mod class {
-    /// Never observed.
-    pub const UNOBSERVED: u8 = 0;
-    /// Static free: long expected duration, mostly free.
-    pub const STATIC_FREE: u8 = 1;
-    /// Static occupied: long expected duration, mostly occupied.
-    pub const STATIC_OCCUPIED: u8 = 2;
-    /// Dynamic: short expected duration.
-    pub const DYNAMIC: u8 = 3;
+    pub use crate::sim::class::*;
     /// Names, indexed by code.
     pub const NAMES: [&str; 4] = ["unobserved", "static free", "static occupied", "dynamic"];
 }

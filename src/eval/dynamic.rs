@@ -1,0 +1,123 @@
+//! Scores of a dynamic map against the simulator's truth (`truth_dynamic.exr`): parameter errors on
+//! well-observed cells and the confusion matrix of the classes (the thesis's Table 5.5 row).
+//!
+//! Which parameter is meaningful where: in a dynamic cell both `p01` and `p10`; in a static free
+//! cell only `p01` (true 0: it never becomes occupied; `p10` has no data); in a static occupied cell
+//! only `p10`. Errors are means of `|estimate − truth|` over the cells observed in at least
+//! `min_observations` steps.
+
+use crate::error::{Error, Result};
+use crate::grid::LayerSet;
+use crate::methods::dynamic::hmm::class;
+
+/// Scores of one dynamic map.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct DynamicMetrics {
+    /// Cells counted as well observed (observations ≥ the threshold, inside the scene).
+    pub well_observed: u64,
+    /// The threshold used.
+    pub min_observations: u32,
+    /// MAE of p01 on well-observed dynamic cells.
+    pub mae_p01_dynamic: Option<f64>,
+    /// MAE of p10 on well-observed dynamic cells.
+    pub mae_p10_dynamic: Option<f64>,
+    /// MAE of p01 on well-observed static free cells (truth 0).
+    pub mae_p01_static_free: Option<f64>,
+    /// MAE of p10 on well-observed static occupied cells (truth 0).
+    pub mae_p10_static_occupied: Option<f64>,
+    /// `confusion[truth][estimate]` over the well-observed cells inside the scene, codes of
+    /// [`class`] (a cell seen in a handful of steps says little about its dynamics).
+    pub confusion: [[u64; 4]; 4],
+    /// Cells inside the scene never observed.
+    pub unobserved: u64,
+    /// Cells inside the scene observed, but in fewer than `min_observations` steps.
+    pub sparsely_observed: u64,
+    /// Accuracy of the class over the well-observed cells.
+    pub accuracy: f64,
+    /// Per truth class: the fraction of its well-observed cells classified correctly.
+    pub recall: [Option<f64>; 4],
+}
+
+/// Score `map` (layers `p01`, `p10`, `class`, `observations`) against `truth` (layers `p01`, `p10`,
+/// `class`, `inside`) on the same grid.
+pub fn eval_dynamic(
+    map: &LayerSet,
+    truth: &LayerSet,
+    min_observations: u32,
+) -> Result<DynamicMetrics> {
+    if map.geometry != truth.geometry {
+        return Err(Error::Param(format!(
+            "the map's grid {:?} is not the truth's {:?}",
+            map.geometry, truth.geometry
+        )));
+    }
+    let get = |s: &LayerSet, name: &str, what: &str| {
+        s.get(name)
+            .map(|v| v.to_vec())
+            .ok_or_else(|| Error::Param(format!("the {what} has no {name} layer")))
+    };
+    let (p01, p10, cls, obs) = (
+        get(map, "p01", "map")?,
+        get(map, "p10", "map")?,
+        get(map, "class", "map")?,
+        get(map, "observations", "map")?,
+    );
+    let (t01, t10, tcls, inside) = (
+        get(truth, "p01", "truth")?,
+        get(truth, "p10", "truth")?,
+        get(truth, "class", "truth")?,
+        get(truth, "inside", "truth")?,
+    );
+    let mut m = DynamicMetrics {
+        min_observations,
+        ..DynamicMetrics::default()
+    };
+    let mut sums = [(0.0f64, 0u64); 4];
+    let mut add = |k: usize, e: f32| {
+        sums[k].0 += e.abs() as f64;
+        sums[k].1 += 1;
+    };
+    let mut correct = 0u64;
+    for i in 0..cls.len() {
+        if inside[i] <= 0.0 {
+            continue;
+        }
+        let (t, e) = (tcls[i] as usize, cls[i] as usize);
+        if t > 3 || e > 3 {
+            return Err(Error::Param(format!(
+                "cell {i}: class codes {t} / {e} out of range"
+            )));
+        }
+        if obs[i] <= 0.0 {
+            m.unobserved += 1;
+            continue;
+        }
+        if obs[i] < min_observations as f32 || p01[i].is_nan() {
+            m.sparsely_observed += 1;
+            continue;
+        }
+        m.confusion[t][e] += 1;
+        correct += (t == e) as u64;
+        m.well_observed += 1;
+        match t as u8 {
+            class::DYNAMIC => {
+                add(0, p01[i] - t01[i]);
+                add(1, p10[i] - t10[i]);
+            }
+            class::STATIC_FREE => add(2, p01[i] - t01[i]),
+            class::STATIC_OCCUPIED => add(3, p10[i] - t10[i]),
+            _ => {}
+        }
+    }
+    let mean = |(s, n): (f64, u64)| (n > 0).then(|| s / n as f64);
+    m.mae_p01_dynamic = mean(sums[0]);
+    m.mae_p10_dynamic = mean(sums[1]);
+    m.mae_p01_static_free = mean(sums[2]);
+    m.mae_p10_static_occupied = mean(sums[3]);
+    m.accuracy = correct as f64 / m.well_observed.max(1) as f64;
+    for (t, row) in m.confusion.iter().enumerate() {
+        let n: u64 = row.iter().sum();
+        m.recall[t] = (n > 0).then(|| row[t] as f64 / n as f64);
+    }
+    Ok(m)
+}
