@@ -62,6 +62,9 @@ fn lambda_powers(s: f32, g: u32) -> vec2<f32> {
     if g == 0u {
         return vec2<f32>(1.0, 0.0);
     }
+    if g == 1u {
+        return vec2<f32>(1.0 - s, 1.0);
+    }
     if s <= 1.0 {
         let l = log1p_f(-s) * f32(g);
         return vec2<f32>(exp(l), -expm1_f(l) / s);

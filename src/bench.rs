@@ -459,3 +459,146 @@ pub fn run_grf(path: &Path, resolution: f64, refine: u32, min_tiles: usize) -> R
     );
     Ok(())
 }
+
+/// Random time-major observation codes for `cells × steps` (the `hmm_em` benchmark input): each
+/// cell a 2-state chain with random rates seen with 10 % errors, observed in each step with a
+/// probability drawn per cell from {1 %, 10 %, 30 %, 100 %} — sparse like real logs, with dense
+/// cells. Returns the codes and the number of observations.
+pub fn random_sequences(cells: u32, steps: u32, seed: u64) -> (Vec<u32>, u64) {
+    use kernels_ref::types::hmm_code;
+    let wps = cells.div_ceil(hmm_code::PER_WORD) as usize;
+    let per_word = hmm_code::PER_WORD as usize;
+    // Cells in parallel by words of 16: each word column is independent.
+    let columns: Vec<(Vec<u32>, u64)> = (0..wps)
+        .into_par_iter()
+        .map(|w| {
+            let mut rng =
+                kernels_ref::rng::SplitMix64::new(seed ^ (w as u64).wrapping_mul(0x9e37_79b9));
+            let mut col = vec![0u32; steps as usize];
+            let mut n = 0u64;
+            for l in 0..per_word {
+                let i = w * per_word + l;
+                let (a, b) = (rng.range(0.001, 0.3), rng.range(0.001, 0.3));
+                let p_obs = [0.01, 0.1, 0.3, 1.0][(rng.uniform() * 4.0) as usize];
+                let mut s = rng.uniform() < 0.5;
+                for word in col.iter_mut() {
+                    let code = if i >= cells as usize || rng.uniform() >= p_obs {
+                        hmm_code::NONE
+                    } else {
+                        n += 1;
+                        if s ^ (rng.uniform() < 0.1) {
+                            hmm_code::OCCUPIED
+                        } else {
+                            hmm_code::FREE
+                        }
+                    };
+                    *word |= code << (2 * l);
+                    s = if s {
+                        rng.uniform() >= b
+                    } else {
+                        rng.uniform() < a
+                    };
+                }
+            }
+            (col, n)
+        })
+        .collect();
+    let mut codes = vec![0u32; wps * steps as usize];
+    let mut total = 0;
+    for (w, (col, n)) in columns.into_iter().enumerate() {
+        for (t, v) in col.into_iter().enumerate() {
+            codes[t * wps + w] = v;
+        }
+        total += n;
+    }
+    (codes, total)
+}
+
+/// `fieldmap bench --hmm CELLS --hmm-steps STEPS`: one EM iteration of `hmm_em` over
+/// [`random_sequences`], CPU vs GPU in one run: cell-steps/s, observations/s, and the bytes an
+/// iteration moves (every step's 2-bit codes plus the 32-byte cell state read and written) against
+/// the copy bandwidth.
+pub fn run_hmm(cells: u32, steps: u32, gpu_iters: u32) -> Result<()> {
+    use kernels_ref::types::{HmmCell, HmmParams, hmm_code};
+    let clock = Instant::now();
+    let (codes, observations) = random_sequences(cells, steps, 5);
+    let wps = cells.div_ceil(hmm_code::PER_WORD);
+    let p = HmmParams {
+        n_cells: cells,
+        n_steps: steps,
+        words_per_step: wps,
+        slot: 0,
+        p_free: 0.9,
+        p_occ: 0.9,
+        tol_ll: 0.0,
+        tol_param: 0.0,
+    };
+    let init = || {
+        vec![
+            HmmCell {
+                a: 0.1,
+                b: 0.1,
+                rho1: 0.5,
+                ..HmmCell::default()
+            };
+            cells as usize
+        ]
+    };
+    let bw = copy_bandwidth();
+    let cell_steps = cells as f64 * steps as f64;
+    let bytes = 4.0 * codes.len() as f64 + 64.0 * cells as f64;
+    println!(
+        "hmm_em: {cells} cells × {steps} steps, {observations} observations ({:.1} % of cell-steps), \
+         codes {:.0} MB (built in {:.1} s); copy bandwidth {:.1} GB/s",
+        100.0 * observations as f64 / cell_steps,
+        4.0 * codes.len() as f64 / 1e6,
+        clock.elapsed().as_secs_f64(),
+        bw / 1e9
+    );
+    println!(
+        "{:<6} {:>12} {:>16} {:>16} {:>10} {:>10}",
+        "backend", "s/iteration", "cell-steps/s", "observations/s", "GB/s", "of copy bw"
+    );
+    let row = |name: &str, s: f64| {
+        println!(
+            "{:<6} {:>12.3} {:>16.3e} {:>16.3e} {:>10.2} {:>9.1}%",
+            name,
+            s,
+            cell_steps / s,
+            observations as f64 / s,
+            bytes / s / 1e9,
+            100.0 * bytes / s / bw
+        );
+    };
+    let mut cpu = init();
+    kernels_ref::hmm_em(&p, &codes, &mut cpu); // warm-up: pages, thread pool
+    let mut cpu = init();
+    let cpu_s = median(3, || {
+        kernels_ref::hmm_em(&p, &codes, &mut cpu);
+        Ok(())
+    })?;
+    row("cpu", cpu_s);
+    match Backend::resolve(crate::evidence::BackendChoice::Gpu) {
+        Ok((Backend::Gpu(gpu), _)) => {
+            let mut g = init();
+            let t = Instant::now();
+            crate::gpu::hmm::hmm_em_gpu(gpu, &p, &codes, &mut g, gpu_iters, gpu_iters)?;
+            let gpu_s = t.elapsed().as_secs_f64() / gpu_iters as f64;
+            row("gpu", gpu_s);
+            println!(
+                "GPU/CPU throughput ratio: {:.3} (GPU: {}; {gpu_iters} iterations in one call, \
+                 upload and read-back included)",
+                cpu_s / gpu_s,
+                Backend::Gpu(gpu).device_name()
+            );
+        }
+        Ok(_) => unreachable!("BackendChoice::Gpu resolves to a GPU or fails"),
+        Err(e) => println!("gpu: not measured ({e})"),
+    }
+    println!(
+        "bytes per iteration: {:.0} MB = 2 bits per cell-step + 64 B per cell; {:.1} B per observation",
+        bytes / 1e6,
+        bytes / observations as f64
+    );
+    Ok(())
+}

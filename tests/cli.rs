@@ -67,9 +67,20 @@ fn cli_demo_runs_and_scores_the_map() {
         "ogm/map.pgm",
         "ogm/map.yaml",
         "ogm/report.json",
+        "grf/map.exr",
+        "dynamic/sim.log",
+        "dynamic/truth_dynamic.exr",
+        "dynamic/hmm/map.exr",
+        "dynamic/hmm/class.png",
+        "dynamic/hmm/expected_duration.png",
+        "dynamic/hmm/report.json",
     ] {
         assert!(out.join(f).exists(), "demo wrote {f}");
     }
+    assert!(
+        t.contains("confusion"),
+        "demo prints the dynamic scores: {t}"
+    );
     let report = report(&out.join("ogm"));
     let mse_obs = report["extra"]["demo"]["truth"]["mse_observed"]
         .as_f64()
@@ -306,4 +317,65 @@ fn cli_bounds_set_the_grid() {
         "three numbers are an error: {}",
         text(&o)
     );
+}
+
+#[test]
+fn cli_map_dynamic_writes_every_layer_and_rejects_a_bad_step() {
+    let dir = tempfile::tempdir().unwrap();
+    let sim = dir.path().join("sim");
+    let o = fieldmap(
+        &[
+            "simulate",
+            "dynamic",
+            "--out",
+            sim.to_str().unwrap(),
+            "--laps",
+            "3",
+            "-q",
+        ],
+        &[],
+    );
+    assert!(o.status.success(), "simulate dynamic: {}", text(&o));
+    let log = sim.join("sim.log");
+    let out = dir.path().join("hmm");
+    let args = |step: &str| {
+        vec![
+            "map".to_string(),
+            "dynamic".into(),
+            "--input".into(),
+            log.to_str().unwrap().into(),
+            "--out".into(),
+            out.to_str().unwrap().into(),
+            "--step".into(),
+            step.into(),
+            "--backend".into(),
+            "cpu".into(),
+            "-q".into(),
+        ]
+    };
+    let a = args("0scans");
+    let o = fieldmap(&a.iter().map(|s| s.as_str()).collect::<Vec<_>>(), &[]);
+    assert!(
+        !o.status.success() && text(&o).contains("--step"),
+        "{}",
+        text(&o)
+    );
+    assert!(!out.exists(), "a refused run writes nothing");
+    let a = args("38.4s");
+    let o = fieldmap(&a.iter().map(|s| s.as_str()).collect::<Vec<_>>(), &[]);
+    assert!(o.status.success(), "map dynamic: {}", text(&o));
+    let set = fieldmap::output::exr::read_exr(&out.join("map.exr")).unwrap();
+    for l in [
+        "p01",
+        "p10",
+        "occupancy",
+        "expected_duration",
+        "class",
+        "observations",
+    ] {
+        assert!(set.get(l).is_some(), "layer {l}");
+    }
+    let r = report(&out);
+    assert_eq!(r["steps"]["count"], 3, "3 laps of 38.4 s: {r}");
+    assert!(r["em"]["cells_estimated"].as_u64().unwrap() > 1000);
 }

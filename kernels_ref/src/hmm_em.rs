@@ -65,6 +65,9 @@ fn emission(p_free: f64, p_occ: f64, j: usize, o: u32) -> f64 {
 fn lambda_powers(s: f64, g: u64) -> (f64, f64) {
     if g == 0 {
         (1.0, 0.0)
+    } else if g == 1 {
+        // The common case of consecutive observations: no transcendental needed.
+        (1.0 - s, 1.0)
     } else if s <= 1.0 {
         let l = (-s).ln_1p() * g as f64;
         (l.exp(), -l.exp_m1() / s)
@@ -95,9 +98,22 @@ pub fn transition_power(a: f64, b: f64, g: u64) -> [[f64; 2]; 2] {
 /// `Σ = g π_i π_y + (π_i D_ky + D_xi π_y)·S + D_xi D_ky · g λ^{g−1}`, `S = Σ_{u<g} λ^u`.
 pub fn gap_counts(a: f64, b: f64, g: u64, x: usize, y: usize) -> [[f64; 2]; 2] {
     let s = a + b;
-    let pi = [b / s, a / s];
     let (_, sum) = lambda_powers(s, g);
     let (lg1, _) = lambda_powers(s, g - 1);
+    gap_counts_with(a, b, g, (lg1, sum), x, y)
+}
+
+/// [`gap_counts`] with `(λ^{g−1}, Σ_{u<g} λ^u)` given (computed once per gap, not per end pair).
+fn gap_counts_with(
+    a: f64,
+    b: f64,
+    g: u64,
+    (lg1, sum): (f64, f64),
+    x: usize,
+    y: usize,
+) -> [[f64; 2]; 2] {
+    let s = a + b;
+    let pi = [b / s, a / s];
     let d = |p: usize, q: usize| (p == q) as u8 as f64 - pi[q];
     let at = [[1.0 - a, a], [b, 1.0 - b]];
     let gf = g as f64;
@@ -170,6 +186,7 @@ pub fn stats_gaps(
         }
         let g = (step - last) as u64;
         let p = transition_power(a, b, g);
+        let powers = (lambda_powers(a + b, g - 1).0, lambda_powers(a + b, g).1);
         let pred = [
             alpha[0] * p[0][0] + alpha[1] * p[1][0],
             alpha[0] * p[0][1] + alpha[1] * p[1][1],
@@ -178,7 +195,7 @@ pub fn stats_gaps(
         for (j, ntj) in nt.iter_mut().enumerate() {
             for i in 0..2 {
                 let w = alpha[i] * p[i][j] / pred[j];
-                let gc = gap_counts(a, b, g, i, j);
+                let gc = gap_counts_with(a, b, g, powers, i, j);
                 for q in 0..6 {
                     ntj[q] += w * t[i][q];
                 }

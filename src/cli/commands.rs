@@ -30,6 +30,13 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Simulate(SimulateCommand::Dynamic(a)) => simulate_dynamic(a),
         Command::Convert(a) => convert(a),
         Command::Eval(a) => eval_cmd(a),
+        Command::Bench(a) if a.hmm.is_some() => {
+            let cells = a.hmm.unwrap_or(0);
+            if !(1..=1 << 26).contains(&cells) || !(2..=65_535).contains(&a.hmm_steps) {
+                bail!("--hmm takes 1 to 2^26 cells and --hmm-steps 2 to 65535");
+            }
+            crate::bench::run_hmm(cells, a.hmm_steps, a.hmm_gpu_iters.max(1))
+        }
         Command::Bench(a) if a.grf => crate::bench::run_grf(
             &a.input.unwrap_or_else(crate::bench::default_log),
             a.resolution,
@@ -571,15 +578,93 @@ fn demo(a: DemoArgs) -> Result<()> {
         println!("  {name:<18} {}", cells.join("  "));
     }
     println!(
-        "cells in the evaluation region: {} observed, {} unobserved; times include evidence ({:.4} s); outputs in {} (total {:.2} s)",
+        "cells in the evaluation region: {} observed, {} unobserved; times include evidence ({:.4} s); outputs in {}",
         prior.cells_observed,
         prior.cells_unobserved,
         evidence_s,
         a.out.display(),
-        t_all.elapsed().as_secs_f64()
+    );
+    demo_dynamic(&a.out.join("dynamic"), backend, a.quiet)?;
+    println!("demo total {:.2} s", t_all.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// The dynamic half of the demo: the simulated dynamic scene (100 laps, one step per lap), `map
+/// dynamic --method hmm` on it, its previews (the thesis's Figs 5.4–5.6 and 5.19: observations,
+/// p01/p10, expected duration, class) and the HMM row of Table 5.5 against the truth.
+fn demo_dynamic(dir: &Path, backend: Backend, quiet: bool) -> Result<()> {
+    use crate::methods::dynamic::{self, DynamicConfig, DynamicMethod, hmm, sequence::Step};
+    let cfg = sim::DynamicConfig::default();
+    let (scene, scans) = sim::simulate_dynamic(&cfg)?;
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let log = dir.join("sim.log");
+    sim::write_carmen_robotlaser(&log, &scans, cfg.sim.seed)?;
+    sim::write_dynamic_truth(dir, &scene, &cfg)?;
+    let g = scene.base.geometry;
+    let (mx, my) = g.max_corner();
+    let eps = g.resolution * 1e-3;
+    let mut base = StaticConfig::new(&log);
+    base.resolution = g.resolution;
+    base.bounds = Some([g.origin_x + eps, g.origin_y + eps, mx - eps, my - eps]);
+    base.sensor.max_range_is_free = true;
+    let dcfg = DynamicConfig {
+        base,
+        method: DynamicMethod::Hmm,
+        step: Step::Scans(sim::scans_per_lap(&cfg)),
+        hmm: hmm::HmmConfig::default(),
+    };
+    let pb = progress(quiet, "hmm");
+    let t = Instant::now();
+    let run = dynamic::run_dynamic(&dcfg, backend, &pb)?;
+    let secs = t.elapsed().as_secs_f64();
+    pb.finish_and_clear();
+    let truth = sim::read_dynamic_truth(dir)?;
+    let m = eval::eval_dynamic(&run.layers, &truth, DEMO_WELL_OBSERVED)?;
+    let extra = serde_json::json!({ "demo": { "truth": m } });
+    dynamic::write_dynamic_outputs(&dir.join("hmm"), &dcfg, &run, backend, extra)?;
+    let f = |v: Option<f64>| v.map_or("  –  ".to_string(), |v| format!("{v:.4}"));
+    println!(
+        "dynamic scene: {} laps × {} scans, objects switching by known Markov chains; one step per lap; \
+         cells observed in ≥ {DEMO_WELL_OBSERVED} steps: {}",
+        cfg.sim.laps,
+        sim::scans_per_lap(&cfg),
+        m.well_observed
+    );
+    println!(
+        "{:<6} {:>12} {:>12} {:>16} {:>18} {:>9} {:>8}",
+        "method",
+        "MAE p01 dyn",
+        "MAE p10 dyn",
+        "MAE p01 st.free",
+        "MAE p10 st.occ",
+        "accuracy",
+        "time s"
+    );
+    println!(
+        "{:<6} {:>12} {:>12} {:>16} {:>18} {:>9.4} {:>8.3}",
+        "hmm",
+        f(m.mae_p01_dynamic),
+        f(m.mae_p10_dynamic),
+        f(m.mae_p01_static_free),
+        f(m.mae_p10_static_occupied),
+        m.accuracy,
+        secs
+    );
+    println!(
+        "confusion (rows truth, columns estimate: unobserved, static free, static occupied, dynamic):"
+    );
+    for (name, row) in hmm::class::NAMES.iter().zip(&m.confusion).skip(1) {
+        println!("  {name:<16} {row:?}");
+    }
+    println!(
+        "  ({} cells never observed, {} observed in fewer steps); EM {} cells, {:.1} iterations on average",
+        m.unobserved, m.sparsely_observed, run.em.cells_estimated, run.em.iterations_mean
     );
     Ok(())
 }
+
+/// Steps a cell must be observed in to count as well observed in the demo's scores.
+const DEMO_WELL_OBSERVED: u32 = 20;
 
 /// The backend the demo runs `method` on: `grf` on the CPU when the GPU is lavapipe, whose f64
 /// arithmetic (the GRF kernel's) is emulated and far slower than the CPU reference; a real GPU

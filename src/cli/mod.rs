@@ -383,4 +383,14 @@ pub struct BenchArgs {
     /// With --grf: local maps in the timed batch.
     #[arg(long, default_value_t = 256)]
     pub grf_tiles: usize,
+    /// Instead: benchmark one EM iteration of the per-cell HMM (`hmm_em`) on this many cells of
+    /// random sequences (e.g. 1000000).
+    #[arg(long, conflicts_with_all = ["mrf", "grf"])]
+    pub hmm: Option<u32>,
+    /// With --hmm: time steps per cell.
+    #[arg(long, default_value_t = 1000)]
+    pub hmm_steps: u32,
+    /// With --hmm: EM iterations in the timed GPU call.
+    #[arg(long, default_value_t = 3)]
+    pub hmm_gpu_iters: u32,
 }
