@@ -5,9 +5,15 @@
 
 mod beam_evidence;
 mod grf_update;
+mod hmm_em;
 mod mrf;
 
-criterion::criterion_main!(beam_evidence::benches, grf_update::benches, mrf::benches);
+criterion::criterion_main!(
+    beam_evidence::benches,
+    grf_update::benches,
+    hmm_em::benches,
+    mrf::benches
+);
 
 /// True when the benches should only smoke-test.
 pub(crate) fn smoke() -> bool {

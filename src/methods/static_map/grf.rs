@@ -181,19 +181,23 @@ impl GrfConfig {
 ///
 /// Only sides whose whole dilated region fits [`MAX_TRAIN`] are candidates (local maps past it drop
 /// their farthest training points, which changes the result): the observed fraction of a region
-/// can be far above the map's.
+/// can be far above the map's. If none fits (margins over ~16 cells), every side truncates and the
+/// cheapest one is taken.
 pub fn auto_tile(observed_fraction: f64, margin: u32, refine: u32) -> u32 {
     let f = observed_fraction.clamp(0.01, 1.0);
     let region = |t: u32| ((t + 2 * margin) as f64).powi(2);
     let cost = |t: u32| {
-        let m = f * region(t);
+        let m = (f * region(t)).min(MAX_TRAIN as f64);
         let nq = ((t * refine) as f64).powi(2);
         m * m * (m + nq) / nq
     };
-    [2u32, 4, 8, 16, 32, 64]
-        .into_iter()
-        .filter(|&t| t == 2 || region(t) <= MAX_TRAIN as f64)
-        .min_by(|a, b| cost(*a).total_cmp(&cost(*b)))
+    let cheapest =
+        |ts: &mut dyn Iterator<Item = u32>| ts.min_by(|a, b| cost(*a).total_cmp(&cost(*b)));
+    const SIDES: [u32; 6] = [2, 4, 8, 16, 32, 64];
+    // With a margin so wide that even the smallest region passes MAX_TRAIN, every local map is
+    // truncated anyway: then the cheapest side (large cores share the truncated training set).
+    cheapest(&mut SIDES.into_iter().filter(|&t| region(t) <= MAX_TRAIN as f64))
+        .or_else(|| cheapest(&mut SIDES.into_iter()))
         .expect("non-empty")
 }
 
@@ -613,6 +617,9 @@ mod tests {
             let t = auto_tile(f, 9, 1);
             assert!((t + 18).pow(2) <= MAX_TRAIN, "f {f}: tile {t}");
         }
+        // A margin wider than MAX_TRAIN allows: large cores, not 2 × 2 ones that would each
+        // condition on 1536 points.
+        assert!(auto_tile(0.85, 21, 1) >= 32);
     }
     use kernels_ref::rng::SplitMix64;
 

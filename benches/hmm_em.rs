@@ -1,0 +1,76 @@
+//! `kernels/hmm_em/<cells>x<steps>/<backend>`: one EM iteration of every cell's HMM over random
+//! observation sequences (`fieldmap::bench::random_sequences`: 35 % of cell-steps observed), CPU
+//! reference (f64 inside, rayon) vs GPU (f32 WGSL, one invocation per cell). Throughput is in
+//! observations; `fieldmap bench --hmm` prints cell-steps/s and bytes moved as well. The GPU numbers
+//! include uploading the codes and reading the cells back (one iteration per call).
+
+use std::time::{Duration, Instant};
+
+use criterion::{BenchmarkId, Criterion, Throughput};
+use fieldmap::evidence::{Backend, BackendChoice};
+use fieldmap::gpu::hmm::hmm_em_gpu;
+use kernels_ref::types::{HmmCell, HmmParams, hmm_code};
+
+criterion::criterion_group!(benches, hmm_em);
+
+fn hmm_em(c: &mut Criterion) {
+    let gpu = match Backend::resolve(BackendChoice::Gpu) {
+        Ok((Backend::Gpu(g), _)) => g,
+        Ok(_) => unreachable!("BackendChoice::Gpu resolves to a GPU or fails"),
+        Err(e) => panic!("the GPU bench needs an adapter ({e}); see README, Backends"),
+    };
+    let (cells, steps) = if crate::smoke() {
+        (1000, 50)
+    } else {
+        (100_000, 1000)
+    };
+    let (codes, observations) = fieldmap::bench::random_sequences(cells, steps, 5);
+    let p = HmmParams {
+        n_cells: cells,
+        n_steps: steps,
+        words_per_step: cells.div_ceil(hmm_code::PER_WORD),
+        slot: 0,
+        p_free: 0.9,
+        p_occ: 0.9,
+        tol_ll: 0.0,
+        tol_param: 0.0,
+    };
+    let init = vec![
+        HmmCell {
+            a: 0.1,
+            b: 0.1,
+            rho1: 0.5,
+            ..HmmCell::default()
+        };
+        cells as usize
+    ];
+    let mut group = c.benchmark_group("kernels/hmm_em");
+    group.sample_size(10);
+    if crate::smoke() {
+        group
+            .warm_up_time(Duration::from_millis(10))
+            .measurement_time(Duration::from_millis(50));
+    } else {
+        group
+            .warm_up_time(Duration::from_secs(1))
+            .measurement_time(Duration::from_secs(10));
+    }
+    group.throughput(Throughput::Elements(observations));
+    let id = format!("{cells}x{steps}");
+    group.bench_function(BenchmarkId::new(&id, "cpu"), |b| {
+        let mut cs = init.clone();
+        b.iter(|| std::hint::black_box(kernels_ref::hmm_em(&p, &codes, &mut cs)))
+    });
+    group.bench_function(BenchmarkId::new(&id, "gpu"), |b| {
+        b.iter_custom(|iters| {
+            let t = Instant::now();
+            for _ in 0..iters {
+                let mut cs = init.clone();
+                hmm_em_gpu(gpu, &p, &codes, &mut cs, 1, 1).expect("gpu hmm_em");
+                std::hint::black_box(&cs);
+            }
+            t.elapsed()
+        })
+    });
+    group.finish();
+}
