@@ -10,13 +10,17 @@ use fieldmap::{eval, sim};
 use kernels_ref::types::hmm_code;
 
 /// Simulate 100 laps, map with one step per lap, on the truth's grid.
-fn dynamic_run(
-    backend: Backend,
-) -> (
+type Run = (
     fieldmap::methods::dynamic::DynamicRun,
     sim::DynamicScene,
     sim::DynamicTruth,
-) {
+);
+
+fn dynamic_run(backend: Backend) -> Run {
+    dynamic_run_budget(backend, None)
+}
+
+fn dynamic_run_budget(backend: Backend, codes_budget_bytes: Option<u64>) -> Run {
     let dir = tempfile::tempdir().unwrap();
     let cfg = sim::DynamicConfig::default();
     let (scene, scans) = sim::simulate_dynamic(&cfg).unwrap();
@@ -34,6 +38,7 @@ fn dynamic_run(
         method: DynamicMethod::Hmm,
         step: Step::Scans(sim::scans_per_lap(&cfg)),
         hmm: HmmConfig::default(),
+        codes_budget_bytes,
     };
     let run = run_dynamic(&dcfg, backend, &indicatif::ProgressBar::hidden()).unwrap();
     let truth = sim::dynamic_truth(&scene);
@@ -144,4 +149,115 @@ fn hmm_classifies_doors_and_boxes_dynamic_and_walls_static() {
     eprintln!("walls seen occupied: {walls:.3} static occupied; free space: {free:.3} static free");
     assert!(walls > 0.9, "walls static occupied: {walls}");
     assert!(free > 0.9, "free space static free: {free}");
+}
+
+/// `--estimate-emission`: sequences drawn with an asymmetric sensor (P(seen free | free) = 0.8,
+/// P(seen occupied | occupied) = 0.95) and fitted from the default 0.9 / 0.9 recover it.
+#[test]
+fn hmm_estimates_the_emission_matrix_when_asked() {
+    use fieldmap::grid::GridGeometry;
+    use fieldmap::methods::dynamic::hmm::run_em;
+    use fieldmap::methods::dynamic::sequence::Sequences;
+    let g = GridGeometry::new(0.0, 0.0, 1.0, 61, 33).unwrap();
+    let steps = 400;
+    let mut seqs = Sequences::empty(g, steps);
+    let mut rng = kernels_ref::rng::SplitMix64::new(21);
+    let (pf, po) = (0.8, 0.95);
+    for i in 0..g.len() as u32 {
+        let (a, b) = (rng.range(0.02, 0.3), rng.range(0.02, 0.3));
+        let mut s = rng.uniform() < a / (a + b);
+        for t in 0..steps {
+            if rng.uniform() < 0.5 {
+                let seen_occ = if s {
+                    rng.uniform() < po
+                } else {
+                    rng.uniform() >= pf
+                };
+                seqs.set(
+                    i,
+                    t,
+                    if seen_occ {
+                        hmm_code::OCCUPIED
+                    } else {
+                        hmm_code::FREE
+                    },
+                );
+            }
+            s = if s {
+                rng.uniform() >= b
+            } else {
+                rng.uniform() < a
+            };
+        }
+    }
+    let cfg = HmmConfig {
+        estimate_emission: true,
+        ..HmmConfig::default()
+    };
+    let (_, rep) = run_em(&seqs, &cfg, Backend::Cpu, &indicatif::ProgressBar::hidden()).unwrap();
+    eprintln!(
+        "emission {:?} after {} rounds",
+        rep.emission, rep.emission_rounds
+    );
+    assert!(
+        (rep.emission[0] - pf).abs() < 0.02 && (rep.emission[1] - po).abs() < 0.02,
+        "estimated {:?}, true ({pf}, {po})",
+        rep.emission
+    );
+}
+
+/// Cells × steps past the memory budget are processed in bands of rows, each from its own pass over
+/// the log: the result must be the whole run's, cell for cell.
+#[test]
+fn hmm_in_bands_of_rows_equals_the_whole_run() {
+    let (whole, _, _) = dynamic_run_budget(Backend::Cpu, None);
+    // 100 steps × 100 cells a row = 2.5 kB of codes a row: 64 kB gives bands of 26 rows.
+    let (banded, _, _) = dynamic_run_budget(Backend::Cpu, Some(64 << 10));
+    assert_eq!(whole.bands, 1);
+    assert!(banded.bands >= 4, "{} bands", banded.bands);
+    for (w, b) in whole.layers.layers.iter().zip(&banded.layers.layers) {
+        assert_eq!(w.name, b.name);
+        let same = w
+            .data
+            .iter()
+            .zip(&b.data)
+            .all(|(x, y)| x == y || (x.is_nan() && y.is_nan()));
+        assert!(
+            same,
+            "layer {} differs between banded and whole runs",
+            w.name
+        );
+    }
+    assert_eq!(whole.em.cells_estimated, banded.em.cells_estimated);
+}
+
+#[test]
+fn hmm_on_the_gpu_matches_the_cpu_on_the_dynamic_scene() {
+    let gpu = crate::common::gpu();
+    let (cpu, _, _) = dynamic_run(Backend::Cpu);
+    let (gpu, _, _) = dynamic_run(Backend::Gpu(gpu));
+    let (c, g) = (
+        cpu.layers.get("class").unwrap(),
+        gpu.layers.get("class").unwrap(),
+    );
+    let differ = c.iter().zip(g).filter(|(a, b)| a != b).count();
+    eprintln!("{differ} of {} cells change class", c.len());
+    assert!(
+        differ * 1000 <= c.len(),
+        "{differ} of {} cells change class",
+        c.len()
+    );
+    let (a, b) = (
+        cpu.layers.get("p01").unwrap(),
+        gpu.layers.get("p01").unwrap(),
+    );
+    let far = a
+        .iter()
+        .zip(b)
+        .filter(|(x, y)| !x.is_nan() && (*x - *y).abs() > 1e-2)
+        .count();
+    assert!(
+        far * 100 <= a.len(),
+        "{far} cells' p01 differ by more than 0.01"
+    );
 }

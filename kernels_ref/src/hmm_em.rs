@@ -38,6 +38,9 @@ pub struct Stats {
     pub n: [[f64; 2]; 2],
     /// `γ_0(j) = P(s_0 = j | O)`.
     pub gamma0: [f64; 2],
+    /// Expected emissions `emit[j][o]` = `Σ_t P(s_t = j | O)·1{o_t = o}` for the observed codes
+    /// `o` = free (0), occupied (1): the statistics of the emission matrix (F.2's variant).
+    pub emit: [[f64; 2]; 2],
     /// `ln p(O | θ)`.
     pub loglik: f64,
     /// Observed steps.
@@ -157,8 +160,9 @@ pub fn stats_gaps(
     p_free: f64,
     p_occ: f64,
 ) -> Stats {
-    // t[j] = [n00, n01, n10, n11, s0 = 0, s0 = 1], conditional on the current state j.
-    let mut t = [[0.0f64; 6]; 2];
+    // t[j] = [n00, n01, n10, n11, s0 = 0, s0 = 1, (0, F), (0, Oc), (1, F), (1, Oc)], conditional
+    // on the current state j; the last four count emissions (state, code).
+    let mut t = [[0.0f64; Q]; 2];
     t[0][4] = 1.0;
     t[1][5] = 1.0;
     let mut alpha = [1.0 - rho1, rho1];
@@ -177,6 +181,9 @@ pub fn stats_gaps(
     if c0 != hmm_code::NONE {
         loglik += observe(&mut alpha, c0);
         n_obs += 1;
+        for (j, tj) in t.iter_mut().enumerate() {
+            tj[6 + 2 * j + c0 as usize] += 1.0;
+        }
     }
     let mut last = 0u32;
     for step in 1..n_steps {
@@ -191,18 +198,22 @@ pub fn stats_gaps(
             alpha[0] * p[0][0] + alpha[1] * p[1][0],
             alpha[0] * p[0][1] + alpha[1] * p[1][1],
         ];
-        let mut nt = [[0.0f64; 6]; 2];
+        let mut nt = [[0.0f64; Q]; 2];
         for (j, ntj) in nt.iter_mut().enumerate() {
             for i in 0..2 {
                 let w = alpha[i] * p[i][j] / pred[j];
                 let gc = gap_counts_with(a, b, g, powers, i, j);
-                for q in 0..6 {
+                for q in 0..Q {
                     ntj[q] += w * t[i][q];
                 }
                 for (q, v) in gc.iter().flatten().enumerate() {
                     ntj[q] += alpha[i] * v / pred[j];
                 }
             }
+        }
+        // Conditional on s_t = j, the emission at t is (j, o) for sure.
+        for (j, ntj) in nt.iter_mut().enumerate() {
+            ntj[6 + 2 * j + o as usize] += 1.0;
         }
         t = nt;
         alpha = pred;
@@ -227,9 +238,15 @@ pub fn stats_gaps(
         }
         st.gamma0[0] += alpha[j] * t[j][4];
         st.gamma0[1] += alpha[j] * t[j][5];
+        for q in 0..4 {
+            st.emit[q / 2][q % 2] += alpha[j] * t[j][6 + q];
+        }
     }
     st
 }
+
+/// Statistics carried per state by the forward smoothing of [`stats_gaps`].
+const Q: usize = 10;
 
 /// The oracle: Rabiner's scaled forward–backward step by step (F.4), `O(ζ)` memory.
 pub fn stats_stepwise(a: f64, b: f64, rho1: f64, codes: &[u32], p_free: f64, p_occ: f64) -> Stats {
@@ -275,6 +292,13 @@ pub fn stats_stepwise(a: f64, b: f64, rho1: f64, codes: &[u32], p_free: f64, p_o
     for j in 0..2 {
         st.gamma0[j] = alpha[0][j] * beta[0][j];
     }
+    for (t, &o) in codes.iter().enumerate() {
+        if o != hmm_code::NONE {
+            for j in 0..2 {
+                st.emit[j][o as usize] += alpha[t][j] * beta[t][j];
+            }
+        }
+    }
     for t in 0..n - 1 {
         for i in 0..2 {
             for j in 0..2 {
@@ -315,12 +339,18 @@ pub fn stats_brute_force(
         }
         total += p;
         st.gamma0[s(0)] += p;
+        for (t, &o) in codes.iter().enumerate() {
+            if o != hmm_code::NONE {
+                st.emit[s(t)][o as usize] += p;
+            }
+        }
         for t in 1..n {
             st.n[s(t - 1)][s(t)] += p;
         }
     }
     st.n.iter_mut().flatten().for_each(|v| *v /= total);
     st.gamma0.iter_mut().for_each(|v| *v /= total);
+    st.emit.iter_mut().flatten().for_each(|v| *v /= total);
     st.loglik = total.ln();
     st.n_obs = codes.iter().filter(|&&o| o != hmm_code::NONE).count() as u32;
     st
@@ -375,6 +405,36 @@ pub fn hmm_em_main(p: &HmmParams, codes: &[u32], i: u32, cell: &mut HmmCell) -> 
     !converged
 }
 
+/// The emission statistics summed over the estimated cells at their current parameters: the
+/// E-step of the emission matrix (`emit[state][code]`, code 0 = free, 1 = occupied).
+pub fn emission_counts(p: &HmmParams, codes: &[u32], cells: &[HmmCell]) -> [[f64; 2]; 2] {
+    cells[..p.n_cells as usize]
+        .par_iter()
+        .enumerate()
+        .filter(|(_, c)| c.flags & hmm_flag::UNOBSERVED == 0)
+        .map(|(i, c)| {
+            stats_gaps(
+                c.a as f64,
+                c.b as f64,
+                c.rho1 as f64,
+                p.n_steps,
+                |t| code_at(codes, p.words_per_step, i as u32, t),
+                p.p_free as f64,
+                p.p_occ as f64,
+            )
+            .emit
+        })
+        .reduce(
+            || [[0.0; 2]; 2],
+            |x, y| {
+                [
+                    [x[0][0] + y[0][0], x[0][1] + y[0][1]],
+                    [x[1][0] + y[1][0], x[1][1] + y[1][1]],
+                ]
+            },
+        )
+}
+
 /// One EM iteration of every cell (`cells[..p.n_cells]`); returns the number still active.
 pub fn hmm_em(p: &HmmParams, codes: &[u32], cells: &mut [HmmCell]) -> u32 {
     cells[..p.n_cells as usize]
@@ -417,6 +477,12 @@ mod tests {
                 d(x.gamma0[i], y.gamma0[i]) < tol,
                 "{what}: γ0 {x:?} vs {y:?}"
             );
+            for o in 0..2 {
+                assert!(
+                    d(x.emit[i][o], y.emit[i][o]) < tol,
+                    "{what}: emit {x:?} vs {y:?}"
+                );
+            }
         }
         assert!(d(x.loglik, y.loglik) < tol, "{what}: logL {x:?} vs {y:?}");
         assert_eq!(x.n_obs, y.n_obs);

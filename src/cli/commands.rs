@@ -166,8 +166,10 @@ fn map_dynamic(a: MapDynamicArgs) -> Result<()> {
             p_occ: a.p_seen_occupied,
             max_iter: a.em_max_iters,
             d_th: a.duration_threshold,
+            estimate_emission: a.estimate_emission,
             ..HmmConfig::default()
         },
+        codes_budget_bytes: a.codes_budget_mib.map(|m| m << 20),
     };
     let backend = resolve_backend(a.evidence.backend, a.evidence.quiet)?;
     let pb = progress(a.evidence.quiet, "dynamic map");
@@ -612,6 +614,7 @@ fn demo_dynamic(dir: &Path, backend: Backend, quiet: bool) -> Result<()> {
         method: DynamicMethod::Hmm,
         step: Step::Scans(sim::scans_per_lap(&cfg)),
         hmm: hmm::HmmConfig::default(),
+        codes_budget_bytes: None,
     };
     let pb = progress(quiet, "hmm");
     let t = Instant::now();

@@ -256,6 +256,14 @@ pub struct MapDynamicArgs {
     /// Expected-duration threshold (steps) below which a cell is dynamic (default max(10, ζ/5)).
     #[arg(long)]
     pub duration_threshold: Option<f64>,
+    /// Re-estimate P(seen free | free) and P(seen occupied | occupied) from all cells (starting at
+    /// the two values above) instead of keeping them fixed.
+    #[arg(long)]
+    pub estimate_emission: bool,
+    /// Observation codes held in memory at once, MiB (2 bits per cell-step; default 2048): larger
+    /// runs are processed in bands of rows, one pass over the log each.
+    #[arg(long)]
+    pub codes_budget_mib: Option<u64>,
     /// Evidence flags (grid, sensor, backend; the static methods' parameters are unused).
     #[command(flatten)]
     pub evidence: EvidenceArgs,

@@ -4,7 +4,9 @@
 //! `shaders/hmm_em.wgsl`), then the derived maps of F.5 and the classes of F.7.
 //!
 //! Choices where the spec is open (also in the README):
-//! * Emission matrix fixed from the sensor model, `p_F = p_O = 0.9` (F.2), not re-estimated.
+//! * Emission matrix from the sensor model, `p_F = p_O = 0.9` (F.2); with `--estimate-emission`
+//!   its two observed columns are re-estimated globally (never per cell, never the "none" column):
+//!   a generalised EM that alternates per-cell EM to convergence with the global M-step.
 //! * Start `a = b = 0.1`, `ρ = (0.5, 0.5)`; stop per cell when `|ΔlogL| ≤ 1e-6·|logL|` and
 //!   `max(|Δa|, |Δb|) ≤ 1e-5`, or after 1000 iterations. F.4's `1e-8`/`1e-6` are below what the GPU's
 //!   f32 log-likelihood resolves (≈ 6e-8 relative), and the same rule must hold on both backends.
@@ -48,7 +50,14 @@ pub struct HmmConfig {
     pub check_every: u32,
     /// Dynamic/static duration threshold in steps (`None`: `max(10, ζ/5)`).
     pub d_th: Option<f64>,
+    /// Re-estimate the emission matrix's two observed columns from all cells (F.2's variant):
+    /// rounds of per-cell EM to convergence with the matrix fixed, each followed by its global
+    /// M-step, until it moves by less than 1e-4 (at most [`EMISSION_ROUNDS`] rounds).
+    pub estimate_emission: bool,
 }
+
+/// Most rounds of the emission re-estimation.
+pub const EMISSION_ROUNDS: u32 = 100;
 
 impl Default for HmmConfig {
     fn default() -> Self {
@@ -62,6 +71,7 @@ impl Default for HmmConfig {
             max_iter: 1000,
             check_every: 8,
             d_th: None,
+            estimate_emission: false,
         }
     }
 }
@@ -134,6 +144,29 @@ pub struct EmReport {
     pub cell_steps: u64,
     /// Seconds in EM.
     pub em_s: f64,
+    /// The emission matrix used last: `[P(seen free | free), P(seen occupied | occupied)]`.
+    pub emission: [f64; 2],
+    /// Rounds of per-cell EM (1 unless the emission matrix is estimated).
+    pub emission_rounds: u32,
+}
+
+impl EmReport {
+    /// Fold in the report of another band of cells.
+    pub fn merge(&mut self, o: &EmReport) {
+        let n = self.cells_estimated + o.cells_estimated;
+        self.iterations_mean = (self.iterations_mean * self.cells_estimated as f64
+            + o.iterations_mean * o.cells_estimated as f64)
+            / n.max(1) as f64;
+        self.cells_estimated = n;
+        self.cells_converged += o.cells_converged;
+        self.iterations_max = self.iterations_max.max(o.iterations_max);
+        self.loglik_total += o.loglik_total;
+        self.observations += o.observations;
+        self.cell_steps += o.cell_steps;
+        self.em_s += o.em_s;
+        self.emission = o.emission;
+        self.emission_rounds = self.emission_rounds.max(o.emission_rounds);
+    }
 }
 
 /// Initial cell states for `seqs`.
@@ -159,29 +192,55 @@ pub fn run_em(
 ) -> Result<(Vec<HmmCell>, EmReport)> {
     cfg.validate()?;
     let clock = std::time::Instant::now();
-    let p = cfg.params(seqs);
+    let mut p = cfg.params(seqs);
     let mut cells = initial_cells(seqs, cfg);
     progress.set_length(cfg.max_iter as u64);
-    match backend {
-        Backend::Cpu => {
-            for _ in 0..cfg.max_iter {
-                let active = kernels_ref::hmm_em(&p, &seqs.codes, &mut cells);
-                progress.inc(1);
-                if active == 0 {
-                    break;
+    let mut rounds = 0;
+    loop {
+        rounds += 1;
+        match backend {
+            Backend::Cpu => {
+                for _ in 0..cfg.max_iter {
+                    let active = kernels_ref::hmm_em(&p, &seqs.codes, &mut cells);
+                    progress.inc(1);
+                    if active == 0 {
+                        break;
+                    }
                 }
             }
+            Backend::Gpu(gpu) => {
+                crate::gpu::hmm::hmm_em_gpu(
+                    gpu,
+                    &p,
+                    &seqs.codes,
+                    &mut cells,
+                    cfg.max_iter,
+                    cfg.check_every,
+                )?;
+            }
         }
-        Backend::Gpu(gpu) => {
-            crate::gpu::hmm::hmm_em_gpu(
-                gpu,
-                &p,
-                &seqs.codes,
-                &mut cells,
-                cfg.max_iter,
-                cfg.check_every,
-            )?;
+        if !cfg.estimate_emission || rounds >= EMISSION_ROUNDS {
+            break;
         }
+        // The global M-step of the emission matrix (on the CPU for both backends: one E-step
+        // pass at the converged parameters), then per-cell EM again from where it stopped.
+        let e = kernels_ref::hmm_em::emission_counts(&p, &seqs.codes, &cells);
+        let clamp = |v: f64| v.clamp(0.51, 0.999);
+        let p_free = clamp(e[0][0] / (e[0][0] + e[0][1]).max(1e-12));
+        let p_occ = clamp(e[1][1] / (e[1][0] + e[1][1]).max(1e-12));
+        let moved = (p_free - p.p_free as f64)
+            .abs()
+            .max((p_occ - p.p_occ as f64).abs());
+        p.p_free = p_free as f32;
+        p.p_occ = p_occ as f32;
+        if moved < 1e-4 {
+            break;
+        }
+        for c in cells.iter_mut() {
+            c.flags &= !hmm_flag::CONVERGED;
+            c.iters = 0;
+        }
+        progress.reset();
     }
     progress.finish_and_clear();
     let est: Vec<&HmmCell> = cells
@@ -200,6 +259,8 @@ pub fn run_em(
         observations: seqs.observed.iter().map(|&n| n as u64).sum(),
         cell_steps: seqs.geometry.len() as u64 * seqs.n_steps as u64,
         em_s: clock.elapsed().as_secs_f64(),
+        emission: [p.p_free as f64, p.p_occ as f64],
+        emission_rounds: rounds,
     };
     Ok((cells, rep))
 }

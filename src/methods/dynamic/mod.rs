@@ -38,6 +38,8 @@ pub struct DynamicConfig {
     pub step: Step,
     /// HMM parameters.
     pub hmm: HmmConfig,
+    /// Codes held in memory at once (`None`: [`CODES_BUDGET_BYTES`]); past it, bands of rows.
+    pub codes_budget_bytes: Option<u64>,
 }
 
 /// What a dynamic run produced.
@@ -50,6 +52,8 @@ pub struct DynamicRun {
     pub em: EmReport,
     /// Seconds building the sequences.
     pub sequences_s: f64,
+    /// Bands of rows the cells were processed in (1: all at once).
+    pub bands: usize,
 }
 
 /// Build the sequences of `cfg` and fit the method.
@@ -60,18 +64,71 @@ pub fn run_dynamic(
 ) -> Result<DynamicRun> {
     cfg.hmm.validate()?;
     let t = Instant::now();
-    let sequences = sequence::build_sequences(&cfg.base, cfg.step, backend, progress)?;
-    let sequences_s = t.elapsed().as_secs_f64();
-    progress.reset();
-    let (cells, em) = hmm::run_em(&sequences, &cfg.hmm, backend, progress)?;
-    let layers = hmm::layers(&sequences, &cells, &cfg.hmm);
+    let (survey, _) = crate::mapping::survey_for(&cfg.base)?;
+    let geometry = crate::mapping::geometry_for(&cfg.base, &survey)?;
+    // Codes take 2 bits per cell-step; past the budget, cells are processed in bands of rows, each
+    // with its own pass over the log (the layers, 24 B per cell, are kept whole).
+    let steps = sequence::count_steps(&cfg.base, cfg.step)?;
+    let budget_cells = (cfg.codes_budget_bytes.unwrap_or(CODES_BUDGET_BYTES) * 4 / steps.max(1))
+        .max(geometry.width as u64);
+    let bands = crate::grid::row_bands(&geometry, budget_cells);
+    if bands.len() == 1 {
+        let sequences = sequence::build_sequences_window(
+            &cfg.base, cfg.step, backend, progress, &survey, geometry, bands[0],
+        )?;
+        let sequences_s = t.elapsed().as_secs_f64();
+        progress.reset();
+        let (cells, em) = hmm::run_em(&sequences, &cfg.hmm, backend, progress)?;
+        let layers = hmm::layers(&sequences, &cells, &cfg.hmm);
+        return Ok(DynamicRun {
+            sequences,
+            layers,
+            em,
+            sequences_s,
+            bands: 1,
+        });
+    }
+    let mut layers: Option<LayerSet> = None;
+    let (mut em, mut sequences_s) = (EmReport::default(), 0.0);
+    let mut last = None;
+    for band in &bands {
+        let t = Instant::now();
+        let seqs = sequence::build_sequences_window(
+            &cfg.base, cfg.step, backend, progress, &survey, geometry, *band,
+        )?;
+        sequences_s += t.elapsed().as_secs_f64();
+        progress.reset();
+        let (cells, e) = hmm::run_em(&seqs, &cfg.hmm, backend, progress)?;
+        let part = hmm::layers(&seqs, &cells, &cfg.hmm);
+        let whole = layers.get_or_insert_with(|| {
+            let mut set = LayerSet::new(geometry);
+            for l in &part.layers {
+                set.push(&l.name, vec![f32::NAN; geometry.len()]);
+            }
+            set
+        });
+        let offset = band.row0 as usize * geometry.width as usize;
+        for (w, p) in whole.layers.iter_mut().zip(&part.layers) {
+            w.data[offset..offset + p.data.len()].copy_from_slice(&p.data);
+        }
+        em.merge(&e);
+        last = Some(seqs);
+    }
+    let mut sequences = last.expect("at least one band");
+    // The report's per-step statistics are the log's (the same in every band); the observed
+    // counts are in the `observations` layer.
+    sequences.geometry = geometry;
     Ok(DynamicRun {
         sequences,
-        layers,
+        layers: layers.expect("at least one band"),
         em,
         sequences_s,
+        bands: bands.len(),
     })
 }
+
+/// Codes held in memory at once by default (2 bits per cell-step): 2 GiB.
+pub const CODES_BUDGET_BYTES: u64 = 2 << 30;
 
 /// Class colours of `class.png`, indexed by code: unobserved blue-grey (as in every preview), static
 /// free white, static occupied black, dynamic orange.
@@ -169,6 +226,7 @@ pub fn write_dynamic_outputs(
             "scans_out_of_order": run.sequences.scans_out_of_order,
         },
         "beams_used": run.sequences.beams,
+        "bands": run.bands,
         "duration_threshold_steps": cfg.hmm.duration_threshold(run.sequences.n_steps),
         "classes": hmm::class::NAMES.iter().zip(counts).map(|(n, c)| (n.to_string(), c)).collect::<std::collections::BTreeMap<_, _>>(),
         "em": run.em,

@@ -13,8 +13,8 @@ use kernels_ref::beams::BeamFrame;
 use kernels_ref::types::{Beam, hmm_code};
 
 use crate::error::{Error, Result};
-use crate::evidence::{self, Accumulator, Backend};
-use crate::grid::GridGeometry;
+use crate::evidence::{self, Accumulator, Backend, Survey};
+use crate::grid::{GridGeometry, RowBand};
 use crate::log::open_scans;
 use crate::mapping::{StaticConfig, geometry_for, survey_for};
 use crate::methods::static_map::ogm::{OgmParams, logit};
@@ -146,12 +146,31 @@ pub fn build_sequences(
 ) -> Result<Sequences> {
     let (survey, _) = survey_for(cfg)?;
     let geometry = geometry_for(cfg, &survey)?;
+    let all = RowBand {
+        row0: 0,
+        rows: geometry.height,
+    };
+    build_sequences_window(cfg, step, backend, progress, &survey, geometry, all)
+}
+
+/// [`build_sequences`] for the rows `window` of `geometry` only (the log is read whole; beams are
+/// traversed on the whole grid and counted in the window): the sequences of a band of cells, for
+/// runs whose `cells × steps` codes do not fit in memory. The result's geometry is the window's.
+pub fn build_sequences_window(
+    cfg: &StaticConfig,
+    step: Step,
+    backend: Backend,
+    progress: &indicatif::ProgressBar,
+    survey: &Survey,
+    geometry: GridGeometry,
+    window: RowBand,
+) -> Result<Sequences> {
     let frame = BeamFrame {
         origin_x: geometry.origin_x,
         origin_y: geometry.origin_y,
         resolution: geometry.resolution,
     };
-    let mut seqs = Sequences::empty(geometry, 0);
+    let mut seqs = Sequences::empty(geometry.rows(window), 0);
     progress.set_length(survey.scans);
     let mut reader = open_scans(&cfg.input, &cfg.read)?;
     let mut current: Option<u64> = None;
@@ -208,7 +227,12 @@ pub fn build_sequences(
                 seqs.push_step(&[], &[], &cfg.ogm, 0);
             }
             current = Some(s);
-            acc = Some(Accumulator::new(backend, geometry, cfg.max_tile_cells)?);
+            acc = Some(Accumulator::window(
+                backend,
+                geometry,
+                window,
+                cfg.max_tile_cells,
+            )?);
             scans_in_step = 0;
         }
         let before = beams.len();
@@ -237,6 +261,31 @@ pub fn build_sequences(
 
 /// Most time steps a run may have (the codes of one cell must fit a GPU loop and memory).
 pub const MAX_STEPS: u64 = 1 << 20;
+
+/// Time steps of `cfg.input` at `step` (a pass over the log's timestamps): to size a run before
+/// building its sequences.
+pub fn count_steps(cfg: &StaticConfig, step: Step) -> Result<u64> {
+    let mut reader = open_scans(&cfg.input, &cfg.read)?;
+    let (mut t0, mut last, mut index) = (None::<f64>, 0u64, 0u64);
+    for scan in reader.by_ref() {
+        let scan = scan?;
+        let s = match step {
+            Step::Scans(n) => index / n,
+            Step::Seconds(dt) => {
+                let t0 = *t0.get_or_insert(scan.timestamp);
+                let s = ((scan.timestamp - t0) / dt).floor();
+                if s.is_finite() && s >= 0.0 {
+                    s as u64
+                } else {
+                    last
+                }
+            }
+        };
+        last = last.max(s);
+        index += 1;
+    }
+    Ok(last + 1)
+}
 
 /// Beams per hand-over to the counters.
 const BEAM_BATCH: usize = 1 << 16;
