@@ -63,6 +63,19 @@ impl StaticConfig {
             grf: GrfConfig::default(),
         }
     }
+
+    /// For a simulated log: exactly the grid of its truth `g` (bounds shrunk by a hair so float
+    /// rounding cannot add a row or column), and no-return beams clear their ray (the simulator's
+    /// lidar-like sensor, ALGORITHMS.md A.3).
+    pub fn on_grid(input: impl Into<PathBuf>, g: &GridGeometry) -> Self {
+        let (mx, my) = g.max_corner();
+        let eps = g.resolution * 1e-3;
+        let mut cfg = StaticConfig::new(input);
+        cfg.resolution = g.resolution;
+        cfg.bounds = Some([g.origin_x + eps, g.origin_y + eps, mx - eps, my - eps]);
+        cfg.sensor.max_range_is_free = true;
+        cfg
+    }
 }
 
 /// Seconds per stage.

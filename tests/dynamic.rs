@@ -27,12 +27,7 @@ fn dynamic_run_budget(backend: Backend, codes_budget_bytes: Option<u64>) -> Run 
     let log = dir.path().join("sim.log");
     sim::write_carmen_robotlaser(&log, &scans, cfg.sim.seed).unwrap();
     let g = scene.base.geometry;
-    let (mx, my) = g.max_corner();
-    let eps = g.resolution * 1e-3;
-    let mut base = StaticConfig::new(&log);
-    base.resolution = g.resolution;
-    base.bounds = Some([g.origin_x + eps, g.origin_y + eps, mx - eps, my - eps]);
-    base.sensor.max_range_is_free = true;
+    let base = StaticConfig::on_grid(&log, &g);
     let dcfg = DynamicConfig {
         base,
         method: DynamicMethod::Hmm,

@@ -19,12 +19,7 @@ fn score_all() -> Vec<(StaticMethod, Scored)> {
     let log = dir.path().join("sim.log");
     sim::write_carmen_robotlaser(&log, &scans, cfg_sim.seed).unwrap();
     let g = scene.geometry;
-    let (mx, my) = g.max_corner();
-    let eps = g.resolution * 1e-3;
-    let mut cfg = StaticConfig::new(&log);
-    cfg.resolution = g.resolution;
-    cfg.bounds = Some([g.origin_x + eps, g.origin_y + eps, mx - eps, my - eps]);
-    cfg.sensor.max_range_is_free = true;
+    let cfg = StaticConfig::on_grid(&log, &g);
     let run = run_static(&cfg, Backend::Cpu, &indicatif::ProgressBar::hidden()).unwrap();
     let truth: Vec<f32> = scene.occupied.iter().map(|&o| o as u8 as f32).collect();
     let inside: Vec<f32> = scene.inside.iter().map(|&o| o as u8 as f32).collect();
@@ -343,12 +338,7 @@ fn grf_does_not_depend_on_the_local_map_size_beyond_the_margin_error() {
     let log = dir.path().join("sim.log");
     sim::write_carmen_robotlaser(&log, &scans, cfg_sim.seed).unwrap();
     let g = scene.geometry;
-    let (mx, my) = g.max_corner();
-    let eps = g.resolution * 1e-3;
-    let mut cfg = StaticConfig::new(&log);
-    cfg.resolution = g.resolution;
-    cfg.bounds = Some([g.origin_x + eps, g.origin_y + eps, mx - eps, my - eps]);
-    cfg.sensor.max_range_is_free = true;
+    let cfg = StaticConfig::on_grid(&log, &g);
     let pb = indicatif::ProgressBar::hidden();
     let run = run_static(&cfg, Backend::Cpu, &pb).unwrap();
     let sigmoid = |x: f32| 1.0 / (1.0 + (-x).exp());

@@ -453,14 +453,7 @@ fn demo(a: DemoArgs) -> Result<()> {
     sim::write_truth(&a.out, &scene)?;
     let backend = resolve_backend(a.backend, a.quiet)?;
     let g = scene.geometry;
-    let (mx, my) = g.max_corner();
-    let mut cfg = StaticConfig::new(&log);
-    cfg.resolution = g.resolution;
-    // The grid of the truth, shrunk by a hair so float rounding cannot add a row or column.
-    let eps = g.resolution * 1e-3;
-    cfg.bounds = Some([g.origin_x + eps, g.origin_y + eps, mx - eps, my - eps]);
-    // A lidar-like simulation: a no-return beam saw free space up to z_max (ALGORITHMS.md A.3).
-    cfg.sensor.max_range_is_free = true;
+    let cfg = StaticConfig::on_grid(&log, &g);
     let pb = progress(a.quiet, "ogm");
     let run = run_static(&cfg, backend, &pb)?;
     pb.finish_and_clear();
@@ -603,12 +596,7 @@ fn demo_dynamic(dir: &Path, backend: Backend, quiet: bool) -> Result<()> {
     sim::write_carmen_robotlaser(&log, &scans, cfg.sim.seed)?;
     sim::write_dynamic_truth(dir, &scene, &cfg)?;
     let g = scene.base.geometry;
-    let (mx, my) = g.max_corner();
-    let eps = g.resolution * 1e-3;
-    let mut base = StaticConfig::new(&log);
-    base.resolution = g.resolution;
-    base.bounds = Some([g.origin_x + eps, g.origin_y + eps, mx - eps, my - eps]);
-    base.sensor.max_range_is_free = true;
+    let base = StaticConfig::on_grid(&log, &g);
     let dcfg = DynamicConfig {
         base,
         method: DynamicMethod::Hmm,
