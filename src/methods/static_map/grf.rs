@@ -421,8 +421,8 @@ fn prepare(counts: &Counts, ogm: &OgmParams, cfg: &GrfConfig) -> Result<Prepared
     })
 }
 
-/// The `grf_update` inputs of real local maps, for benchmarks: the first tile rows of `grf` on
-/// `counts` until `min_tiles` local maps with training points are collected.
+/// The `grf_update` inputs of real local maps, for benchmarks: `min_tiles` local maps with
+/// training points (fewer if the map has fewer), from the tile rows of `grf` on `counts`.
 pub struct LocalMaps {
     /// Kernel parameters (`n_tiles` set).
     pub params: GrfParams,
@@ -463,6 +463,9 @@ pub fn local_maps(
     for tr in (rows / 3..rows).chain(0..rows / 3) {
         let b = tile_row(&g, &data, (tile, cfg.refine), tr, margin, &mut rep);
         for t in b.tiles.iter().filter(|t| t.n_train > 0) {
+            if out.tiles.len() >= min_tiles {
+                break;
+            }
             let base = out.points.len() as u32;
             let range = t.point0 as usize..(t.point0 + t.n_points) as usize;
             out.points.extend_from_slice(&b.points[range.clone()]);
