@@ -4,7 +4,7 @@
 //! one workgroup per local map). Throughput is in observations conditioned on (each one a rank-1
 //! update of the local map); `fieldmap bench --grf` prints the element updates and flops.
 
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use criterion::{BenchmarkId, Criterion, Throughput};
 use fieldmap::evidence::{Backend, BackendChoice, Counts};
@@ -29,16 +29,7 @@ fn grf_update(c: &mut Criterion) {
         .counts;
     let tiles = if crate::smoke() { 3 } else { 32 };
     let mut group = c.benchmark_group("kernels/grf_update");
-    group.sample_size(10);
-    if crate::smoke() {
-        group
-            .warm_up_time(Duration::from_millis(10))
-            .measurement_time(Duration::from_millis(50));
-    } else {
-        group
-            .warm_up_time(Duration::from_secs(1))
-            .measurement_time(Duration::from_secs(10));
-    }
+    crate::configure(&mut group);
     for refine in [1u32, 5] {
         let grf_cfg = GrfConfig {
             refine,

@@ -4,12 +4,12 @@
 //! observations; `fieldmap bench --hmm` prints cell-steps/s and bytes moved as well. The GPU numbers
 //! include uploading the codes and reading the cells back (one iteration per call).
 
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use criterion::{BenchmarkId, Criterion, Throughput};
 use fieldmap::evidence::{Backend, BackendChoice};
 use fieldmap::gpu::hmm::hmm_em_gpu;
-use kernels_ref::types::{HmmCell, HmmParams, hmm_code};
+use kernels_ref::types::{HmmCell, HmmParams};
 
 criterion::criterion_group!(benches, hmm_em);
 
@@ -25,16 +25,7 @@ fn hmm_em(c: &mut Criterion) {
         (100_000, 1000)
     };
     let (codes, observations) = fieldmap::bench::random_sequences(cells, steps, 5);
-    let p = HmmParams {
-        n_cells: cells,
-        n_steps: steps,
-        words_per_step: cells.div_ceil(hmm_code::PER_WORD),
-        slot: 0,
-        p_free: 0.9,
-        p_occ: 0.9,
-        tol_ll: 0.0,
-        tol_param: 0.0,
-    };
+    let p = HmmParams::new(cells, steps, 0.9, 0.9, 0.0, 0.0);
     let init = vec![
         HmmCell {
             a: 0.1,
@@ -45,16 +36,7 @@ fn hmm_em(c: &mut Criterion) {
         cells as usize
     ];
     let mut group = c.benchmark_group("kernels/hmm_em");
-    group.sample_size(10);
-    if crate::smoke() {
-        group
-            .warm_up_time(Duration::from_millis(10))
-            .measurement_time(Duration::from_millis(50));
-    } else {
-        group
-            .warm_up_time(Duration::from_secs(1))
-            .measurement_time(Duration::from_secs(10));
-    }
+    crate::configure(&mut group);
     group.throughput(Throughput::Elements(observations));
     let id = format!("{cells}x{steps}");
     group.bench_function(BenchmarkId::new(&id, "cpu"), |b| {

@@ -8,7 +8,7 @@
 //! The GPU numbers come from `solve_gpu` with a fixed pass budget, so they include uploading the
 //! system, one convergence check and the read-back of `x` — what one solve call costs beyond its passes.
 
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use criterion::{BenchmarkId, Criterion, Throughput};
 use fieldmap::evidence::{Backend, BackendChoice};
@@ -33,16 +33,7 @@ fn mrf(c: &mut Criterion) {
             ("mrf_mg", SolverKind::Mg),
         ] {
             let mut group = c.benchmark_group(format!("kernels/{name}"));
-            group.sample_size(10);
-            if crate::smoke() {
-                group
-                    .warm_up_time(Duration::from_millis(10))
-                    .measurement_time(Duration::from_millis(50));
-            } else {
-                group
-                    .warm_up_time(Duration::from_secs(1))
-                    .measurement_time(Duration::from_secs(10));
-            }
+            crate::configure(&mut group);
             group.throughput(Throughput::Elements(cells * passes as u64));
             // tol 0: never converges, so exactly `passes` passes run.
             let opts = SolveOptions {

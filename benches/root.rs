@@ -19,3 +19,21 @@ criterion::criterion_main!(
 pub(crate) fn smoke() -> bool {
     std::env::var_os("FIELDMAP_BENCH_SMOKE").is_some_and(|v| v != "0")
 }
+
+/// Sample size and times of every kernel group: 10 samples of 10 s (1 s warm-up), or next to
+/// nothing in a smoke run.
+pub(crate) fn configure(
+    group: &mut criterion::BenchmarkGroup<'_, criterion::measurement::WallTime>,
+) {
+    use std::time::Duration;
+    group.sample_size(10);
+    if smoke() {
+        group
+            .warm_up_time(Duration::from_millis(10))
+            .measurement_time(Duration::from_millis(50));
+    } else {
+        group
+            .warm_up_time(Duration::from_secs(1))
+            .measurement_time(Duration::from_secs(10));
+    }
+}

@@ -519,20 +519,10 @@ pub fn random_sequences(cells: u32, steps: u32, seed: u64) -> (Vec<u32>, u64) {
 /// iteration moves (every step's 2-bit codes plus the 32-byte cell state read and written) against
 /// the copy bandwidth.
 pub fn run_hmm(cells: u32, steps: u32, gpu_iters: u32) -> Result<()> {
-    use kernels_ref::types::{HmmCell, HmmParams, hmm_code};
+    use kernels_ref::types::{HmmCell, HmmParams};
     let clock = Instant::now();
     let (codes, observations) = random_sequences(cells, steps, 5);
-    let wps = cells.div_ceil(hmm_code::PER_WORD);
-    let p = HmmParams {
-        n_cells: cells,
-        n_steps: steps,
-        words_per_step: wps,
-        slot: 0,
-        p_free: 0.9,
-        p_occ: 0.9,
-        tol_ll: 0.0,
-        tol_param: 0.0,
-    };
+    let p = HmmParams::new(cells, steps, 0.9, 0.9, 0.0, 0.0);
     let init = || {
         vec![
             HmmCell {

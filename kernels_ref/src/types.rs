@@ -190,6 +190,29 @@ pub struct HmmParams {
     pub tol_param: f32,
 }
 
+impl HmmParams {
+    /// Parameters for `n_cells` cells × `n_steps` steps (words per step derived; slot 0).
+    pub fn new(
+        n_cells: u32,
+        n_steps: u32,
+        p_free: f32,
+        p_occ: f32,
+        tol_ll: f32,
+        tol_param: f32,
+    ) -> Self {
+        HmmParams {
+            n_cells,
+            n_steps,
+            words_per_step: n_cells.div_ceil(hmm_code::PER_WORD),
+            slot: 0,
+            p_free,
+            p_occ,
+            tol_ll,
+            tol_param,
+        }
+    }
+}
+
 /// One cell's HMM state across EM iterations. Keep in sync with `struct HmmCell` in
 /// `shaders/shared/hmm.wgsl` (32 bytes).
 #[repr(C)]

@@ -294,13 +294,18 @@ pub fn write_panel_png(
             }
         }
     }
+    write_rgb(path, out_w, out_h, &img)
+}
+
+/// Write a whole RGB image (`3·w·h` bytes, top row first) as a PNG, atomically.
+fn write_rgb(path: &Path, w: usize, h: usize, img: &[u8]) -> Result<()> {
     write_atomic(path, |file| {
-        let mut encoder = ::png::Encoder::new(&mut *file, out_w as u32, out_h as u32);
+        let mut encoder = ::png::Encoder::new(&mut *file, w as u32, h as u32);
         encoder.set_color(::png::ColorType::Rgb);
         encoder.set_depth(::png::BitDepth::Eight);
         let mut writer = encoder.write_header().map_err(|e| png_error(path, e))?;
         writer
-            .write_image_data(&img)
+            .write_image_data(img)
             .map_err(|e| png_error(path, e))?;
         writer.finish().map_err(|e| png_error(path, e))
     })
@@ -411,16 +416,7 @@ pub fn write_class_png(
             }
         }
     }
-    write_atomic(path, |file| {
-        let mut encoder = ::png::Encoder::new(&mut *file, out_w as u32, out_h as u32);
-        encoder.set_color(::png::ColorType::Rgb);
-        encoder.set_depth(::png::BitDepth::Eight);
-        let mut writer = encoder.write_header().map_err(|e| png_error(path, e))?;
-        writer
-            .write_image_data(&img)
-            .map_err(|e| png_error(path, e))?;
-        writer.finish().map_err(|e| png_error(path, e))
-    })
+    write_rgb(path, out_w, out_h, &img)
 }
 
 #[cfg(test)]

@@ -48,8 +48,7 @@ use std::path::Path;
 use kernels_ref::rng::SplitMix64;
 
 use super::{
-    MAX_READINGS, SCAN_PERIOD, SimConfig, StaticScene, millimetres, ray_cast, sample_range,
-    static_scene, static_trajectory, write_truth,
+    MAX_READINGS, SCAN_PERIOD, SimConfig, StaticScene, static_scene, static_trajectory, write_truth,
 };
 use crate::error::{Error, Location, Result};
 use crate::grid::{GridGeometry, LayerSet};
@@ -349,8 +348,6 @@ pub fn simulate_dynamic(cfg: &DynamicConfig) -> Result<(DynamicScene, Vec<Scan>)
         objects,
         states,
     };
-    let (angle_start, angle_step) = sim.beam_angles();
-    let z_max32 = sim.z_max as f32;
     let mut rng = SplitMix64::new(sim.seed);
     let mut scans = Vec::with_capacity(poses.len());
     let mut occupied = Vec::new();
@@ -363,28 +360,7 @@ pub fn simulate_dynamic(cfg: &DynamicConfig) -> Result<(DynamicScene, Vec<Scan>)
                 ))
             })?;
         }
-        let mut scan = Scan {
-            source_line: j as u64 + 1,
-            timestamp: ((j as f64 * SCAN_PERIOD) * 1e6).round() / 1e6,
-            sensor_pose: pose,
-            pose_cov: None,
-            angle_start,
-            angle_step,
-            sensor_max: Some(z_max32),
-            ranges: Vec::with_capacity(sim.beams),
-        };
-        for i in 0..sim.beams {
-            let z_star = ray_cast(
-                &scene.base.geometry,
-                &occupied,
-                pose.x,
-                pose.y,
-                scan.beam_angle(i),
-                sim.z_max,
-            );
-            scan.ranges
-                .push(millimetres(sample_range(&mut rng, sim, z_star), z_max32));
-        }
+        let scan = super::scan_at(sim, &mut rng, j, pose, &scene.base.geometry, &occupied);
         scans.push(scan);
     }
     Ok((scene, scans))
@@ -637,7 +613,7 @@ pub fn read_dynamic_truth(dir: &Path) -> Result<LayerSet> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::MIN_CLEARANCE;
+    use crate::sim::{MIN_CLEARANCE, millimetres, ray_cast};
 
     /// A small, quick configuration: `laps` laps of 5 beams.
     fn small(laps: usize, seed: u64) -> DynamicConfig {

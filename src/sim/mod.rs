@@ -253,6 +253,44 @@ fn millimetres(z: f64, z_max: f32) -> f32 {
     ((mm as f32) / 1000.0).min(z_max)
 }
 
+/// Scan number `j` (0-based) of a simulation, taken at `pose` against `occupied`: readings drawn
+/// from the A.2 mixture around the exact ray-cast range, timestamp `j·SCAN_PERIOD`, source line
+/// `j + 1` (shared by the static and dynamic simulators).
+pub(crate) fn scan_at(
+    cfg: &SimConfig,
+    rng: &mut SplitMix64,
+    j: usize,
+    pose: crate::scan::Pose2,
+    geometry: &crate::grid::GridGeometry,
+    occupied: &[bool],
+) -> Scan {
+    let (angle_start, angle_step) = cfg.beam_angles();
+    let z_max32 = cfg.z_max as f32;
+    let mut scan = Scan {
+        source_line: j as u64 + 1,
+        timestamp: ((j as f64 * SCAN_PERIOD) * 1e6).round() / 1e6,
+        sensor_pose: pose,
+        pose_cov: None,
+        angle_start,
+        angle_step,
+        sensor_max: Some(z_max32),
+        ranges: Vec::with_capacity(cfg.beams),
+    };
+    for i in 0..cfg.beams {
+        let z_star = ray_cast(
+            geometry,
+            occupied,
+            pose.x,
+            pose.y,
+            scan.beam_angle(i),
+            cfg.z_max,
+        );
+        scan.ranges
+            .push(millimetres(sample_range(rng, cfg, z_star), z_max32));
+    }
+    scan
+}
+
 /// Simulate the static scene: the truth and one scan per trajectory pose (see the module docs).
 ///
 /// Scans have `angle_start = −fov/2`, `angle_step = fov/(beams − 1)` (one beam: straight ahead),
@@ -266,35 +304,12 @@ pub fn simulate_static(cfg: &SimConfig) -> Result<(StaticScene, Vec<Scan>)> {
     let scene = static_scene();
     let max_poses = MAX_READINGS / cfg.beams as u64;
     let poses = static_trajectory(cfg.pose_step, cfg.laps, max_poses)?;
-    let (angle_start, angle_step) = cfg.beam_angles();
-    let z_max32 = cfg.z_max as f32;
     let mut rng = SplitMix64::new(cfg.seed);
-    let mut scans = Vec::with_capacity(poses.len());
-    for (j, pose) in poses.into_iter().enumerate() {
-        let mut scan = Scan {
-            source_line: j as u64 + 1,
-            timestamp: ((j as f64 * SCAN_PERIOD) * 1e6).round() / 1e6,
-            sensor_pose: pose,
-            pose_cov: None,
-            angle_start,
-            angle_step,
-            sensor_max: Some(z_max32),
-            ranges: Vec::with_capacity(cfg.beams),
-        };
-        for i in 0..cfg.beams {
-            let z_star = ray_cast(
-                &scene.geometry,
-                &scene.occupied,
-                pose.x,
-                pose.y,
-                scan.beam_angle(i),
-                cfg.z_max,
-            );
-            scan.ranges
-                .push(millimetres(sample_range(&mut rng, cfg, z_star), z_max32));
-        }
-        scans.push(scan);
-    }
+    let scans = poses
+        .into_iter()
+        .enumerate()
+        .map(|(j, pose)| scan_at(cfg, &mut rng, j, pose, &scene.geometry, &scene.occupied))
+        .collect();
     Ok((scene, scans))
 }
 

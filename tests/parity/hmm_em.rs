@@ -86,18 +86,9 @@ fn compare(cpu: &[HmmCell], gpu: &[HmmCell], what: &str) {
 fn hmm_em_matches_reference_after_the_same_iterations() {
     let gpu = crate::common::gpu();
     for (cells, steps, seed) in [(1037u32, 157u32, 1u64), (70, 1000, 2), (5, 3, 3)] {
-        let (codes, wps) = random_sequences(cells, steps, seed);
+        let (codes, _) = random_sequences(cells, steps, seed);
         // Tolerances 0: no cell converges, so both run exactly 10 iterations.
-        let p = HmmParams {
-            n_cells: cells,
-            n_steps: steps,
-            words_per_step: wps,
-            slot: 0,
-            p_free: 0.9,
-            p_occ: 0.9,
-            tol_ll: 0.0,
-            tol_param: 0.0,
-        };
+        let p = HmmParams::new(cells, steps, 0.9, 0.9, 0.0, 0.0);
         let mut cpu = initial(cells);
         for _ in 0..10 {
             kernels_ref::hmm_em(&p, &codes, &mut cpu);
@@ -117,17 +108,8 @@ fn hmm_em_matches_reference_after_the_same_iterations() {
 fn hmm_em_converges_on_both_backends_to_the_same_estimates() {
     let gpu = crate::common::gpu();
     let (cells, steps) = (777u32, 300u32);
-    let (codes, wps) = random_sequences(cells, steps, 9);
-    let p = HmmParams {
-        n_cells: cells,
-        n_steps: steps,
-        words_per_step: wps,
-        slot: 0,
-        p_free: 0.9,
-        p_occ: 0.9,
-        tol_ll: 1e-6,
-        tol_param: 1e-5,
-    };
+    let (codes, _) = random_sequences(cells, steps, 9);
+    let p = HmmParams::new(cells, steps, 0.9, 0.9, 1e-6, 1e-5);
     let mut cpu = initial(cells);
     let mut iters = 0;
     while iters < 1000 && kernels_ref::hmm_em(&p, &codes, &mut cpu) > 0 {
