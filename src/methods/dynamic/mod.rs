@@ -44,7 +44,8 @@ pub struct DynamicConfig {
 
 /// What a dynamic run produced.
 pub struct DynamicRun {
-    /// The sequences (kept for experiments and tests).
+    /// The sequences (kept for experiments and tests) — of the last band when the cells were
+    /// processed in bands; their per-step statistics are the log's either way.
     pub sequences: Sequences,
     /// Layers of the output.
     pub layers: LayerSet,
@@ -72,24 +73,8 @@ pub fn run_dynamic(
     let budget_cells = (cfg.codes_budget_bytes.unwrap_or(CODES_BUDGET_BYTES) * 4 / steps.max(1))
         .max(geometry.width as u64);
     let bands = crate::grid::row_bands(&geometry, budget_cells);
-    if bands.len() == 1 {
-        let sequences = sequence::build_sequences_window(
-            &cfg.base, cfg.step, backend, progress, &survey, geometry, bands[0],
-        )?;
-        let sequences_s = t.elapsed().as_secs_f64();
-        progress.reset();
-        let (cells, em) = hmm::run_em(&sequences, &cfg.hmm, backend, progress)?;
-        let layers = hmm::layers(&sequences, &cells, &cfg.hmm);
-        return Ok(DynamicRun {
-            sequences,
-            layers,
-            em,
-            sequences_s,
-            bands: 1,
-        });
-    }
     let mut layers: Option<LayerSet> = None;
-    let (mut em, mut sequences_s) = (EmReport::default(), 0.0);
+    let (mut em, mut sequences_s) = (EmReport::default(), t.elapsed().as_secs_f64());
     let mut last = None;
     for band in &bands {
         let t = Instant::now();
@@ -114,12 +99,8 @@ pub fn run_dynamic(
         em.merge(&e);
         last = Some(seqs);
     }
-    let mut sequences = last.expect("at least one band");
-    // The report's per-step statistics are the log's (the same in every band); the observed
-    // counts are in the `observations` layer.
-    sequences.geometry = geometry;
     Ok(DynamicRun {
-        sequences,
+        sequences: last.expect("at least one band"),
         layers: layers.expect("at least one band"),
         em,
         sequences_s,
