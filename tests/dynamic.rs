@@ -34,6 +34,7 @@ fn dynamic_run_budget(backend: Backend, codes_budget_bytes: Option<u64>) -> Run 
         step: Step::Scans(sim::scans_per_lap(&cfg)),
         hmm: HmmConfig::default(),
         codes_budget_bytes,
+        mrf: Default::default(),
     };
     let run = run_dynamic(&dcfg, backend, &indicatif::ProgressBar::hidden()).unwrap();
     let truth = sim::dynamic_truth(&scene);
@@ -254,5 +255,89 @@ fn hmm_on_the_gpu_matches_the_cpu_on_the_dynamic_scene() {
     assert!(
         far * 100 <= a.len(),
         "{far} cells' p01 differ by more than 0.01"
+    );
+}
+
+/// `hmm-mrf` against `hmm` on the simulated dynamic scene: on sparsely observed cells (1–19 of 100
+/// steps) the prior's pooling must lower the parameter error; unobserved cells get predictions.
+#[test]
+fn hmm_mrf_lowers_the_error_of_sparsely_observed_cells() {
+    let (hmm, scene, truth) = dynamic_run(Backend::Cpu);
+    let mrf = {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = sim::DynamicConfig::default();
+        let (_, scans) = sim::simulate_dynamic(&cfg).unwrap();
+        let log = dir.path().join("sim.log");
+        sim::write_carmen_robotlaser(&log, &scans, cfg.sim.seed).unwrap();
+        let dcfg = DynamicConfig {
+            base: StaticConfig::on_grid(&log, &scene.base.geometry),
+            method: DynamicMethod::HmmMrf,
+            step: Step::Scans(sim::scans_per_lap(&cfg)),
+            hmm: HmmConfig::default(),
+            codes_budget_bytes: None,
+            mrf: Default::default(),
+        };
+        run_dynamic(&dcfg, Backend::Cpu, &indicatif::ProgressBar::hidden()).unwrap()
+    };
+    let posterior = &mrf.mrf[0].log_posterior;
+    eprintln!(
+        "hmm-mrf: {} EM iterations, log posterior {:?}",
+        posterior.len(),
+        &posterior[..posterior.len().min(5)]
+    );
+    assert!(
+        posterior
+            .windows(2)
+            .all(|w| w[1] >= w[0] - 1e-9 * w[0].abs()),
+        "the log posterior must not decrease: {posterior:?}"
+    );
+    let t = truth_layers(&truth, &scene);
+    let score = |layers: &fieldmap::grid::LayerSet, lo, hi| {
+        eval::eval_dynamic_between(layers, &t, lo, hi).unwrap()
+    };
+    for (name, lo, hi) in [
+        ("sparse (1–19 steps)", 1, 20),
+        ("well observed (≥ 20)", 20, u32::MAX),
+        ("unobserved", 0, 1),
+    ] {
+        let (a, b) = (score(&hmm.layers, lo, hi), score(&mrf.layers, lo, hi));
+        eprintln!(
+            "{name}: hmm cells {} p01 free {:?} p10 occ {:?} dyn {:?}/{:?} acc {:.3}; hmm-mrf cells {} p01 free {:?} p10 occ {:?} dyn {:?}/{:?} acc {:.3}",
+            a.well_observed,
+            a.mae_p01_static_free,
+            a.mae_p10_static_occupied,
+            a.mae_p01_dynamic,
+            a.mae_p10_dynamic,
+            a.accuracy,
+            b.well_observed,
+            b.mae_p01_static_free,
+            b.mae_p10_static_occupied,
+            b.mae_p01_dynamic,
+            b.mae_p10_dynamic,
+            b.accuracy
+        );
+    }
+    let (a, b) = (score(&hmm.layers, 1, 20), score(&mrf.layers, 1, 20));
+    let mean = |m: &fieldmap::eval::DynamicMetrics| {
+        [m.mae_p01_static_free, m.mae_p10_static_occupied]
+            .iter()
+            .flatten()
+            .sum::<f64>()
+    };
+    assert!(
+        mean(&b) < mean(&a),
+        "sparse cells: hmm-mrf {} vs hmm {}",
+        mean(&b),
+        mean(&a)
+    );
+    let unobserved = score(&mrf.layers, 0, 1);
+    assert!(
+        unobserved.well_observed > 0,
+        "unobserved cells get predictions"
+    );
+    assert!(
+        unobserved.accuracy > 0.8,
+        "predicted classes of unobserved cells: {}",
+        unobserved.accuracy
     );
 }

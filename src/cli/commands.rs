@@ -170,6 +170,10 @@ fn map_dynamic(a: MapDynamicArgs) -> Result<()> {
             ..HmmConfig::default()
         },
         codes_budget_bytes: a.codes_budget_mib.map(|m| m << 20),
+        mrf: crate::methods::dynamic::hmm_mrf::HmmMrfConfig {
+            beta: a.prior_beta,
+            ..Default::default()
+        },
     };
     let backend = resolve_backend(a.evidence.backend, a.evidence.quiet)?;
     let pb = progress(a.evidence.quiet, "dynamic map");
@@ -603,6 +607,7 @@ fn demo_dynamic(dir: &Path, backend: Backend, quiet: bool) -> Result<()> {
         step: Step::Scans(sim::scans_per_lap(&cfg)),
         hmm: hmm::HmmConfig::default(),
         codes_budget_bytes: None,
+        mrf: Default::default(),
     };
     let pb = progress(quiet, "hmm");
     let t = Instant::now();

@@ -264,6 +264,9 @@ pub struct MapDynamicArgs {
     /// runs are processed in bands of rows, one pass over the log each.
     #[arg(long)]
     pub codes_budget_mib: Option<u64>,
+    /// hmm-mrf: coupling β of the MRF prior over the log-odds transition maps.
+    #[arg(long, default_value_t = 1.0)]
+    pub prior_beta: f64,
     /// Evidence flags (grid, sensor, backend; the static methods' parameters are unused).
     #[command(flatten)]
     pub evidence: EvidenceArgs,

@@ -45,6 +45,18 @@ pub fn eval_dynamic(
     truth: &LayerSet,
     min_observations: u32,
 ) -> Result<DynamicMetrics> {
+    eval_dynamic_between(map, truth, min_observations, u32::MAX)
+}
+
+/// [`eval_dynamic`] over the cells observed in `min_observations ≤ n < max_observations` steps (the
+/// "sparsely observed" cells of Table 5.5 with a small `max_observations`); parameters count
+/// wherever the map has them (the spatial priors predict unobserved cells too: `min = 0`).
+pub fn eval_dynamic_between(
+    map: &LayerSet,
+    truth: &LayerSet,
+    min_observations: u32,
+    max_observations: u32,
+) -> Result<DynamicMetrics> {
     if map.geometry != truth.geometry {
         return Err(Error::Param(format!(
             "the map's grid {:?} is not the truth's {:?}",
@@ -90,10 +102,10 @@ pub fn eval_dynamic(
         }
         if obs[i] <= 0.0 {
             m.unobserved += 1;
-            continue;
         }
-        if obs[i] < min_observations as f32 || p01[i].is_nan() {
-            m.sparsely_observed += 1;
+        if obs[i] < min_observations as f32 || obs[i] >= max_observations as f32 || p01[i].is_nan()
+        {
+            m.sparsely_observed += (obs[i] > 0.0) as u64;
             continue;
         }
         m.confusion[t][e] += 1;

@@ -288,10 +288,12 @@ pub fn classify(a: f64, b: f64, d_th: f64) -> u8 {
 }
 
 /// The output layers (DESIGN.md names): `p01`, `p10`, `occupancy`, `expected_duration`, `class`,
-/// `observations` (NaN parameters where unobserved).
-pub fn layers(seqs: &Sequences, cells: &[HmmCell], cfg: &HmmConfig) -> LayerSet {
+/// `observations`. Without `predicted`, parameters are NaN and the class "unobserved" where a cell
+/// was never observed; with it (the spatial priors predict every cell) every cell has values and a
+/// `predicted` layer marks (1) the cells that were never observed.
+pub fn layers(seqs: &Sequences, cells: &[HmmCell], cfg: &HmmConfig, predicted: bool) -> LayerSet {
     let d_th = cfg.duration_threshold(seqs.n_steps);
-    let est = |c: &HmmCell| c.flags & hmm_flag::UNOBSERVED == 0;
+    let est = |c: &HmmCell| predicted || c.flags & hmm_flag::UNOBSERVED == 0;
     let map = |f: &dyn Fn(f64, f64) -> f64| -> Vec<f32> {
         cells
             .iter()
@@ -326,5 +328,14 @@ pub fn layers(seqs: &Sequences, cells: &[HmmCell], cfg: &HmmConfig) -> LayerSet 
         "observations",
         seqs.observed.iter().map(|&n| n as f32).collect(),
     );
+    if predicted {
+        set.push(
+            "predicted",
+            seqs.observed
+                .iter()
+                .map(|&n| (n == 0) as u8 as f32)
+                .collect(),
+        );
+    }
     set
 }

@@ -3,6 +3,7 @@
 //! layers of DESIGN.md with previews and a report.
 
 pub mod hmm;
+pub mod hmm_mrf;
 pub mod sequence;
 
 use std::path::Path;
@@ -24,6 +25,9 @@ use sequence::{Sequences, Step};
 pub enum DynamicMethod {
     /// A 2-state HMM per cell fitted by Baum–Welch EM (§F, Algorithm 4).
     Hmm,
+    /// The HMMs with a Gaussian MRF prior over the log-odds transition maps, MAP-EM over all cells
+    /// jointly (§G, Algorithm 5; CPU only so far): predicts the dynamics of unobserved cells.
+    HmmMrf,
 }
 
 /// A dynamic run's configuration: the grid, log and sensor as for static maps, plus the time step
@@ -40,6 +44,8 @@ pub struct DynamicConfig {
     pub hmm: HmmConfig,
     /// Codes held in memory at once (`None`: [`CODES_BUDGET_BYTES`]); past it, bands of rows.
     pub codes_budget_bytes: Option<u64>,
+    /// The MRF prior of `hmm-mrf`.
+    pub mrf: hmm_mrf::HmmMrfConfig,
 }
 
 /// What a dynamic run produced.
@@ -55,6 +61,8 @@ pub struct DynamicRun {
     pub sequences_s: f64,
     /// Bands of rows the cells were processed in (1: all at once).
     pub bands: usize,
+    /// `hmm-mrf`: MAP-EM's report per band.
+    pub mrf: Vec<hmm_mrf::HmmMrfReport>,
 }
 
 /// Build the sequences of `cfg` and fit the method.
@@ -73,8 +81,16 @@ pub fn run_dynamic(
     let budget_cells = (cfg.codes_budget_bytes.unwrap_or(CODES_BUDGET_BYTES) * 4 / steps.max(1))
         .max(geometry.width as u64);
     let bands = crate::grid::row_bands(&geometry, budget_cells);
+    if bands.len() > 1 && cfg.method == DynamicMethod::HmmMrf {
+        return Err(Error::Param(format!(
+            "hmm-mrf couples every cell and cannot run in bands of rows: its {} × {steps} codes \
+             need more than --codes-budget-mib allows",
+            geometry.len()
+        )));
+    }
     let mut layers: Option<LayerSet> = None;
     let (mut em, mut sequences_s) = (EmReport::default(), t.elapsed().as_secs_f64());
+    let mut mrf_reports = Vec::new();
     let mut last = None;
     for band in &bands {
         let t = Instant::now();
@@ -83,8 +99,29 @@ pub fn run_dynamic(
         )?;
         sequences_s += t.elapsed().as_secs_f64();
         progress.reset();
-        let (cells, e) = hmm::run_em(&seqs, &cfg.hmm, backend, progress)?;
-        let part = hmm::layers(&seqs, &cells, &cfg.hmm);
+        let (part, e) = match cfg.method {
+            DynamicMethod::Hmm => {
+                let (cells, e) = hmm::run_em(&seqs, &cfg.hmm, backend, progress)?;
+                (hmm::layers(&seqs, &cells, &cfg.hmm, false), e)
+            }
+            DynamicMethod::HmmMrf => {
+                let (cells, r) = hmm_mrf::run_hmm_mrf(&seqs, &cfg.hmm, &cfg.mrf)?;
+                let e = EmReport {
+                    cells_estimated: cells.iter().filter(|c| c.n_obs > 0).count() as u64,
+                    iterations_max: r.iterations,
+                    iterations_mean: r.iterations as f64,
+                    loglik_total: cells.iter().map(|c| c.loglik as f64).sum(),
+                    observations: seqs.observed.iter().map(|&n| n as u64).sum(),
+                    cell_steps: seqs.geometry.len() as u64 * seqs.n_steps as u64,
+                    em_s: r.seconds,
+                    emission: [cfg.hmm.p_free, cfg.hmm.p_occ],
+                    emission_rounds: 1,
+                    ..EmReport::default()
+                };
+                mrf_reports.push(r);
+                (hmm::layers(&seqs, &cells, &cfg.hmm, true), e)
+            }
+        };
         let whole = layers.get_or_insert_with(|| {
             let mut set = LayerSet::new(geometry);
             for l in &part.layers {
@@ -105,6 +142,7 @@ pub fn run_dynamic(
         em,
         sequences_s,
         bands: bands.len(),
+        mrf: mrf_reports,
     })
 }
 
@@ -211,6 +249,7 @@ pub fn write_dynamic_outputs(
         "duration_threshold_steps": cfg.hmm.duration_threshold(run.sequences.n_steps),
         "classes": hmm::class::NAMES.iter().zip(counts).map(|(n, c)| (n.to_string(), c)).collect::<std::collections::BTreeMap<_, _>>(),
         "em": run.em,
+        "hmm_mrf": run.mrf,
         "backend": { "used": backend.name(), "device": backend.device_name() },
         "timings_s": { "sequences": run.sequences_s, "em": run.em.em_s, "write": write_s },
         "extra": extra,
