@@ -49,6 +49,21 @@ impl std::str::FromStr for Step {
     }
 }
 
+impl Step {
+    /// The step of scan number `index` (0-based) with `timestamp`; `t0` is the first scan's
+    /// timestamp, set by the first call. `None` for a timestamp before `t0` or not finite.
+    pub fn index_of(&self, index: u64, timestamp: f64, t0: &mut Option<f64>) -> Option<u64> {
+        match *self {
+            Step::Scans(n) => Some(index / n),
+            Step::Seconds(dt) => {
+                let t0 = *t0.get_or_insert(timestamp);
+                let s = ((timestamp - t0) / dt).floor();
+                (s.is_finite() && s >= 0.0).then_some(s as u64)
+            }
+        }
+    }
+}
+
 /// Observation sequences of every cell.
 #[derive(Debug, Clone)]
 pub struct Sequences {
@@ -188,19 +203,12 @@ pub fn build_sequences_window(
     };
     for scan in reader.by_ref() {
         let scan = scan?;
-        let s = match step {
-            Step::Scans(n) => index / n,
-            Step::Seconds(dt) => {
-                let t0 = *t0.get_or_insert(scan.timestamp);
-                let s = ((scan.timestamp - t0) / dt).floor();
-                if !(s.is_finite() && s >= 0.0) {
-                    seqs.scans_out_of_order += 1;
-                    current.unwrap_or(0)
-                } else {
-                    s as u64
-                }
-            }
-        };
+        let s = step
+            .index_of(index, scan.timestamp, &mut t0)
+            .unwrap_or_else(|| {
+                seqs.scans_out_of_order += 1;
+                current.unwrap_or(0)
+            });
         index += 1;
         progress.inc(1);
         let s = match current {
@@ -269,18 +277,9 @@ pub fn count_steps(cfg: &StaticConfig, step: Step) -> Result<u64> {
     let (mut t0, mut last, mut index) = (None::<f64>, 0u64, 0u64);
     for scan in reader.by_ref() {
         let scan = scan?;
-        let s = match step {
-            Step::Scans(n) => index / n,
-            Step::Seconds(dt) => {
-                let t0 = *t0.get_or_insert(scan.timestamp);
-                let s = ((scan.timestamp - t0) / dt).floor();
-                if s.is_finite() && s >= 0.0 {
-                    s as u64
-                } else {
-                    last
-                }
-            }
-        };
+        let s = step
+            .index_of(index, scan.timestamp, &mut t0)
+            .unwrap_or(last);
         last = last.max(s);
         index += 1;
     }
