@@ -26,15 +26,7 @@ fn hmm_em(c: &mut Criterion) {
     };
     let (codes, observations) = fieldmap::bench::random_sequences(cells, steps, 5);
     let p = HmmParams::new(cells, steps, 0.9, 0.9, 0.0, 0.0);
-    let init = vec![
-        HmmCell {
-            a: 0.1,
-            b: 0.1,
-            rho1: 0.5,
-            ..HmmCell::default()
-        };
-        cells as usize
-    ];
+    let init = vec![HmmCell::start(0.1, 0.1); cells as usize];
     let mut group = c.benchmark_group("kernels/hmm_em");
     crate::configure(&mut group);
     group.throughput(Throughput::Elements(observations));

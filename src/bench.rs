@@ -523,17 +523,7 @@ pub fn run_hmm(cells: u32, steps: u32, gpu_iters: u32) -> Result<()> {
     let clock = Instant::now();
     let (codes, observations) = random_sequences(cells, steps, 5);
     let p = HmmParams::new(cells, steps, 0.9, 0.9, 0.0, 0.0);
-    let init = || {
-        vec![
-            HmmCell {
-                a: 0.1,
-                b: 0.1,
-                rho1: 0.5,
-                ..HmmCell::default()
-            };
-            cells as usize
-        ]
-    };
+    let init = || vec![HmmCell::start(0.1, 0.1); cells as usize];
     let bw = copy_bandwidth();
     let cell_steps = cells as f64 * steps as f64;
     let bytes = 4.0 * codes.len() as f64 + 64.0 * cells as f64;

@@ -17,10 +17,18 @@ type Run = (
 );
 
 fn dynamic_run(backend: Backend) -> Run {
-    dynamic_run_budget(backend, None)
+    dynamic_run_with(backend, DynamicMethod::Hmm, None)
 }
 
 fn dynamic_run_budget(backend: Backend, codes_budget_bytes: Option<u64>) -> Run {
+    dynamic_run_with(backend, DynamicMethod::Hmm, codes_budget_bytes)
+}
+
+fn dynamic_run_with(
+    backend: Backend,
+    method: DynamicMethod,
+    codes_budget_bytes: Option<u64>,
+) -> Run {
     let dir = tempfile::tempdir().unwrap();
     let cfg = sim::DynamicConfig::default();
     let (scene, scans) = sim::simulate_dynamic(&cfg).unwrap();
@@ -30,7 +38,7 @@ fn dynamic_run_budget(backend: Backend, codes_budget_bytes: Option<u64>) -> Run 
     let base = StaticConfig::on_grid(&log, &g);
     let dcfg = DynamicConfig {
         base,
-        method: DynamicMethod::Hmm,
+        method,
         step: Step::Scans(sim::scans_per_lap(&cfg)),
         hmm: HmmConfig::default(),
         codes_budget_bytes,
@@ -263,22 +271,7 @@ fn hmm_on_the_gpu_matches_the_cpu_on_the_dynamic_scene() {
 #[test]
 fn hmm_mrf_lowers_the_error_of_sparsely_observed_cells() {
     let (hmm, scene, truth) = dynamic_run(Backend::Cpu);
-    let mrf = {
-        let dir = tempfile::tempdir().unwrap();
-        let cfg = sim::DynamicConfig::default();
-        let (_, scans) = sim::simulate_dynamic(&cfg).unwrap();
-        let log = dir.path().join("sim.log");
-        sim::write_carmen_robotlaser(&log, &scans, cfg.sim.seed).unwrap();
-        let dcfg = DynamicConfig {
-            base: StaticConfig::on_grid(&log, &scene.base.geometry),
-            method: DynamicMethod::HmmMrf,
-            step: Step::Scans(sim::scans_per_lap(&cfg)),
-            hmm: HmmConfig::default(),
-            codes_budget_bytes: None,
-            mrf: Default::default(),
-        };
-        run_dynamic(&dcfg, Backend::Cpu, &indicatif::ProgressBar::hidden()).unwrap()
-    };
+    let (mrf, _, _) = dynamic_run_with(Backend::Cpu, DynamicMethod::HmmMrf, None);
     let posterior = &mrf.mrf[0].log_posterior;
     eprintln!(
         "hmm-mrf: {} EM iterations, log posterior {:?}",

@@ -236,6 +236,18 @@ pub struct HmmCell {
     pub pad: u32,
 }
 
+impl HmmCell {
+    /// EM's start: `p01 = a`, `p10 = b`, `ρ₁ = 0.5`, nothing run yet.
+    pub fn start(a: f32, b: f32) -> Self {
+        HmmCell {
+            a,
+            b,
+            rho1: 0.5,
+            ..HmmCell::default()
+        }
+    }
+}
+
 /// [`HmmCell::flags`].
 pub mod hmm_flag {
     /// EM has converged (the cell is frozen).

@@ -41,14 +41,7 @@ fn random_sequences(cells: u32, steps: u32, seed: u64) -> (Vec<u32>, u32) {
 }
 
 fn initial(cells: u32) -> Vec<HmmCell> {
-    (0..cells)
-        .map(|_| HmmCell {
-            a: 0.1,
-            b: 0.1,
-            rho1: 0.5,
-            ..HmmCell::default()
-        })
-        .collect()
+    (0..cells).map(|_| HmmCell::start(0.1, 0.1)).collect()
 }
 
 fn compare(cpu: &[HmmCell], gpu: &[HmmCell], what: &str) {

@@ -174,11 +174,8 @@ pub fn initial_cells(seqs: &Sequences, cfg: &HmmConfig) -> Vec<HmmCell> {
     seqs.observed
         .iter()
         .map(|&n| HmmCell {
-            a: cfg.a0 as f32,
-            b: cfg.b0 as f32,
-            rho1: 0.5,
             flags: if n == 0 { hmm_flag::UNOBSERVED } else { 0 },
-            ..HmmCell::default()
+            ..HmmCell::start(cfg.a0 as f32, cfg.b0 as f32)
         })
         .collect()
 }
