@@ -6,12 +6,14 @@
 mod beam_evidence;
 mod grf_update;
 mod hmm_em;
+mod hmm_mrf;
 mod mrf;
 
 criterion::criterion_main!(
     beam_evidence::benches,
     grf_update::benches,
     hmm_em::benches,
+    hmm_mrf::benches,
     mrf::benches
 );
 

@@ -582,3 +582,148 @@ pub fn run_hmm(cells: u32, steps: u32, gpu_iters: u32) -> Result<()> {
     );
     Ok(())
 }
+
+/// `fieldmap bench --hmm-mrf N`: one MAP-EM iteration of `hmm-mrf` (G.3) on a square grid of about
+/// `cells` cells of random sequences, CPU (the references, rayon) against GPU (the WGSL kernels),
+/// per kernel and whole: the E-step (`hmm_stats`), a gradient (`hmm_mrf_grad`), a line-search
+/// evaluation (`hmm_mrf_objective`, with its read-back of partial sums), a step (`hmm_mrf_step`),
+/// then one iteration as `map dynamic --method hmm-mrf` runs it (E-step, log posterior, up to 20
+/// ascent steps with Algorithm 7).
+pub fn run_hmm_mrf(cells: u32, steps: u32) -> Result<()> {
+    use crate::methods::dynamic::hmm_mrf::{CpuMapEm, HmmMrfConfig, MapEmOps, map_em};
+    use kernels_ref::types::{HmmMrfParams, HmmParams, HmmStats};
+    let w = (cells as f64).sqrt().ceil() as u32;
+    let h = cells.div_ceil(w);
+    let n = w * h;
+    let clock = Instant::now();
+    let (codes, observations) = random_sequences(n, steps, 5);
+    let p = HmmParams::new(n, steps, 0.9, 0.9, 0.0, 0.0);
+    let cfg = HmmMrfConfig {
+        max_iter: 1,
+        ..HmmMrfConfig::default()
+    };
+    let logit = |p: f64| (p / (1.0 - p)).ln();
+    let prior = HmmMrfParams {
+        width: w,
+        height: h,
+        n_cells: n,
+        beta: cfg.beta,
+        lambda: cfg.lambda,
+        mu_u: logit(cfg.mu),
+        mu_v: logit(cfg.mu),
+        w_diag: cfg.w_diag,
+        alpha: 0.0,
+        ..HmmMrfParams::default()
+    };
+    let uv = vec![[logit(0.1), logit(0.1)]; n as usize];
+    let stats = vec![
+        HmmStats {
+            rho1: 0.5,
+            ..HmmStats::default()
+        };
+        n as usize
+    ];
+    let bw = copy_bandwidth();
+    println!(
+        "hmm-mrf MAP-EM: {w} × {h} = {n} cells × {steps} steps, {observations} observations, codes \
+         {:.0} MB (built in {:.1} s); copy bandwidth {:.1} GB/s",
+        4.0 * codes.len() as f64 / 1e6,
+        clock.elapsed().as_secs_f64(),
+        bw / 1e9
+    );
+    // Bytes each kernel moves per cell (neighbours' reads hit cache) and flops per cell, counted
+    // from the shaders: see benches/PERFORMANCE.md.
+    let cell = n as f64;
+    let kernels: [(&str, f64, f64); 4] = [
+        (
+            "hmm_stats",
+            4.0 * codes.len() as f64 / cell + 16.0 + 64.0,
+            0.0,
+        ),
+        ("hmm_mrf_grad", 16.0 + 32.0 + 32.0, 150.0),
+        ("hmm_mrf_objective", 16.0 + 32.0 + 32.0, 260.0),
+        ("hmm_mrf_step", 16.0 + 32.0 + 16.0, 8.0),
+    ];
+    let quiet = indicatif::ProgressBar::hidden();
+    type Row = ([f64; 4], f64, u64, u64);
+    let measure =
+        |ops: &mut dyn MapEmOps, sync: &dyn Fn() -> crate::error::Result<()>| -> Result<Row> {
+            let e = median(1, || {
+                ops.e_step()?;
+                Ok(sync()?)
+            })?;
+            let g = median(3, || {
+                ops.gradient()?;
+                Ok(sync()?)
+            })?;
+            let o = median(5, || {
+                ops.objective(0.25)?;
+                Ok(())
+            })?;
+            let s = median(3, || {
+                ops.step(0.0)?;
+                Ok(sync()?)
+            })?;
+            let t = Instant::now();
+            let r = map_em(ops, &cfg, 1e-6 * (1.0 + steps as f64), &[], &quiet)?;
+            Ok((
+                [e, g, o, s],
+                t.elapsed().as_secs_f64(),
+                r.gradients,
+                r.evaluations,
+            ))
+        };
+    let mut cpu_ops = CpuMapEm::new(&p, &codes, prior, uv.clone(), &stats);
+    let cpu = measure(&mut cpu_ops, &|| Ok(()))?;
+    drop(cpu_ops);
+    let gpu = match Backend::resolve(crate::evidence::BackendChoice::Gpu) {
+        Ok((Backend::Gpu(g), _)) => {
+            let mut ops = crate::gpu::hmm_mrf::GpuMapEm::new(g, &p, &codes, prior, &uv, &stats)?;
+            let r = measure(&mut ops, &|| crate::gpu::readback::wait(&g.device))?;
+            Some((r, Backend::Gpu(g).device_name()))
+        }
+        Ok(_) => unreachable!("BackendChoice::Gpu resolves to a GPU or fails"),
+        Err(e) => {
+            println!("gpu: not measured ({e})");
+            None
+        }
+    };
+    println!(
+        "{:<18} {:>7} {:>11} {:>13} {:>9} {:>8} {:>9} {:>11}",
+        "kernel", "backend", "ms", "cells/s", "GB/s", "of copy", "GFLOP/s", "GPU/CPU"
+    );
+    for (k, (name, bytes, flops)) in kernels.iter().enumerate() {
+        let row = |backend: &str, s: f64, ratio: Option<f64>| {
+            println!(
+                "{:<18} {:>7} {:>11.2} {:>13.3e} {:>9.2} {:>7.1}% {:>9.2} {:>11}",
+                name,
+                backend,
+                1e3 * s,
+                cell / s,
+                bytes * cell / s / 1e9,
+                100.0 * bytes * cell / s / bw,
+                flops * cell / s / 1e9,
+                ratio.map(|r| format!("{r:.3}")).unwrap_or_default()
+            );
+        };
+        row("cpu", cpu.0[k], None);
+        if let Some((g, _)) = &gpu {
+            row("gpu", g.0[k], Some(cpu.0[k] / g.0[k]));
+        }
+    }
+    let iteration = |name: &str, r: &Row| {
+        println!(
+            "one MAP-EM iteration, {name}: {:.2} s ({} gradients, {} line-search evaluations)",
+            r.1, r.2, r.3
+        );
+    };
+    iteration("cpu", &cpu);
+    if let Some((g, device)) = &gpu {
+        iteration("gpu", g);
+        println!(
+            "GPU/CPU throughput ratio of the iteration: {:.3} (GPU: {device})",
+            cpu.1 / g.1
+        );
+    }
+    Ok(())
+}

@@ -74,12 +74,52 @@ fn cli_demo_runs_and_scores_the_map() {
         "dynamic/hmm/class.png",
         "dynamic/hmm/expected_duration.png",
         "dynamic/hmm/report.json",
+        "dynamic/table5_5/hmm/map.exr",
+        "dynamic/table5_5/hmm-mrf/map.exr",
+        "dynamic/table5_5/hmm-grf/map.exr",
+        "dynamic/table5_5/hmm-grf/logit_p10_var.png",
+        "dynamic/table5_5/traces_parameters.png",
+        "dynamic/table5_5/traces_derivatives.png",
+        "dynamic/table5_5/traces.csv",
+        "dynamic/table5_5/parameter_maps.png",
     ] {
         assert!(out.join(f).exists(), "demo wrote {f}");
     }
     assert!(
         t.contains("confusion"),
         "demo prints the dynamic scores: {t}"
+    );
+    // Table 5.5: hidden dynamic cells — hmm says nothing, the spatial priors predict every one,
+    // hmm-grf closer to the truth than calling them static.
+    assert!(t.contains("Table 5.5") && t.contains("hmm-grf"), "{t}");
+    let x: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out.join("dynamic/table5_5/experiment.json")).unwrap(),
+    )
+    .unwrap();
+    let hidden = x["hidden_cells"].as_u64().unwrap();
+    assert!(hidden > 10, "{x}");
+    let rows = x["rows"].as_array().unwrap();
+    assert_eq!(rows[0]["hidden"]["well_observed"].as_u64(), Some(0), "hmm");
+    for r in &rows[1..] {
+        assert_eq!(
+            r["hidden"]["well_observed"].as_u64(),
+            Some(hidden),
+            "{}",
+            r["method"]
+        );
+    }
+    let guess = x["hidden_static_guess"][1].as_f64().unwrap();
+    let grf = rows[2]["hidden"]["mae_p10_dynamic"].as_f64().unwrap();
+    assert!(
+        grf < guess,
+        "hmm-grf p10 error {grf} vs calling the cells static {guess}"
+    );
+    let traces = x["traces"].as_array().unwrap();
+    assert!(
+        traces.len() >= 3
+            && traces
+                .iter()
+                .all(|t| t["hmm"].as_array().unwrap().len() == 101)
     );
     let report = report(&out.join("ogm"));
     let mse_obs = report["extra"]["demo"]["truth"]["mse_observed"]
@@ -378,4 +418,97 @@ fn cli_map_dynamic_writes_every_layer_and_rejects_a_bad_step() {
     let r = report(&out);
     assert_eq!(r["steps"]["count"], 3, "3 laps of 38.4 s: {r}");
     assert!(r["em"]["cells_estimated"].as_u64().unwrap() > 1000);
+}
+
+#[test]
+fn cli_map_dynamic_hmm_grf_writes_the_variance_layers_and_its_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let sim = dir.path().join("sim");
+    let o = fieldmap(
+        &[
+            "simulate",
+            "dynamic",
+            "--out",
+            sim.to_str().unwrap(),
+            "--laps",
+            "3",
+            "-q",
+        ],
+        &[],
+    );
+    assert!(o.status.success(), "simulate dynamic: {}", text(&o));
+    let out = dir.path().join("hmm-grf");
+    let o = fieldmap(
+        &[
+            "map",
+            "dynamic",
+            "--method",
+            "hmm-grf",
+            "--input",
+            sim.join("sim.log").to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--step",
+            "38.4s",
+            "--ell",
+            "0.2",
+            "--backend",
+            "cpu",
+            "-q",
+        ],
+        &[],
+    );
+    assert!(
+        o.status.success(),
+        "map dynamic --method hmm-grf: {}",
+        text(&o)
+    );
+    let set = fieldmap::output::exr::read_exr(&out.join("map.exr")).unwrap();
+    for l in [
+        "p01",
+        "p10",
+        "class",
+        "predicted",
+        "logit_p01_var",
+        "logit_p10_var",
+    ] {
+        assert!(set.get(l).is_some(), "layer {l}");
+    }
+    assert!(set.get("p01").unwrap().iter().all(|p| p.is_finite()));
+    for png in ["logit_p01_var.png", "logit_p10_var.png", "class.png"] {
+        assert!(out.join(png).exists(), "{png}");
+    }
+    let r = report(&out);
+    let g = &r["hmm_grf"][0];
+    assert!(g["u"]["training"].as_u64().unwrap() > 1000, "{g}");
+    // --ell 0.2 m at 0.05 m cells: ℓ = 4 cells.
+    assert!(
+        (g["u"]["grf"]["ell_cells"].as_f64().unwrap() - 4.0).abs() < 1e-9,
+        "{g}"
+    );
+    assert!(g["v"]["mu0"].as_f64().unwrap().is_finite(), "{g}");
+    // The GRF predicts at the evidence resolution only.
+    let o = fieldmap(
+        &[
+            "map",
+            "dynamic",
+            "--method",
+            "hmm-grf",
+            "--input",
+            sim.join("sim.log").to_str().unwrap(),
+            "--out",
+            dir.path().join("refused").to_str().unwrap(),
+            "--step",
+            "38.4s",
+            "--query-resolution",
+            "0.01",
+            "-q",
+        ],
+        &[],
+    );
+    assert!(
+        !o.status.success() && text(&o).contains("--query-resolution"),
+        "{}",
+        text(&o)
+    );
 }

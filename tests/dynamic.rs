@@ -43,6 +43,7 @@ fn dynamic_run_with(
         hmm: HmmConfig::default(),
         codes_budget_bytes,
         mrf: Default::default(),
+        grf: Default::default(),
     };
     let run = run_dynamic(&dcfg, backend, &indicatif::ProgressBar::hidden()).unwrap();
     let truth = sim::dynamic_truth(&scene);
@@ -333,4 +334,190 @@ fn hmm_mrf_lowers_the_error_of_sparsely_observed_cells() {
         "predicted classes of unobserved cells: {}",
         unobserved.accuracy
     );
+}
+
+/// `hmm-grf` against `hmm` on the simulated dynamic scene: on sparsely observed cells (1–19 of 100
+/// steps, the same definition as for `hmm-mrf`) the GRF step must lower the parameter error, and
+/// never-observed cells must get finite predictions with finite positive posterior variances.
+#[test]
+fn hmm_grf_lowers_the_error_of_sparsely_observed_cells_and_predicts_unobserved_ones() {
+    use fieldmap::methods::dynamic::hmm_grf::{U_VAR, V_VAR};
+    let t0 = std::time::Instant::now();
+    let (hmm, scene, truth) = dynamic_run(Backend::Cpu);
+    let hmm_s = t0.elapsed().as_secs_f64();
+    let t0 = std::time::Instant::now();
+    let (grf, _, _) = dynamic_run_with(Backend::Cpu, DynamicMethod::HmmGrf, None);
+    let grf_s = t0.elapsed().as_secs_f64();
+    let r = &grf.grf[0];
+    eprintln!(
+        "hmm-grf: EM {:.2} s, counts {:.2} s, GRF u {:.2} s / v {:.2} s ({} / {} training cells, \
+         μ₀ {:.2} / {:.2}, s_f² {:.2} / {:.2}, median σ² {:.3} / {:.3}, {} tiles of {}), total {:.2} s; \
+         whole runs (with sequences): hmm {hmm_s:.2} s, hmm-grf {grf_s:.2} s",
+        r.em_s,
+        r.counts_s,
+        r.u.seconds,
+        r.v.seconds,
+        r.u.training,
+        r.v.training,
+        r.u.mu0,
+        r.v.mu0,
+        r.u.sf2,
+        r.v.sf2,
+        r.u.noise_median,
+        r.v.noise_median,
+        r.u.grf.tiles,
+        r.u.grf.tile,
+        r.seconds
+    );
+    let t = truth_layers(&truth, &scene);
+    let score = |layers: &fieldmap::grid::LayerSet, lo, hi| {
+        eval::eval_dynamic_between(layers, &t, lo, hi).unwrap()
+    };
+    for (name, lo, hi) in [
+        ("sparse (1–19 steps)", 1, 20),
+        ("well observed (≥ 20)", 20, u32::MAX),
+        ("unobserved", 0, 1),
+    ] {
+        let (a, b) = (score(&hmm.layers, lo, hi), score(&grf.layers, lo, hi));
+        eprintln!(
+            "{name}: hmm cells {} p01 free {:?} p10 occ {:?} dyn {:?}/{:?} acc {:.3}; hmm-grf cells {} p01 free {:?} p10 occ {:?} dyn {:?}/{:?} acc {:.3}",
+            a.well_observed,
+            a.mae_p01_static_free,
+            a.mae_p10_static_occupied,
+            a.mae_p01_dynamic,
+            a.mae_p10_dynamic,
+            a.accuracy,
+            b.well_observed,
+            b.mae_p01_static_free,
+            b.mae_p10_static_occupied,
+            b.mae_p01_dynamic,
+            b.mae_p10_dynamic,
+            b.accuracy
+        );
+    }
+    let (a, b) = (score(&hmm.layers, 1, 20), score(&grf.layers, 1, 20));
+    let sum = |m: &fieldmap::eval::DynamicMetrics| {
+        [m.mae_p01_static_free, m.mae_p10_static_occupied]
+            .iter()
+            .flatten()
+            .sum::<f64>()
+    };
+    // Measured: p01 static free + p10 static occupied 0.727 (hmm) → 0.406 (hmm-grf), the p10 part
+    // 0.706 → 0.382; class accuracy 0.824 → 0.830.
+    assert!(
+        sum(&b) < 0.7 * sum(&a),
+        "sparse cells: hmm-grf {} vs hmm {}",
+        sum(&b),
+        sum(&a)
+    );
+    let p10 = b.mae_p10_static_occupied.unwrap();
+    assert!(p10 < 0.5, "sparse cells' p10 on static occupied: {p10}");
+    assert!(
+        b.accuracy > a.accuracy - 0.01,
+        "sparse cells' class accuracy: hmm-grf {} vs hmm {}",
+        b.accuracy,
+        a.accuracy
+    );
+    // Unobserved cells: predictions everywhere, finite, with 0 < variance ≤ about s_f².
+    let obs = grf.layers.get("observations").unwrap();
+    let unobserved: Vec<usize> = (0..obs.len()).filter(|&i| obs[i] == 0.0).collect();
+    assert!(!unobserved.is_empty());
+    for name in ["p01", "p10"] {
+        let p = grf.layers.get(name).unwrap();
+        assert!(
+            unobserved
+                .iter()
+                .all(|&i| p[i].is_finite() && p[i] > 0.0 && p[i] < 1.0),
+            "{name} of unobserved cells"
+        );
+    }
+    for (name, sf2) in [(U_VAR, r.u.sf2), (V_VAR, r.v.sf2)] {
+        let v = grf.layers.get(name).unwrap();
+        let bad = unobserved
+            .iter()
+            .filter(|&&i| !(v[i].is_finite() && v[i] > 0.0 && v[i] as f64 <= sf2 * 1.0001))
+            .count();
+        assert_eq!(
+            bad, 0,
+            "{name}: {bad} unobserved cells without a variance in (0, s_f²]"
+        );
+        let mean = unobserved.iter().map(|&i| v[i] as f64).sum::<f64>() / unobserved.len() as f64;
+        eprintln!("{name}: mean over unobserved cells {mean:.3} (s_f² {sf2:.3})");
+    }
+    let unobs = score(&grf.layers, 0, 1);
+    assert!(unobs.well_observed > 0, "unobserved cells get predictions");
+    assert!(
+        unobs.accuracy > 0.8,
+        "predicted classes of unobserved cells: {}",
+        unobs.accuracy
+    );
+}
+
+/// `hmm-grf` on the GPU (EM and the GRF step) against the CPU, on a small random map (the
+/// simulated scene's GRF step takes minutes on lavapipe's emulated f64): the same classes and
+/// parameters but for f32 EM rounding.
+#[test]
+fn hmm_grf_on_the_gpu_matches_the_cpu() {
+    use fieldmap::grid::GridGeometry;
+    use fieldmap::methods::dynamic::hmm_grf::{HmmGrfConfig, V_VAR, run_hmm_grf};
+    use fieldmap::methods::dynamic::sequence::Sequences;
+    let gpu = crate::common::gpu();
+    let g = GridGeometry::new(0.0, 0.0, 0.05, 24, 20).unwrap();
+    let steps = 60;
+    let mut seqs = Sequences::empty(g, steps);
+    let mut rng = kernels_ref::rng::SplitMix64::new(3);
+    for i in 0..g.len() as u32 {
+        // A dynamic blob in the middle, static elsewhere; some cells sparse, some never seen.
+        let (c, r) = (i % g.width, i / g.width);
+        let dynamic = (8..16).contains(&c) && (6..14).contains(&r);
+        let (a, b) = if dynamic { (0.2, 0.3) } else { (0.01, 0.02) };
+        let seen = [0.0, 0.05, 0.6][(rng.uniform() * 3.0) as usize];
+        let mut s = rng.uniform() < a / (a + b);
+        for t in 0..steps {
+            if rng.uniform() < seen {
+                let occ = if s {
+                    rng.uniform() < 0.9
+                } else {
+                    rng.uniform() >= 0.9
+                };
+                seqs.set(
+                    i,
+                    t,
+                    if occ {
+                        hmm_code::OCCUPIED
+                    } else {
+                        hmm_code::FREE
+                    },
+                );
+            }
+            s = if s {
+                rng.uniform() >= b
+            } else {
+                rng.uniform() < a
+            };
+        }
+    }
+    let (hmm, cfg, pb) = (
+        HmmConfig::default(),
+        HmmGrfConfig::default(),
+        indicatif::ProgressBar::hidden(),
+    );
+    let (c, vc, _) = run_hmm_grf(&seqs, &hmm, &cfg, Backend::Cpu, &pb).unwrap();
+    let (g_, vg, rep) = run_hmm_grf(&seqs, &hmm, &cfg, Backend::Gpu(gpu), &pb).unwrap();
+    eprintln!(
+        "GPU: {} / {} training cells",
+        rep.u.training, rep.v.training
+    );
+    assert!(rep.u.training > 100 && rep.v.training > 10);
+    let close = |x: f32, y: f32| (x - y).abs() <= 1e-2 * (1.0 + x.abs());
+    let far_a = c.iter().zip(&g_).filter(|(x, y)| !close(x.a, y.a)).count();
+    let far_b = c.iter().zip(&g_).filter(|(x, y)| !close(x.b, y.b)).count();
+    let far_v =
+        vc.v.iter()
+            .zip(&vg.v)
+            .filter(|(x, y)| !close(**x, **y))
+            .count();
+    eprintln!("{far_a} / {far_b} cells' p01 / p10 and {far_v} {V_VAR} differ by more than 1 %");
+    let n = c.len();
+    assert!(far_a * 50 <= n && far_b * 50 <= n && far_v * 50 <= n);
 }

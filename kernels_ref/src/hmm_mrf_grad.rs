@@ -1,39 +1,23 @@
-//! CPU reference of the M-step of `hmm-mrf` (ALGORITHMS.md §G, the thesis's Algorithm 5): the MAP
-//! objective over the log-odds transition maps `u = logit(p01)`, `v = logit(p10)` with a Gaussian
-//! MRF prior, its gradient and diagonal curvature (G.2), and the derivative-free line search of
-//! Algorithm 7 (G.4). The GPU kernel of the same name (a stencil over the parameter grid plus the
-//! per-cell Q terms) is still to come; this is its oracle, with a finite-difference test.
+//! CPU reference of `shaders/hmm_mrf_grad.wgsl`: the gradient and diagonal curvature of the M-step
+//! objective of `hmm-mrf` (ALGORITHMS.md §G, the thesis's Algorithm 5) over the log-odds transition
+//! maps `u = logit(p01)`, `v = logit(p10)` with a Gaussian MRF prior (G.2), with the helpers the three
+//! M-step kernels share (the stencil, the preconditioned direction); the objective itself and
+//! Algorithm 7's line search are in [`crate::hmm_mrf_objective`], the step in [`crate::hmm_mrf_step`].
 //!
 //! `Q_MAP(u, v) = Σ_i Q_i(u_i, v_i) − β Σ_{pairs} w_ij [(u_i − u_j)² + (v_i − v_j)²]
 //!                − (λ/2) Σ_i [(u_i − μ_u)² + (v_i − μ_v)²]`,
 //! `Q_i = N01 ln σ(u) + N00 ln(1 − σ(u)) + N10 ln σ(v) + N11 ln(1 − σ(v))` with the expected
-//! transition counts `N` of the E-step (`hmm_em`'s statistics; zero for unobserved cells, which then
-//! enter only through the prior). Pairs: the 4-neighbourhood with weight 1, plus the diagonals with
-//! weight `w_diag` for the second order.
+//! transition counts `N` of the E-step (`hmm_stats`; zero for unobserved cells, which then enter
+//! only through the prior). Pairs: the 4-neighbourhood with weight 1, plus the diagonals with
+//! weight `w_diag` for the second order. Counts are `n[i] = [N00, N01, N10, N11]`, parameters
+//! `uv[i] = [u_i, v_i]`, gradient records `[g_u, g_v, h_u, h_v]`.
 
 use rayon::prelude::*;
 
-/// The prior and grid of one `hmm-mrf` M-step.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct MrfPrior {
-    /// Grid width (cells).
-    pub width: usize,
-    /// Grid height (cells).
-    pub height: usize,
-    /// Coupling β.
-    pub beta: f64,
-    /// Weak prior precision λ towards (μ_u, μ_v).
-    pub lambda: f64,
-    /// Prior mean of `u`.
-    pub mu_u: f64,
-    /// Prior mean of `v`.
-    pub mu_v: f64,
-    /// Diagonal pair weight (0: first order).
-    pub w_diag: f64,
-}
+pub use crate::types::HmmMrfParams;
 
 /// `ln σ(x)` and `ln(1 − σ(x))` without overflow.
-fn log_sigmoids(x: f64) -> (f64, f64) {
+pub fn log_sigmoids(x: f64) -> (f64, f64) {
     // ln σ(x) = −ln(1 + e^{−x}); ln(1 − σ(x)) = ln σ(−x).
     let ls = |x: f64| {
         if x >= 0.0 {
@@ -45,7 +29,8 @@ fn log_sigmoids(x: f64) -> (f64, f64) {
     (ls(x), ls(-x))
 }
 
-fn sigmoid(x: f64) -> f64 {
+/// `σ(x)` without overflow.
+pub fn sigmoid(x: f64) -> f64 {
     if x >= 0.0 {
         1.0 / (1.0 + (-x).exp())
     } else {
@@ -54,155 +39,91 @@ fn sigmoid(x: f64) -> f64 {
     }
 }
 
-/// Neighbour offsets `(dc, dk, weight)` counted once per pair (right, up, and the two upward
-/// diagonals).
-fn half_stencil(p: &MrfPrior) -> Vec<(isize, isize, f64)> {
-    let mut s = vec![(1, 0, 1.0), (0, 1, 1.0)];
-    if p.w_diag > 0.0 {
-        s.push((1, 1, p.w_diag));
-        s.push((-1, 1, p.w_diag));
-    }
-    s
-}
+/// The 8-neighbourhood `(dc, dk, diagonal)` in the shader's order: axial first; indices 0, 2, 4, 5
+/// (right, up, up-right, up-left) are the half stencil that counts each pair once.
+pub const NEIGHBOURS: [(isize, isize, bool); 8] = [
+    (1, 0, false),
+    (-1, 0, false),
+    (0, 1, false),
+    (0, -1, false),
+    (1, 1, true),
+    (-1, 1, true),
+    (1, -1, true),
+    (-1, -1, true),
+];
 
-/// `Q_MAP(u, v)` for expected counts `n[i] = [N00, N01, N10, N11]`.
-pub fn hmm_mrf_objective(p: &MrfPrior, n: &[[f64; 4]], u: &[f64], v: &[f64]) -> f64 {
-    let data: f64 = (0..n.len())
-        .into_par_iter()
-        .map(|i| {
-            let (lu, lu1) = log_sigmoids(u[i]);
-            let (lv, lv1) = log_sigmoids(v[i]);
-            let [n00, n01, n10, n11] = n[i];
-            n01 * lu + n00 * lu1 + n10 * lv + n11 * lv1
-                - 0.5 * p.lambda * ((u[i] - p.mu_u).powi(2) + (v[i] - p.mu_v).powi(2))
-        })
-        .sum();
-    let stencil = half_stencil(p);
+/// The half stencil: indices into [`NEIGHBOURS`].
+pub const HALF_STENCIL: [usize; 4] = [0, 2, 4, 5];
+
+/// Neighbour `m` of cell `i` and its pair weight, if inside the grid.
+pub fn neighbour(p: &HmmMrfParams, i: usize, m: usize) -> Option<(usize, f64)> {
     let (w, h) = (p.width as isize, p.height as isize);
-    let pairs: f64 = (0..h)
-        .into_par_iter()
-        .map(|k| {
-            let mut s = 0.0;
-            for c in 0..w {
-                let i = (k * w + c) as usize;
-                for &(dc, dk, wt) in &stencil {
-                    let (c2, k2) = (c + dc, k + dk);
-                    if (0..w).contains(&c2) && (0..h).contains(&k2) {
-                        let j = (k2 * w + c2) as usize;
-                        s += wt * ((u[i] - u[j]).powi(2) + (v[i] - v[j]).powi(2));
-                    }
-                }
-            }
-            s
-        })
-        .sum();
-    data - p.beta * pairs
+    let (c, k) = ((i as isize) % w, (i as isize) / w);
+    let (dc, dk, diag) = NEIGHBOURS[m];
+    let (c2, k2) = (c + dc, k + dk);
+    ((0..w).contains(&c2) && (0..h).contains(&k2))
+        .then(|| ((k2 * w + c2) as usize, if diag { p.w_diag } else { 1.0 }))
 }
 
-/// Gradient of [`hmm_mrf_objective`] and its diagonal curvature: `(g_u, g_v, h_u, h_v)` per cell
-/// (one invocation per cell in the shader to come).
-pub fn hmm_mrf_grad(p: &MrfPrior, n: &[[f64; 4]], u: &[f64], v: &[f64]) -> Vec<[f64; 4]> {
-    let (w, h) = (p.width as isize, p.height as isize);
-    let mut full: Vec<(isize, isize, f64)> =
-        vec![(1, 0, 1.0), (-1, 0, 1.0), (0, 1, 1.0), (0, -1, 1.0)];
-    if p.w_diag > 0.0 {
-        for (dc, dk) in [(1, 1), (-1, 1), (1, -1), (-1, -1)] {
-            full.push((dc, dk, p.w_diag));
-        }
-    }
-    (0..n.len())
-        .into_par_iter()
-        .map(|i| {
-            let (c, k) = ((i as isize) % w, (i as isize) / w);
-            let (mut su, mut sv, mut sw) = (0.0, 0.0, 0.0);
-            for &(dc, dk, wt) in &full {
-                let (c2, k2) = (c + dc, k + dk);
-                if (0..w).contains(&c2) && (0..h).contains(&k2) {
-                    let j = (k2 * w + c2) as usize;
-                    su += wt * (u[i] - u[j]);
-                    sv += wt * (v[i] - v[j]);
-                    sw += wt;
-                }
-            }
-            let [n00, n01, n10, n11] = n[i];
-            let (su_, sv_) = (sigmoid(u[i]), sigmoid(v[i]));
-            [
-                n01 - (n00 + n01) * su_ - 2.0 * p.beta * su - p.lambda * (u[i] - p.mu_u),
-                n10 - (n10 + n11) * sv_ - 2.0 * p.beta * sv - p.lambda * (v[i] - p.mu_v),
-                -(n00 + n01) * su_ * (1.0 - su_) - 2.0 * p.beta * sw - p.lambda,
-                -(n10 + n11) * sv_ * (1.0 - sv_) - 2.0 * p.beta * sw - p.lambda,
-            ]
-        })
-        .collect()
+/// The preconditioned ascent direction `d = g ⊘ |h|` of a gradient record; 0 where the curvature
+/// is 0 (a zeroed record, before the first gradient).
+pub fn direction(g: &[f64; 4]) -> [f64; 2] {
+    let d = |g: f64, h: f64| if h == 0.0 { 0.0 } else { g / h.abs() };
+    [d(g[0], g[2]), d(g[1], g[3])]
 }
 
-/// Algorithm 7 (G.4), minimisation form: expand from `x0` by doubling steps while `f` improves, then
-/// contract by halving, trying both sides. Returns `(x, f(x), evaluations)`; `f(x) ≤ f(x0)` always.
-pub fn line_search(
-    mut f: impl FnMut(f64) -> f64,
-    x0: f64,
-    step: f64,
-    max_eval: usize,
-) -> (f64, f64, usize) {
-    let tol = 1e-8 * step.abs().max(1.0);
-    let (mut x, mut fx) = (x0, f(x0));
-    let mut evals = 1;
-    let mut h = step;
-    let mut eval = |x: f64, evals: &mut usize| {
-        *evals += 1;
-        f(x)
-    };
-    let mut expand = true;
-    let mut fxh = eval(x + h, &mut evals);
-    if fxh >= fx {
-        h = -h;
-        fxh = eval(x + h, &mut evals);
-        expand = fxh < fx;
-    }
-    if expand {
-        while fxh < fx && evals < max_eval {
-            x += h;
-            fx = fxh;
-            h *= 2.0;
-            fxh = eval(x + h, &mut evals);
+/// One invocation of the shader: the gradient record of cell `i`.
+pub fn hmm_mrf_grad_main(p: &HmmMrfParams, n: &[[f64; 4]], uv: &[[f64; 2]], i: usize) -> [f64; 4] {
+    let (mut su, mut sv, mut sw) = (0.0, 0.0, 0.0);
+    for m in 0..8 {
+        if let Some((j, wt)) = neighbour(p, i, m) {
+            su += wt * (uv[i][0] - uv[j][0]);
+            sv += wt * (uv[i][1] - uv[j][1]);
+            sw += wt;
         }
     }
-    while h.abs() > tol && evals < max_eval {
-        h /= 2.0;
-        let fp = eval(x + h, &mut evals);
-        if fp < fx {
-            x += h;
-            fx = fp;
-            continue;
-        }
-        let fm = eval(x - h, &mut evals);
-        if fm < fx {
-            x -= h;
-            fx = fm;
-        }
-    }
-    (x, fx, evals)
+    let [n00, n01, n10, n11] = n[i];
+    let [u, v] = uv[i];
+    let (s_u, s_v) = (sigmoid(u), sigmoid(v));
+    [
+        n01 - (n00 + n01) * s_u - 2.0 * p.beta * su - p.lambda * (u - p.mu_u),
+        n10 - (n10 + n11) * s_v - 2.0 * p.beta * sv - p.lambda * (v - p.mu_v),
+        -(n00 + n01) * s_u * (1.0 - s_u) - 2.0 * p.beta * sw - p.lambda,
+        -(n10 + n11) * s_v * (1.0 - s_v) - 2.0 * p.beta * sw - p.lambda,
+    ]
+}
+
+/// The gradient record of every cell (`p.n_cells`) into `grad`.
+pub fn hmm_mrf_grad(p: &HmmMrfParams, n: &[[f64; 4]], uv: &[[f64; 2]], grad: &mut [[f64; 4]]) {
+    grad[..p.n_cells as usize]
+        .par_iter_mut()
+        .enumerate()
+        .for_each(|(i, g)| *g = hmm_mrf_grad_main(p, n, uv, i));
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
+    use crate::hmm_mrf_objective::q_map;
     use crate::rng::SplitMix64;
 
-    fn random_problem(
+    /// A random problem: prior, counts (30 % of cells unobserved), parameters.
+    pub(crate) fn random_problem(
         seed: u64,
         w: usize,
         h: usize,
-    ) -> (MrfPrior, Vec<[f64; 4]>, Vec<f64>, Vec<f64>) {
+    ) -> (HmmMrfParams, Vec<[f64; 4]>, Vec<[f64; 2]>) {
         let mut rng = SplitMix64::new(seed);
-        let p = MrfPrior {
-            width: w,
-            height: h,
+        let p = HmmMrfParams {
+            width: w as u32,
+            height: h as u32,
+            n_cells: (w * h) as u32,
             beta: rng.range(0.1, 3.0),
             lambda: 1e-4,
             mu_u: (0.05f64 / 0.95).ln(),
             mu_v: (0.05f64 / 0.95).ln(),
             w_diag: if seed.is_multiple_of(2) { 0.0 } else { 0.5 },
+            ..HmmMrfParams::default()
         };
         let n = (0..w * h)
             .map(|_| {
@@ -218,51 +139,43 @@ mod tests {
                 }
             })
             .collect();
-        let u = (0..w * h).map(|_| rng.range(-8.0, 3.0)).collect();
-        let v = (0..w * h).map(|_| rng.range(-8.0, 3.0)).collect();
-        (p, n, u, v)
+        let uv = (0..w * h)
+            .map(|_| [rng.range(-8.0, 3.0), rng.range(-8.0, 3.0)])
+            .collect();
+        (p, n, uv)
+    }
+
+    pub(crate) fn grad_of(p: &HmmMrfParams, n: &[[f64; 4]], uv: &[[f64; 2]]) -> Vec<[f64; 4]> {
+        let mut g = vec![[0.0; 4]; uv.len()];
+        hmm_mrf_grad(p, n, uv, &mut g);
+        g
     }
 
     #[test]
     fn gradient_matches_finite_differences() {
         for seed in 0..6 {
-            let (p, n, mut u, mut v) = random_problem(seed, 13, 7);
-            let g = hmm_mrf_grad(&p, &n, &u, &v);
-            let eps = 1e-5;
+            let (p, n, mut uv) = random_problem(seed, 13, 7);
+            let g = grad_of(&p, &n, &uv);
             for i in [0usize, 6, 13, 45, 90] {
                 for which in 0..2 {
-                    let x = if which == 0 { &mut u } else { &mut v };
-                    let x0 = x[i];
-                    x[i] = x0 + eps;
-                    let fp = hmm_mrf_objective(&p, &n, &u, &v);
-                    let x = if which == 0 { &mut u } else { &mut v };
-                    x[i] = x0 - eps;
-                    let fm = hmm_mrf_objective(&p, &n, &u, &v);
-                    let x = if which == 0 { &mut u } else { &mut v };
-                    x[i] = x0;
-                    let fd = (fp - fm) / (2.0 * eps);
+                    let x0 = uv[i][which];
+                    let mut at = |d: f64| {
+                        uv[i][which] = x0 + d;
+                        let f = q_map(&p, &n, &uv);
+                        uv[i][which] = x0;
+                        f
+                    };
+                    let eps = 1e-5;
+                    let fd = (at(eps) - at(-eps)) / (2.0 * eps);
                     let an = g[i][which];
                     assert!(
                         (fd - an).abs() <= 1e-6 * (1.0 + an.abs()),
                         "seed {seed} cell {i} param {which}: analytic {an} vs finite difference {fd}"
                     );
-                    // And the diagonal curvature against the second difference (a wider step:
-                    // rounding in f over eps² would swamp a 1e-5 one).
+                    // The diagonal curvature against the second difference (a wider step: rounding
+                    // in f over eps² would swamp a 1e-5 one).
                     let e2 = 1e-3;
-                    let at = |u: &mut Vec<f64>, v: &mut Vec<f64>, d: f64| {
-                        let x = if which == 0 { &mut *u } else { &mut *v };
-                        x[i] = x0 + d;
-                        let f = hmm_mrf_objective(&p, &n, u, v);
-                        let x = if which == 0 { &mut *u } else { &mut *v };
-                        x[i] = x0;
-                        f
-                    };
-                    let (fp2, f0, fm2) = (
-                        at(&mut u, &mut v, e2),
-                        at(&mut u, &mut v, 0.0),
-                        at(&mut u, &mut v, -e2),
-                    );
-                    let fd2 = (fp2 - 2.0 * f0 + fm2) / (e2 * e2);
+                    let fd2 = (at(e2) - 2.0 * at(0.0) + at(-e2)) / (e2 * e2);
                     let h = g[i][2 + which];
                     assert!(
                         (fd2 - h).abs() <= 1e-3 * (1.0 + h.abs()),
@@ -274,49 +187,17 @@ mod tests {
     }
 
     #[test]
-    fn line_search_never_worsens_and_finds_a_quadratic_minimum() {
-        let mut rng = SplitMix64::new(3);
-        for _ in 0..200 {
-            let (c, s) = (rng.range(-10.0, 10.0), rng.range(0.1, 5.0));
-            let x0 = rng.range(-10.0, 10.0);
-            let step = rng.range(0.01, 3.0);
-            let (x, fx, evals) = line_search(|x| s * (x - c).powi(2), x0, step, 100);
-            assert!(fx <= s * (x0 - c).powi(2));
-            assert!(evals <= 101);
+    fn log_sigmoids_and_direction_edge_cases() {
+        for x in [-800.0, -40.0, -1.0, 0.0, 1e-9, 2.5, 40.0, 800.0] {
+            let (l, l1) = log_sigmoids(x);
             assert!(
-                (x - c).abs() < 1e-3,
-                "minimum at {c}, found {x} ({evals} evaluations)"
+                l.is_finite() && l1.is_finite() && l <= 0.0 && l1 <= 0.0,
+                "{x}"
             );
+            assert!((l - l1 - x).abs() <= 1e-12 * x.abs().max(1.0), "{x}");
+            let s = sigmoid(x);
+            assert!((0.0..=1.0).contains(&s));
         }
-        // A bumpy function: never worse than the start.
-        for _ in 0..200 {
-            let x0 = rng.range(-10.0, 10.0);
-            let f = |x: f64| (3.0 * x).sin() + 0.1 * x * x;
-            let (_, fx, _) = line_search(f, x0, rng.range(0.01, 3.0), 100);
-            assert!(fx <= f(x0));
-        }
-    }
-
-    #[test]
-    fn a_preconditioned_ascent_step_with_the_line_search_increases_q_map() {
-        for seed in 0..6 {
-            let (p, n, mut u, mut v) = random_problem(seed, 17, 11);
-            let mut q = hmm_mrf_objective(&p, &n, &u, &v);
-            for _ in 0..10 {
-                let g = hmm_mrf_grad(&p, &n, &u, &v);
-                let du: Vec<f64> = g.iter().map(|g| g[0] / g[2].abs()).collect();
-                let dv: Vec<f64> = g.iter().map(|g| g[1] / g[3].abs()).collect();
-                let phi = |a: f64| {
-                    let uu: Vec<f64> = u.iter().zip(&du).map(|(x, d)| x + a * d).collect();
-                    let vv: Vec<f64> = v.iter().zip(&dv).map(|(x, d)| x + a * d).collect();
-                    -hmm_mrf_objective(&p, &n, &uu, &vv)
-                };
-                let (a, fa, _) = line_search(phi, 0.0, 1.0, 100);
-                assert!(-fa >= q, "seed {seed}: Q_MAP fell from {q} to {}", -fa);
-                u.iter_mut().zip(&du).for_each(|(x, d)| *x += a * d);
-                v.iter_mut().zip(&dv).for_each(|(x, d)| *x += a * d);
-                q = -fa;
-            }
-        }
+        assert_eq!(direction(&[1.0, -2.0, 0.0, -4.0]), [0.0, -0.5]);
     }
 }

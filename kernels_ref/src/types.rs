@@ -213,6 +213,55 @@ impl HmmParams {
     }
 }
 
+/// The E-step statistics of one cell at the current parameters of `hmm-mrf`'s MAP-EM (output of
+/// `hmm_stats`, input of the M-step kernels). Keep in sync with `struct HmmStats` in
+/// `shaders/shared/hmm.wgsl` (32 bytes).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct HmmStats {
+    /// Expected transition counts `(N00, N01, N10, N11)`.
+    pub n: [f32; 4],
+    /// `ln p(O | θ)` at the parameters of the E-step.
+    pub loglik: f32,
+    /// `P(s₀ = 1)`: read by the E-step, replaced by its `γ₀(1)` (observed cells only).
+    pub rho1: f32,
+    /// Observed steps.
+    pub n_obs: u32,
+    /// [`hmm_flag::UNOBSERVED`] set by the host for cells known to have no observations: the
+    /// E-step skips them (their counts stay 0).
+    pub flags: u32,
+}
+
+/// Parameters of the `hmm-mrf` M-step kernels (`hmm_mrf_grad`, `hmm_mrf_objective`,
+/// `hmm_mrf_step`): the grid, the Gaussian MRF prior over the log-odds transition maps `u`, `v`
+/// (ALGORITHMS.md G.1) and the line-search step `alpha`. f64 throughout: the line search compares
+/// objective values that differ in their 10th digit. Keep in sync with `struct HmmMrfParams` in
+/// `shaders/shared/hmm.wgsl` (64 bytes).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct HmmMrfParams {
+    /// Grid width (cells).
+    pub width: u32,
+    /// Grid height (cells).
+    pub height: u32,
+    /// `width × height`.
+    pub n_cells: u32,
+    /// Padding.
+    pub pad: u32,
+    /// Coupling β.
+    pub beta: f64,
+    /// Weak prior precision λ towards `(mu_u, mu_v)`.
+    pub lambda: f64,
+    /// Prior mean of `u`.
+    pub mu_u: f64,
+    /// Prior mean of `v`.
+    pub mu_v: f64,
+    /// Diagonal pair weight (0: first-order neighbourhood).
+    pub w_diag: f64,
+    /// Step along the preconditioned ascent direction `d = g ⊘ |h|` (objective and step kernels).
+    pub alpha: f64,
+}
+
 /// One cell's HMM state across EM iterations. Keep in sync with `struct HmmCell` in
 /// `shaders/shared/hmm.wgsl` (32 bytes).
 #[repr(C)]

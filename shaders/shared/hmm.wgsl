@@ -1,5 +1,6 @@
-// The structs of the dynamic-map kernel (hmm_em). CPU twins: `HmmParams`, `HmmCell`, `hmm_code`
-// and `hmm_flag` in kernels_ref/src/types.rs.
+// The structs of the dynamic-map kernels (hmm_em, and hmm_stats of hmm-mrf; f32 only: the
+// f64 parameters of the hmm_mrf_* kernels are in hmm_mrf.wgsl). CPU twins: `HmmParams`, `HmmCell`,
+// `HmmStats`, `hmm_code` and `hmm_flag` in kernels_ref/src/types.rs.
 
 // Keep in sync with `HmmParams` in kernels_ref/src/types.rs (32 bytes).
 struct HmmParams {
@@ -23,6 +24,15 @@ struct HmmCell {
     flags: u32,
     n_obs: u32,
     pad: u32,
+}
+
+// Keep in sync with `HmmStats` in kernels_ref/src/types.rs (32 bytes).
+struct HmmStats {
+    n: vec4<f32>,
+    loglik: f32,
+    rho1: f32,
+    n_obs: u32,
+    flags: u32,
 }
 
 const HMM_FREE = 0u;

@@ -37,6 +37,13 @@ pub fn run(cli: Cli) -> Result<()> {
             }
             crate::bench::run_hmm(cells, a.hmm_steps, a.hmm_gpu_iters.max(1))
         }
+        Command::Bench(a) if a.hmm_mrf.is_some() => {
+            let cells = a.hmm_mrf.unwrap_or(0);
+            if !(1..=1 << 24).contains(&cells) || !(2..=65_535).contains(&a.hmm_steps) {
+                bail!("--hmm-mrf takes 1 to 2^24 cells and --hmm-steps 2 to 65535");
+            }
+            crate::bench::run_hmm_mrf(cells, a.hmm_steps)
+        }
         Command::Bench(a) if a.grf => crate::bench::run_grf(
             &a.input.unwrap_or_else(crate::bench::default_log),
             a.resolution,
@@ -157,6 +164,10 @@ fn static_config(input: PathBuf, method: StaticMethod, e: &EvidenceArgs) -> Resu
 fn map_dynamic(a: MapDynamicArgs) -> Result<()> {
     use crate::methods::dynamic::{self, DynamicConfig, hmm::HmmConfig};
     let base = static_config(a.input, StaticMethod::Ogm, &a.evidence)?;
+    let grf = crate::methods::dynamic::hmm_grf::HmmGrfConfig {
+        prior_mean: a.prior_mean,
+        ..crate::methods::dynamic::hmm_grf::HmmGrfConfig::from_grf(&base.grf)
+    };
     let cfg = DynamicConfig {
         base,
         method: a.method,
@@ -174,7 +185,11 @@ fn map_dynamic(a: MapDynamicArgs) -> Result<()> {
             beta: a.prior_beta,
             ..Default::default()
         },
+        grf,
     };
+    if cfg.method == dynamic::DynamicMethod::HmmGrf && cfg.base.grf.refine != 1 {
+        bail!("hmm-grf predicts at the evidence resolution: --query-resolution does not apply");
+    }
     let backend = resolve_backend(a.evidence.backend, a.evidence.quiet)?;
     let pb = progress(a.evidence.quiet, "dynamic map");
     let context = || format!("mapping {}", cfg.base.input.display());
@@ -608,6 +623,7 @@ fn demo_dynamic(dir: &Path, backend: Backend, quiet: bool) -> Result<()> {
         hmm: hmm::HmmConfig::default(),
         codes_budget_bytes: None,
         mrf: Default::default(),
+        grf: Default::default(),
     };
     let pb = progress(quiet, "hmm");
     let t = Instant::now();
@@ -655,6 +671,123 @@ fn demo_dynamic(dir: &Path, backend: Backend, quiet: bool) -> Result<()> {
     println!(
         "  ({} cells never observed, {} observed in fewer steps); EM {} cells, {:.1} iterations on average",
         m.unobserved, m.sparsely_observed, run.em.cells_estimated, run.em.iterations_mean
+    );
+    demo_table_5_5(
+        &dir.join("table5_5"),
+        &run.sequences,
+        &truth,
+        &dcfg,
+        backend,
+        quiet,
+    )
+}
+
+/// Table 5.5 of the thesis on the dynamic scene: `hmm`, `hmm-mrf` and `hmm-grf` on the same
+/// sequences with 30 % of the well-observed dynamic cells hidden, scored per group of cells;
+/// optimisation traces of selected cells (Tables 5.1–5.3, Figs 5.7–5.12) and the parameter maps.
+fn demo_table_5_5(
+    dir: &Path,
+    seqs: &crate::methods::dynamic::sequence::Sequences,
+    truth: &crate::grid::LayerSet,
+    base: &crate::methods::dynamic::DynamicConfig,
+    backend: Backend,
+    quiet: bool,
+) -> Result<()> {
+    use crate::methods::dynamic::{DynamicMethod, experiment};
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let pb = progress(quiet, "table 5.5");
+    // The priors' M-steps are f64 (hmm-mrf's kernels, the GRF update): on lavapipe the CPU
+    // reference is several times faster, so they run there; a real GPU keeps them.
+    let backend_for = |m: DynamicMethod| match backend {
+        Backend::Gpu(g)
+            if m != DynamicMethod::Hmm && g.info.device_type == wgpu::DeviceType::Cpu =>
+        {
+            Backend::Cpu
+        }
+        b => b,
+    };
+    let x = experiment::run(seqs, truth, base, &backend_for, dir, &pb)?;
+    pb.finish_and_clear();
+    crate::output::report::write_json(&dir.join("experiment.json"), &serde_json::to_value(&x)?)?;
+    println!(
+        "Table 5.5 (dynamic scene, {} well-observed dynamic cells hidden; MAE of p01 on static free, \
+         p10 on static occupied cells, p01/p10 on dynamic ones; acc = class accuracy):",
+        x.hidden_cells
+    );
+    println!(
+        "{:<8} {:>22} {:>22} {:>14} {:>28} {:>8}",
+        "method",
+        "observed ≥20 fr/occ acc",
+        "sparse 1–19 fr/occ acc",
+        "unobs. acc",
+        "hidden dyn p01/p10 %dyn",
+        "time s"
+    );
+    let f = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.3}"));
+    for r in &x.rows {
+        let acc = |m: &crate::eval::DynamicMetrics| {
+            if m.well_observed == 0 {
+                "–".to_string()
+            } else {
+                format!("{:.3}", m.accuracy)
+            }
+        };
+        let dyn_share = r.hidden.recall[crate::methods::dynamic::hmm::class::DYNAMIC as usize]
+            .map_or("–".into(), |v| format!("{:.0}%", 100.0 * v));
+        println!(
+            "{:<8} {:>22} {:>22} {:>14} {:>28} {:>8.2}",
+            serde_json::to_value(r.method)?.as_str().unwrap_or(""),
+            format!(
+                "{}/{} {}",
+                f(r.observed.mae_p01_static_free),
+                f(r.observed.mae_p10_static_occupied),
+                acc(&r.observed)
+            ),
+            format!(
+                "{}/{} {}",
+                f(r.sparse.mae_p01_static_free),
+                f(r.sparse.mae_p10_static_occupied),
+                acc(&r.sparse)
+            ),
+            acc(&r.unobserved),
+            format!(
+                "{}/{} {}",
+                f(r.hidden.mae_p01_dynamic),
+                f(r.hidden.mae_p10_dynamic),
+                dyn_share
+            ),
+            r.seconds
+        );
+    }
+    println!(
+        "  (hidden cells called static would err by {:.3}/{:.3}; hmm has no estimate there)",
+        x.hidden_static_guess[0], x.hidden_static_guess[1]
+    );
+    println!(
+        "traced cells (Tables 5.1–5.3: steps seen free / occupied / not observed; final p01, p10):"
+    );
+    for t in &x.traces {
+        let last = |v: &Vec<[f64; 4]>| {
+            v.last()
+                .map_or("–".into(), |r| format!("{:.3}/{:.3}", r[0], r[1]))
+        };
+        println!(
+            "  {:<24} cell ({:>3},{:>3}) {:>3} {:>3} {:>3}   truth {:.3}/{:.3}  hmm {}  hmm-mrf {}",
+            t.label,
+            t.col,
+            t.row,
+            t.symbols[0],
+            t.symbols[1],
+            t.symbols[2],
+            t.truth[0],
+            t.truth[1],
+            last(&t.hmm),
+            last(&t.hmm_mrf)
+        );
+    }
+    println!(
+        "  (traces_parameters.png, traces_derivatives.png, parameter_maps.png in {})",
+        dir.display()
     );
     Ok(())
 }

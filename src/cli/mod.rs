@@ -267,6 +267,11 @@ pub struct MapDynamicArgs {
     /// hmm-mrf: coupling β of the MRF prior over the log-odds transition maps.
     #[arg(long, default_value_t = 1.0)]
     pub prior_beta: f64,
+    /// hmm-grf: prior mean of both log-odds transition maps, as a probability (default: each map's
+    /// mean over the training cells). The GRF's kernel, ℓ, s_f², tile and margin are the static
+    /// grf's flags (--kernel, --ell, --sf2, --grf-tile, --grf-margin).
+    #[arg(long)]
+    pub prior_mean: Option<f64>,
     /// Evidence flags (grid, sensor, backend; the static methods' parameters are unused).
     #[command(flatten)]
     pub evidence: EvidenceArgs,
@@ -404,4 +409,9 @@ pub struct BenchArgs {
     /// With --hmm: EM iterations in the timed GPU call.
     #[arg(long, default_value_t = 3)]
     pub hmm_gpu_iters: u32,
+    /// Instead: benchmark one MAP-EM iteration of `hmm-mrf` (E-step, gradients, line-search
+    /// evaluations, steps) on about this many cells (a square grid) of random sequences of
+    /// --hmm-steps steps (e.g. 1000000).
+    #[arg(long, conflicts_with_all = ["mrf", "grf", "hmm"])]
+    pub hmm_mrf: Option<u32>,
 }

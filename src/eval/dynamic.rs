@@ -57,6 +57,30 @@ pub fn eval_dynamic_between(
     min_observations: u32,
     max_observations: u32,
 ) -> Result<DynamicMetrics> {
+    let mut m = eval_dynamic_where(map, truth, |_, n| {
+        n >= min_observations as f32 && n < max_observations as f32
+    })?;
+    m.min_observations = min_observations;
+    Ok(m)
+}
+
+/// [`eval_dynamic`] over the cells `cells[i]` selects (e.g. cells whose observations an experiment
+/// removed: their `observations` layer says 0).
+pub fn eval_dynamic_cells(
+    map: &LayerSet,
+    truth: &LayerSet,
+    cells: &[bool],
+) -> Result<DynamicMetrics> {
+    eval_dynamic_where(map, truth, |i, _| cells.get(i).copied().unwrap_or(false))
+}
+
+/// The metrics over the cells inside the scene for which `select(cell, observations)` holds and
+/// the map has parameters.
+fn eval_dynamic_where(
+    map: &LayerSet,
+    truth: &LayerSet,
+    select: impl Fn(usize, f32) -> bool,
+) -> Result<DynamicMetrics> {
     if map.geometry != truth.geometry {
         return Err(Error::Param(format!(
             "the map's grid {:?} is not the truth's {:?}",
@@ -80,10 +104,7 @@ pub fn eval_dynamic_between(
         get(truth, "class", "truth")?,
         get(truth, "inside", "truth")?,
     );
-    let mut m = DynamicMetrics {
-        min_observations,
-        ..DynamicMetrics::default()
-    };
+    let mut m = DynamicMetrics::default();
     let mut sums = [(0.0f64, 0u64); 4];
     let mut add = |k: usize, e: f32| {
         sums[k].0 += e.abs() as f64;
@@ -103,8 +124,7 @@ pub fn eval_dynamic_between(
         if obs[i] <= 0.0 {
             m.unobserved += 1;
         }
-        if obs[i] < min_observations as f32 || obs[i] >= max_observations as f32 || p01[i].is_nan()
-        {
+        if !select(i, obs[i]) || p01[i].is_nan() {
             m.sparsely_observed += (obs[i] > 0.0) as u64;
             continue;
         }

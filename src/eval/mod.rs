@@ -18,7 +18,7 @@ mod dynamic;
 mod heldout;
 mod truth;
 
-pub use dynamic::{DynamicMetrics, eval_dynamic, eval_dynamic_between};
+pub use dynamic::{DynamicMetrics, eval_dynamic, eval_dynamic_between, eval_dynamic_cells};
 pub use heldout::{HeldoutMetrics, auc, eval_heldout};
 pub use truth::{TruthMetrics, eval_truth};
 

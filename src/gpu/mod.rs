@@ -7,6 +7,7 @@
 pub mod evidence;
 pub mod grf;
 pub mod hmm;
+pub mod hmm_mrf;
 pub mod kernels;
 pub mod mrf;
 pub mod readback;

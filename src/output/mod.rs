@@ -11,6 +11,7 @@
 
 pub mod atomic;
 pub mod exr;
+pub mod plot;
 pub mod png;
 pub mod report;
 pub mod ros;

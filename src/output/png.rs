@@ -298,7 +298,7 @@ pub fn write_panel_png(
 }
 
 /// Write a whole RGB image (`3·w·h` bytes, top row first) as a PNG, atomically.
-fn write_rgb(path: &Path, w: usize, h: usize, img: &[u8]) -> Result<()> {
+pub(crate) fn write_rgb(path: &Path, w: usize, h: usize, img: &[u8]) -> Result<()> {
     write_atomic(path, |file| {
         let mut encoder = ::png::Encoder::new(&mut *file, w as u32, h as u32);
         encoder.set_color(::png::ColorType::Rgb);
@@ -311,9 +311,10 @@ fn write_rgb(path: &Path, w: usize, h: usize, img: &[u8]) -> Result<()> {
     })
 }
 
-/// A 5 × 7 bitmap font for legend labels: the letters the class names use, and space. Each glyph
+/// A 5 × 7 bitmap font for legend and plot labels: lowercase letters, digits, a few signs and
+/// space (other capitals than F and Q render as lowercase). Each glyph
 /// is 7 rows of 5 bits (bit 4 = leftmost column). Other characters render as a box.
-fn glyph(ch: char) -> [u8; 7] {
+pub(crate) fn glyph(ch: char) -> [u8; 7] {
     match ch {
         'a' => [0, 0, 14, 1, 15, 17, 15],
         'b' => [16, 16, 22, 25, 17, 17, 30],
@@ -332,7 +333,39 @@ fn glyph(ch: char) -> [u8; 7] {
         'u' => [0, 0, 17, 17, 17, 19, 13],
         'v' => [0, 0, 17, 17, 17, 10, 4],
         'y' => [0, 0, 17, 17, 15, 1, 14],
+        'g' => [0, 0, 15, 17, 15, 1, 14],
+        'h' => [16, 16, 22, 25, 17, 17, 17],
+        'j' => [2, 0, 6, 2, 2, 18, 12],
+        'k' => [16, 16, 18, 20, 24, 20, 18],
+        'l' => [12, 4, 4, 4, 4, 4, 14],
+        'q' => [0, 0, 13, 19, 15, 1, 1],
+        'w' => [0, 0, 17, 17, 21, 21, 10],
+        'x' => [0, 0, 17, 10, 4, 10, 17],
+        'z' => [0, 0, 31, 2, 4, 8, 31],
+        'F' => [31, 16, 16, 30, 16, 16, 16],
+        'Q' => [14, 17, 17, 17, 21, 18, 13],
+        '0' => [14, 17, 19, 21, 25, 17, 14],
+        '1' => [4, 12, 4, 4, 4, 4, 14],
+        '2' => [14, 17, 1, 2, 4, 8, 31],
+        '3' => [31, 2, 4, 2, 1, 17, 14],
+        '4' => [2, 6, 10, 18, 31, 2, 2],
+        '5' => [31, 16, 30, 1, 1, 17, 14],
+        '6' => [6, 8, 16, 30, 17, 17, 14],
+        '7' => [31, 1, 2, 4, 8, 8, 8],
+        '8' => [14, 17, 17, 14, 17, 17, 14],
+        '9' => [14, 17, 17, 15, 1, 2, 12],
+        '.' => [0, 0, 0, 0, 0, 12, 12],
+        '-' => [0, 0, 0, 31, 0, 0, 0],
+        '+' => [0, 4, 4, 31, 4, 4, 0],
+        '(' => [2, 4, 8, 8, 8, 4, 2],
+        ')' => [8, 4, 2, 2, 2, 4, 8],
+        ',' => [0, 0, 0, 0, 12, 4, 8],
+        ':' => [0, 12, 12, 0, 12, 12, 0],
+        '/' => [0, 1, 2, 4, 8, 16, 0],
+        '=' => [0, 0, 31, 0, 31, 0, 0],
+        '_' => [0, 0, 0, 0, 0, 0, 31],
         ' ' => [0; 7],
+        c if c.is_ascii_uppercase() => glyph(c.to_ascii_lowercase()),
         _ => [31, 17, 17, 17, 17, 17, 31],
     }
 }

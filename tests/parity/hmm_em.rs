@@ -13,7 +13,7 @@ use kernels_ref::types::{HmmCell, HmmParams, hmm_code, hmm_flag};
 
 /// `cells × steps` codes: each cell a random 2-state chain seen with 10 % errors, observed at a
 /// cell-specific rate (some never).
-fn random_sequences(cells: u32, steps: u32, seed: u64) -> (Vec<u32>, u32) {
+pub(super) fn random_sequences(cells: u32, steps: u32, seed: u64) -> (Vec<u32>, u32) {
     let mut rng = SplitMix64::new(seed);
     let wps = cells.div_ceil(hmm_code::PER_WORD);
     let mut codes = vec![0u32; (wps * steps) as usize];

@@ -3,4 +3,5 @@
 mod beam_evidence;
 mod grf;
 mod hmm_em;
+mod hmm_mrf;
 mod mrf;

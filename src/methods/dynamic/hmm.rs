@@ -273,11 +273,20 @@ pub fn expected_duration(a: f64, b: f64) -> f64 {
     (b / s) / a + (a / s) / b
 }
 
-/// The class of a cell (F.7).
-pub fn classify(a: f64, b: f64, d_th: f64) -> u8 {
+/// The class of a cell (F.7): dynamic when `E(d) < D_th`; a static cell is occupied when `occ ≥
+/// 0.5`, `occ` its state probability: for an observed cell `γ₀(1) = P(s₀ = occupied | O)` (a
+/// static cell keeps its first state), for a never-observed one the stationary `G = a/(a + b)`.
+///
+/// Why not `G` everywhere, as F.7 writes: for a static cell `G` is the ratio of two vanishing rates,
+/// one of which has no data (a wall is never seen free, so nothing identifies its `p01`). Alone, EM
+/// leaves that parameter where it drifted (hmm: `p01 → 1` on walls, so `G ≈ 1`, the same answer);
+/// under a spatial prior it is set by the neighbours — free space, very low — and `G` flipped
+/// every wall of the simulated scene to "static free" (hmm-mrf, measured). `γ₀` comes from the
+/// observations alone.
+pub fn classify(a: f64, b: f64, occ: f64, d_th: f64) -> u8 {
     if expected_duration(a, b) < d_th {
         class::DYNAMIC
-    } else if occupancy(a, b) >= 0.5 {
+    } else if occ >= 0.5 {
         class::STATIC_OCCUPIED
     } else {
         class::STATIC_FREE
@@ -314,7 +323,13 @@ pub fn layers(seqs: &Sequences, cells: &[HmmCell], cfg: &HmmConfig, predicted: b
             .iter()
             .map(|c| {
                 if est(c) {
-                    classify(c.a as f64, c.b as f64, d_th) as f32
+                    let (a, b) = (c.a as f64, c.b as f64);
+                    let occ = if c.flags & hmm_flag::UNOBSERVED == 0 {
+                        c.rho1 as f64
+                    } else {
+                        occupancy(a, b)
+                    };
+                    classify(a, b, occ, d_th) as f32
                 } else {
                     class::UNOBSERVED as f32
                 }

@@ -2,9 +2,12 @@
 //! ([`sequence`]) and the per-cell HMM ([`hmm`]); `fieldmap map dynamic` runs them and writes the
 //! layers of DESIGN.md with previews and a report.
 
+pub mod experiment;
 pub mod hmm;
+pub mod hmm_grf;
 pub mod hmm_mrf;
 pub mod sequence;
+pub mod trace;
 
 use std::path::Path;
 use std::time::Instant;
@@ -26,8 +29,14 @@ pub enum DynamicMethod {
     /// A 2-state HMM per cell fitted by Baum–Welch EM (§F, Algorithm 4).
     Hmm,
     /// The HMMs with a Gaussian MRF prior over the log-odds transition maps, MAP-EM over all cells
-    /// jointly (§G, Algorithm 5; CPU only so far): predicts the dynamics of unobserved cells.
+    /// jointly (§G, Algorithm 5): predicts the dynamics of unobserved cells.
     HmmMrf,
+    /// The HMMs with Gaussian random field priors over the log-odds transition maps (§H,
+    /// Algorithm 6, its two-stage variant): EM on the observed cells, then one GP regression per
+    /// map on local maps (both backends) whose posterior mean sets every cell's parameters — pulls
+    /// sparsely observed cells towards their neighbours, predicts unobserved ones, and writes the
+    /// posterior variances.
+    HmmGrf,
 }
 
 /// A dynamic run's configuration: the grid, log and sensor as for static maps, plus the time step
@@ -46,6 +55,8 @@ pub struct DynamicConfig {
     pub codes_budget_bytes: Option<u64>,
     /// The MRF prior of `hmm-mrf`.
     pub mrf: hmm_mrf::HmmMrfConfig,
+    /// The GRF prior of `hmm-grf`.
+    pub grf: hmm_grf::HmmGrfConfig,
 }
 
 /// What a dynamic run produced.
@@ -63,6 +74,8 @@ pub struct DynamicRun {
     pub bands: usize,
     /// `hmm-mrf`: MAP-EM's report per band.
     pub mrf: Vec<hmm_mrf::HmmMrfReport>,
+    /// `hmm-grf`: the GRF step's report per band.
+    pub grf: Vec<hmm_grf::HmmGrfReport>,
 }
 
 /// Build the sequences of `cfg` and fit the method.
@@ -81,16 +94,24 @@ pub fn run_dynamic(
     let budget_cells = (cfg.codes_budget_bytes.unwrap_or(CODES_BUDGET_BYTES) * 4 / steps.max(1))
         .max(geometry.width as u64);
     let bands = crate::grid::row_bands(&geometry, budget_cells);
-    if bands.len() > 1 && cfg.method == DynamicMethod::HmmMrf {
+    let coupled = match cfg.method {
+        DynamicMethod::Hmm => None,
+        DynamicMethod::HmmMrf => Some("hmm-mrf couples every cell"),
+        DynamicMethod::HmmGrf => Some("hmm-grf couples cells across local maps"),
+    };
+    if let Some(what) = coupled
+        && bands.len() > 1
+    {
         return Err(Error::Param(format!(
-            "hmm-mrf couples every cell and cannot run in bands of rows: its {} × {steps} codes \
-             need more than --codes-budget-mib allows",
+            "{what} and cannot run in bands of rows: its {} × {steps} codes need more than \
+             --codes-budget-mib allows",
             geometry.len()
         )));
     }
     let mut layers: Option<LayerSet> = None;
     let (mut em, mut sequences_s) = (EmReport::default(), t.elapsed().as_secs_f64());
     let mut mrf_reports = Vec::new();
+    let mut grf_reports = Vec::new();
     let mut last = None;
     for band in &bands {
         let t = Instant::now();
@@ -99,29 +120,10 @@ pub fn run_dynamic(
         )?;
         sequences_s += t.elapsed().as_secs_f64();
         progress.reset();
-        let (part, e) = match cfg.method {
-            DynamicMethod::Hmm => {
-                let (cells, e) = hmm::run_em(&seqs, &cfg.hmm, backend, progress)?;
-                (hmm::layers(&seqs, &cells, &cfg.hmm, false), e)
-            }
-            DynamicMethod::HmmMrf => {
-                let (cells, r) = hmm_mrf::run_hmm_mrf(&seqs, &cfg.hmm, &cfg.mrf)?;
-                let e = EmReport {
-                    cells_estimated: cells.iter().filter(|c| c.n_obs > 0).count() as u64,
-                    iterations_max: r.iterations,
-                    iterations_mean: r.iterations as f64,
-                    loglik_total: cells.iter().map(|c| c.loglik as f64).sum(),
-                    observations: seqs.observed.iter().map(|&n| n as u64).sum(),
-                    cell_steps: seqs.geometry.len() as u64 * seqs.n_steps as u64,
-                    em_s: r.seconds,
-                    emission: [cfg.hmm.p_free, cfg.hmm.p_occ],
-                    emission_rounds: 1,
-                    ..EmReport::default()
-                };
-                mrf_reports.push(r);
-                (hmm::layers(&seqs, &cells, &cfg.hmm, true), e)
-            }
-        };
+        let fit = fit(&seqs, cfg, backend, &[], progress)?;
+        let (part, e) = (fit.layers, fit.em);
+        mrf_reports.extend(fit.mrf);
+        grf_reports.extend(fit.grf);
         let whole = layers.get_or_insert_with(|| {
             let mut set = LayerSet::new(geometry);
             for l in &part.layers {
@@ -143,6 +145,82 @@ pub fn run_dynamic(
         sequences_s,
         bands: bands.len(),
         mrf: mrf_reports,
+        grf: grf_reports,
+    })
+}
+
+/// What [`fit`] produced on one set of sequences.
+pub struct Fit {
+    /// The method's layers (p01, p10, occupancy, expected_duration, class, observations, and
+    /// `predicted` / the variances where the method has them).
+    pub layers: LayerSet,
+    /// EM's report (for `hmm-mrf` and `hmm-grf`: filled from theirs, time = the whole method's).
+    pub em: EmReport,
+    /// `hmm-mrf`: MAP-EM's report.
+    pub mrf: Option<hmm_mrf::HmmMrfReport>,
+    /// `hmm-grf`: the GRF step's report.
+    pub grf: Option<hmm_grf::HmmGrfReport>,
+}
+
+/// Fit `cfg.method` to `seqs` on `backend` (`watch`: cells whose optimisation `hmm-mrf` traces).
+/// [`run_dynamic`] calls it per band; experiments call it on sequences they have edited.
+pub fn fit(
+    seqs: &Sequences,
+    cfg: &DynamicConfig,
+    backend: Backend,
+    watch: &[usize],
+    progress: &indicatif::ProgressBar,
+) -> Result<Fit> {
+    Ok(match cfg.method {
+        DynamicMethod::Hmm => {
+            let (cells, em) = hmm::run_em(seqs, &cfg.hmm, backend, progress)?;
+            Fit {
+                layers: hmm::layers(seqs, &cells, &cfg.hmm, false),
+                em,
+                mrf: None,
+                grf: None,
+            }
+        }
+        DynamicMethod::HmmMrf => {
+            let (cells, r) =
+                hmm_mrf::run_hmm_mrf(seqs, &cfg.hmm, &cfg.mrf, backend, watch, progress)?;
+            let em = EmReport {
+                cells_estimated: cells.iter().filter(|c| c.n_obs > 0).count() as u64,
+                iterations_max: r.iterations,
+                iterations_mean: r.iterations as f64,
+                loglik_total: cells.iter().map(|c| c.loglik as f64).sum(),
+                observations: seqs.observed.iter().map(|&n| n as u64).sum(),
+                cell_steps: seqs.geometry.len() as u64 * seqs.n_steps as u64,
+                em_s: r.seconds,
+                emission: [cfg.hmm.p_free, cfg.hmm.p_occ],
+                emission_rounds: 1,
+                ..EmReport::default()
+            };
+            Fit {
+                layers: hmm::layers(seqs, &cells, &cfg.hmm, true),
+                em,
+                mrf: Some(r),
+                grf: None,
+            }
+        }
+        DynamicMethod::HmmGrf => {
+            let (cells, var, r) =
+                hmm_grf::run_hmm_grf(seqs, &cfg.hmm, &cfg.grf, backend, progress)?;
+            let mut layers = hmm::layers(seqs, &cells, &cfg.hmm, true);
+            layers.push(hmm_grf::U_VAR, var.u);
+            layers.push(hmm_grf::V_VAR, var.v);
+            // EM covers step 1; its time here is the whole method's.
+            let em = EmReport {
+                em_s: r.seconds,
+                ..r.em.clone()
+            };
+            Fit {
+                layers,
+                em,
+                mrf: None,
+                grf: Some(r),
+            }
+        }
     })
 }
 
@@ -159,8 +237,8 @@ pub const CLASS_RGB: [[u8; 3]; 4] = [
 ];
 
 /// Write `map.exr` (every layer), the previews (`p01.png`, `p10.png`, `occupancy.png`,
-/// `expected_duration.png` on a log scale, `observations.png`, `class.png` with a legend) and
-/// `report.json` into `dir`, each atomically.
+/// `expected_duration.png` on a log scale, `observations.png`, `class.png` with a legend, and for
+/// `hmm-grf` `logit_p01_var.png`, `logit_p10_var.png`) and `report.json` into `dir`, each atomically.
 pub fn write_dynamic_outputs(
     dir: &Path,
     cfg: &DynamicConfig,
@@ -207,6 +285,27 @@ pub fn write_dynamic_outputs(
             log: true,
         },
     )?;
+    // hmm-grf's posterior variances of the log-odds maps: 0 to the largest (at most s_f² where
+    // nothing is known).
+    for name in [hmm_grf::U_VAR, hmm_grf::V_VAR] {
+        if let Some(v) = set.get(name) {
+            let max = v
+                .iter()
+                .copied()
+                .filter(|x| x.is_finite())
+                .fold(1e-6f32, f32::max);
+            output::png::write_layer_png(
+                &dir.join(format!("{name}.png")),
+                &g,
+                v,
+                ColorScale::Viridis {
+                    min: 0.0,
+                    max,
+                    log: false,
+                },
+            )?;
+        }
+    }
     let obs = layer("observations")?;
     let obs_max = obs.iter().copied().fold(1.0f32, f32::max);
     output::png::write_layer_png(
@@ -250,6 +349,7 @@ pub fn write_dynamic_outputs(
         "classes": hmm::class::NAMES.iter().zip(counts).map(|(n, c)| (n.to_string(), c)).collect::<std::collections::BTreeMap<_, _>>(),
         "em": run.em,
         "hmm_mrf": run.mrf,
+        "hmm_grf": run.grf,
         "backend": { "used": backend.name(), "device": backend.device_name() },
         "timings_s": { "sequences": run.sequences_s, "em": run.em.em_s, "write": write_s },
         "extra": extra,

@@ -278,12 +278,109 @@ pub fn grf(
         ..g
     };
     GridGeometry::new(q.origin_x, q.origin_y, q.resolution, q.width, q.height)?;
-    let mut mean_q = vec![0.0f32; q.len()];
-    let mut var_q = vec![0.0f32; q.len()];
+    let (mean_q, var_q) = predict_tiles(
+        &g,
+        &data,
+        params,
+        (t, rho),
+        margin,
+        backend,
+        &mut rep,
+        progress,
+    )?;
+    let parent = |i: usize| {
+        let (qr, qc) = (i / q.width as usize, i % q.width as usize);
+        (qr / rho as usize) * g.width as usize + qc / rho as usize
+    };
+    let mut set = LayerSet::new(q);
+    set.push(
+        "probability",
+        mean_q
+            .par_iter()
+            .map(|&m| sigmoid(m as f64) as f32)
+            .collect(),
+    );
+    set.push("logodds", mean_q);
+    set.push("variance", var_q);
+    let up = |src: &[u32]| -> Vec<f32> {
+        (0..q.len())
+            .into_par_iter()
+            .map(|i| src[parent(i)] as f32)
+            .collect()
+    };
+    set.push("hits", up(&counts.hits));
+    set.push("misses", up(&counts.misses));
+    let observed: Vec<u32> = n.iter().map(|&n| (n > 0) as u32).collect();
+    set.push("observed", up(&observed));
+    Ok((set, rep))
+}
+
+/// The GP regression of E.3–E.4 on arbitrary per-cell data: `data[i]` is the observation `(y, σ²)`
+/// of evidence cell `i` of `geometry` (`None`: no training point there), `params` the kernel, ℓ (in
+/// cells), `s_f²` and μ₀ (`n_tiles` is set per dispatch), local maps of `tile × tile` cores with
+/// `margin` cells of training points around them. Returns the posterior mean and variance of every
+/// cell (test points are all core cells, training cells included) and the work done — the same tile
+/// rows and kernel dispatch (CPU `kernels_ref::grf_update`, GPU `crate::gpu::grf`) as [`grf`].
+pub fn grf_field(
+    geometry: &GridGeometry,
+    data: &[Option<(f64, f64)>],
+    params: GrfParams,
+    tile: u32,
+    margin: u32,
+    backend: Backend,
+) -> Result<(Vec<f32>, Vec<f32>, GrfReport)> {
+    if data.len() != geometry.len() || tile == 0 {
+        return Err(Error::Param(format!(
+            "grf_field: {} data for {} cells, tile {tile}",
+            data.len(),
+            geometry.len()
+        )));
+    }
+    let mut rep = GrfReport {
+        margin_cells: margin,
+        ell_cells: params.ell as f64,
+        sf2: params.sf2 as f64,
+        refine: 1,
+        tile,
+        ..GrfReport::default()
+    };
+    let (mean, var) = predict_tiles(
+        geometry,
+        data,
+        params,
+        (tile, 1),
+        margin,
+        backend,
+        &mut rep,
+        &indicatif::ProgressBar::hidden(),
+    )?;
+    Ok((mean, var, rep))
+}
+
+/// Every tile row of `g` through the update kernel on `backend`: posterior mean and variance on the
+/// grid refined `rho` times (row-major, `g.width·ρ` query cells a row); `rep` counts the work.
+#[allow(
+    clippy::too_many_arguments,
+    reason = "the tile-row loop of grf and grf_field: geometry, data, kernel, tiling, backend, report"
+)]
+fn predict_tiles(
+    g: &GridGeometry,
+    data: &[Option<(f64, f64)>],
+    params: GrfParams,
+    (t, rho): (u32, u32),
+    margin: u32,
+    backend: Backend,
+    rep: &mut GrfReport,
+    progress: &indicatif::ProgressBar,
+) -> Result<(Vec<f32>, Vec<f32>)> {
+    let qw = g.width as usize * rho as usize;
+    let q_len = qw * g.height as usize * rho as usize;
+    let mut mean_q = vec![0.0f32; q_len];
+    let mut var_q = vec![0.0f32; q_len];
     let tile_rows = g.height.div_ceil(t);
     progress.set_length(tile_rows as u64);
     for tr in 0..tile_rows {
-        let batch = tile_row(&g, &data, (t, rho), tr, margin, &mut rep);
+        let batch = tile_row(g, data, (t, rho), tr, margin, rep);
         let mut mean = vec![0.0f32; batch.points.len()];
         let mut var = vec![0.0f32; batch.points.len()];
         let p = GrfParams {
@@ -314,48 +411,29 @@ pub fn grf(
         // Scatter the test points (core cells × ρ², row-major over the core's query cells).
         for (tile, &(c0, r0, cw, ch)) in batch.tiles.iter().zip(&batch.cores) {
             let first = (tile.point0 + tile.n_train) as usize;
-            let qw = (cw * rho) as usize;
+            let cqw = (cw * rho) as usize;
             for (k, (m, v)) in mean[first..first + (cw * ch * rho * rho) as usize]
                 .iter()
                 .zip(&var[first..])
                 .enumerate()
             {
-                let (qr, qc) = (k / qw, k % qw);
-                let ix = (r0 * rho) as usize * q.width as usize
-                    + qr * q.width as usize
-                    + (c0 * rho) as usize
-                    + qc;
+                let (qr, qc) = (k / cqw, k % cqw);
+                let ix = (r0 * rho) as usize * qw + qr * qw + (c0 * rho) as usize + qc;
                 mean_q[ix] = *m;
                 var_q[ix] = *v;
             }
         }
         progress.inc(1);
     }
-    let parent = |i: usize| {
-        let (qr, qc) = (i / q.width as usize, i % q.width as usize);
-        (qr / rho as usize) * g.width as usize + qc / rho as usize
-    };
-    let mut set = LayerSet::new(q);
-    set.push(
-        "probability",
-        mean_q
-            .par_iter()
-            .map(|&m| sigmoid(m as f64) as f32)
-            .collect(),
-    );
-    set.push("logodds", mean_q);
-    set.push("variance", var_q);
-    let up = |src: &[u32]| -> Vec<f32> {
-        (0..q.len())
-            .into_par_iter()
-            .map(|i| src[parent(i)] as f32)
-            .collect()
-    };
-    set.push("hits", up(&counts.hits));
-    set.push("misses", up(&counts.misses));
-    let observed: Vec<u32> = n.iter().map(|&n| (n > 0) as u32).collect();
-    set.push("observed", up(&observed));
-    Ok((set, rep))
+    Ok((mean_q, var_q))
+}
+
+/// E.5's default signal variance `max(1, var(y))` over the training values (population variance).
+pub fn default_sf2(values: impl Iterator<Item = f64>) -> f64 {
+    let vals: Vec<f64> = values.collect();
+    let mean = vals.iter().sum::<f64>() / vals.len().max(1) as f64;
+    let var = vals.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / vals.len().max(1) as f64;
+    var.max(1.0)
 }
 
 /// What every tile row needs: the observations, the kernel parameters, margin and tile side.
@@ -383,12 +461,9 @@ fn prepare(counts: &Counts, ogm: &OgmParams, cfg: &GrfConfig) -> Result<Prepared
             (n, NoiseModel::Averaged) => Some((y / n as f64, cfg.sigma2 / n as f64)),
         })
         .collect();
-    let sf2 = cfg.sf2.unwrap_or_else(|| {
-        let vals: Vec<f64> = data.iter().flatten().map(|d| d.0).collect();
-        let mean = vals.iter().sum::<f64>() / vals.len().max(1) as f64;
-        let var = vals.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / vals.len().max(1) as f64;
-        var.max(1.0)
-    });
+    let sf2 = cfg
+        .sf2
+        .unwrap_or_else(|| default_sf2(data.iter().flatten().map(|d| d.0)));
     let margin = cfg.margin_cells(g.resolution);
     let ell = cfg.ell_cells(g.resolution);
     let params = GrfParams {
