@@ -57,31 +57,9 @@ pub fn hmm_em_gpu_ranges(
     words_per_range: usize,
 ) -> Result<EmRun> {
     let kernel = gpu.kernel(KernelId::HmmEm);
-    let per_word = hmm_code::PER_WORD as usize;
-    let wps = p.words_per_step as usize;
-    let steps = p.n_steps as usize;
-    let words_per_range = words_per_range.clamp(1, wps.max(1));
     let check_every = check_every.clamp(1, 64);
     let mut run = EmRun::default();
-    for w0 in (0..wps).step_by(words_per_range) {
-        let w1 = (w0 + words_per_range).min(wps);
-        let c0 = w0 * per_word;
-        let c1 = (w1 * per_word).min(cells.len());
-        if c0 >= c1 {
-            break;
-        }
-        let local: Vec<u32> = if w0 == 0 && w1 == wps {
-            codes[..steps * wps].to_vec()
-        } else {
-            (0..steps)
-                .flat_map(|t| codes[t * wps + w0..t * wps + w1].iter().copied())
-                .collect()
-        };
-        let params = HmmParams {
-            n_cells: (c1 - c0) as u32,
-            words_per_step: (w1 - w0) as u32,
-            ..*p
-        };
+    for (c0, c1, params, local) in code_ranges(p, codes, cells.len(), words_per_range) {
         let r = em_range(
             gpu,
             kernel,
@@ -95,6 +73,41 @@ pub fn hmm_em_gpu_ranges(
         run.active += r.active;
     }
     Ok(run)
+}
+
+/// The cell ranges of at most `words_per_range` code words per step over `n_cells` cells: per range
+/// its cells `c0..c1`, its parameters (`n_cells`, `words_per_step` of the range) and its codes
+/// repacked from the time-major whole-grid layout. `hmm_em` and `hmm-mrf`'s E-step share it.
+pub(super) fn code_ranges<'a>(
+    p: &'a HmmParams,
+    codes: &'a [u32],
+    n_cells: usize,
+    words_per_range: usize,
+) -> impl Iterator<Item = (usize, usize, HmmParams, Vec<u32>)> + 'a {
+    let per_word = hmm_code::PER_WORD as usize;
+    let wps = p.words_per_step as usize;
+    let steps = p.n_steps as usize;
+    let words = words_per_range.clamp(1, wps.max(1));
+    (0..wps)
+        .step_by(words)
+        .map(move |w0| (w0, (w0 + words).min(wps)))
+        .map(move |(w0, w1)| (w0, w1, w0 * per_word, (w1 * per_word).min(n_cells)))
+        .take_while(|&(_, _, c0, c1)| c0 < c1)
+        .map(move |(w0, w1, c0, c1)| {
+            let local: Vec<u32> = if w0 == 0 && w1 == wps {
+                codes[..steps * wps].to_vec()
+            } else {
+                (0..steps)
+                    .flat_map(|t| codes[t * wps + w0..t * wps + w1].iter().copied())
+                    .collect()
+            };
+            let params = HmmParams {
+                n_cells: (c1 - c0) as u32,
+                words_per_step: (w1 - w0) as u32,
+                ..*p
+            };
+            (c0, c1, params, local)
+        })
 }
 
 fn em_range(

@@ -133,24 +133,7 @@ impl GpuMapEm {
             .min(words_per_range.unwrap_or(usize::MAX))
             .clamp(1, wps.max(1));
         let mut ranges = Vec::new();
-        for w0 in (0..wps).step_by(words) {
-            let w1 = (w0 + words).min(wps);
-            let (c0, c1) = (w0 * per_word, (w1 * per_word).min(n));
-            if c0 >= c1 {
-                break;
-            }
-            let local: Vec<u32> = if w0 == 0 && w1 == wps {
-                codes[..steps * wps].to_vec()
-            } else {
-                (0..steps)
-                    .flat_map(|t| codes[t * wps + w0..t * wps + w1].iter().copied())
-                    .collect()
-            };
-            let rp = HmmParams {
-                n_cells: (c1 - c0) as u32,
-                words_per_step: (w1 - w0) as u32,
-                ..*p
-            };
+        for (c0, c1, rp, local) in super::hmm::code_ranges(p, codes, n, words) {
             let rp_b = init(
                 "fieldmap.hmm_stats.params",
                 bytemuck::bytes_of(&rp),
