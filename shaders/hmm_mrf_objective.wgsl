@@ -2,8 +2,9 @@
 // terms of Q_MAP at θ + α d, d = g ⊘ |h| the preconditioned ascent direction of the last
 // hmm_mrf_grad, summed per workgroup in f64. CPU reference: kernels_ref/src/hmm_mrf_objective.rs.
 //   data_i  = N01 ln σ(u'_i) + N00 ln(1 − σ(u'_i)) + N10 ln σ(v'_i) + N11 ln(1 − σ(v'_i))
-//   prior_i = −(λ/2)[(u'_i − μ_u)² + (v'_i − μ_v)²] − β Σ_{j ∈ half stencil} w_ij [(u'_i − u'_j)² + (v'_i − v'_j)²]
-// with u' = u + α d_u (each pair counted once, by its lower-left cell). Also summed: the E-step's
+//   prior_i = −(λ/2)[(f(u'_i) − μ_u)² + …] − β Σ_{j ∈ half stencil} w_ij [(f(u'_i) − f(u'_j))² + …]
+// with u' = u + α d_u (each pair counted once, by its lower-left cell) and f the prior's variable
+// (u itself, or σ(u) in the prob-space variant). Also summed: the E-step's
 // ln p(O_i | θ) (log posterior = Σ loglik + Σ prior at α = 0), and the max |g| (stopping test).
 // Output: partials[workgroup] = (Σ data, Σ prior, Σ loglik, max |g|); the host adds the partials.
 
@@ -42,14 +43,15 @@ fn main(
         let lu = log_sigmoids_f64(x.x);
         let lv = log_sigmoids_f64(x.y);
         acc.x = n.y * lu.x + n.x * lu.y + n.z * lv.x + n.w * lv.y;
-        let du = x.x - params.mu_u;
-        let dv = x.y - params.mu_v;
+        let fx = prior_value(x);
+        let du = fx.x - params.mu_u;
+        let dv = fx.y - params.mu_v;
         var pairs = zero;
         for (var h = 0u; h < 4u; h++) {
             let m = select(select(5u, 4u, h == 2u), h * 2u, h < 2u);
             let j = neighbour_index(c, k, m);
             if j >= 0 {
-                let e = x - moved(u32(j));
+                let e = fx - prior_value(moved(u32(j)));
                 pairs += pair_weight(m) * (e.x * e.x + e.y * e.y);
             }
         }

@@ -591,7 +591,7 @@ pub fn run_hmm(cells: u32, steps: u32, gpu_iters: u32) -> Result<()> {
 /// ascent steps with Algorithm 7).
 pub fn run_hmm_mrf(cells: u32, steps: u32) -> Result<()> {
     use crate::methods::dynamic::hmm_mrf::{CpuMapEm, HmmMrfConfig, MapEmOps, map_em};
-    use kernels_ref::types::{HmmMrfParams, HmmParams, HmmStats};
+    use kernels_ref::types::{HmmParams, HmmStats};
     let w = (cells as f64).sqrt().ceil() as u32;
     let h = cells.div_ceil(w);
     let n = w * h;
@@ -603,18 +603,7 @@ pub fn run_hmm_mrf(cells: u32, steps: u32) -> Result<()> {
         ..HmmMrfConfig::default()
     };
     let logit = |p: f64| (p / (1.0 - p)).ln();
-    let prior = HmmMrfParams {
-        width: w,
-        height: h,
-        n_cells: n,
-        beta: cfg.beta,
-        lambda: cfg.lambda,
-        mu_u: logit(cfg.mu),
-        mu_v: logit(cfg.mu),
-        w_diag: cfg.w_diag,
-        alpha: 0.0,
-        ..HmmMrfParams::default()
-    };
+    let prior = cfg.params(w, h);
     let uv = vec![[logit(0.1), logit(0.1)]; n as usize];
     let stats = vec![
         HmmStats {

@@ -76,6 +76,7 @@ fn cli_demo_runs_and_scores_the_map() {
         "dynamic/hmm/report.json",
         "dynamic/table5_5/hmm/map.exr",
         "dynamic/table5_5/hmm-mrf/map.exr",
+        "dynamic/table5_5/hmm-mrf-logit/map.exr",
         "dynamic/table5_5/hmm-grf/map.exr",
         "dynamic/table5_5/hmm-grf/logit_p10_var.png",
         "dynamic/table5_5/traces_parameters.png",
@@ -108,12 +109,33 @@ fn cli_demo_runs_and_scores_the_map() {
             r["method"]
         );
     }
+    let labels: Vec<&str> = rows.iter().map(|r| r["label"].as_str().unwrap()).collect();
+    assert_eq!(labels, ["hmm", "hmm-mrf", "hmm-mrf logit", "hmm-grf"]);
+    // Issue 6's "Done means" on the scene: on hidden dynamic cells hmm-mrf (prior on probabilities,
+    // the default) and hmm-grf predict closer to the truth than calling them static, and hmm-mrf
+    // predicts some of them dynamic; on sparsely observed static cells hmm-mrf's parameter errors
+    // are below hmm's.
     let guess = x["hidden_static_guess"][1].as_f64().unwrap();
-    let grf = rows[2]["hidden"]["mae_p10_dynamic"].as_f64().unwrap();
+    for k in [1, 3] {
+        let e = rows[k]["hidden"]["mae_p10_dynamic"].as_f64().unwrap();
+        assert!(
+            e < guess,
+            "{} p10 error {e} vs calling the cells static {guess}",
+            labels[k]
+        );
+    }
+    let dyn_recall = rows[1]["hidden"]["recall"][3].as_f64().unwrap();
     assert!(
-        grf < guess,
-        "hmm-grf p10 error {grf} vs calling the cells static {guess}"
+        dyn_recall > 0.2,
+        "hmm-mrf calls {dyn_recall} of the hidden cells dynamic"
     );
+    for key in ["mae_p01_static_free", "mae_p10_static_occupied"] {
+        let (h, m) = (
+            rows[0]["sparse"][key].as_f64().unwrap(),
+            rows[1]["sparse"][key].as_f64().unwrap(),
+        );
+        assert!(m < h, "sparse cells {key}: hmm-mrf {m} vs hmm {h}");
+    }
     let traces = x["traces"].as_array().unwrap();
     assert!(
         traces.len() >= 3

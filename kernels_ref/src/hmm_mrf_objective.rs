@@ -6,7 +6,7 @@
 
 use rayon::prelude::*;
 
-use crate::hmm_mrf_grad::{HALF_STENCIL, direction, log_sigmoids, neighbour};
+use crate::hmm_mrf_grad::{HALF_STENCIL, direction, log_sigmoids, neighbour, prior_value};
 use crate::types::HmmMrfParams;
 
 /// One invocation: `[data_i, prior_i, loglik_i, max(|g_u|, |g_v|)]` of cell `i` at `θ + α d`, the
@@ -28,15 +28,17 @@ pub fn hmm_mrf_objective_main(
     let (lv, lv1) = log_sigmoids(x[1]);
     let [n00, n01, n10, n11] = n[i];
     let data = n01 * lu + n00 * lu1 + n10 * lv + n11 * lv1;
+    let f = |x: [f64; 2]| [prior_value(p, x[0]), prior_value(p, x[1])];
+    let fx = f(x);
     let mut pairs = 0.0;
     for m in HALF_STENCIL {
         if let Some((j, wt)) = neighbour(p, i, m) {
-            let y = moved(j);
-            pairs += wt * ((x[0] - y[0]).powi(2) + (x[1] - y[1]).powi(2));
+            let fy = f(moved(j));
+            pairs += wt * ((fx[0] - fy[0]).powi(2) + (fx[1] - fy[1]).powi(2));
         }
     }
     let prior =
-        -0.5 * p.lambda * ((x[0] - p.mu_u).powi(2) + (x[1] - p.mu_v).powi(2)) - p.beta * pairs;
+        -0.5 * p.lambda * ((fx[0] - p.mu_u).powi(2) + (fx[1] - p.mu_v).powi(2)) - p.beta * pairs;
     [
         data,
         prior,
@@ -65,6 +67,22 @@ pub fn hmm_mrf_objective(
             [uv[j][0] + p.alpha * d[0], uv[j][1] + p.alpha * d[1]]
         })
         .collect();
+    // The prior's variables at the moved point (the moved parameters themselves in log odds).
+    let prior_at: Vec<[f64; 2]> = if p.space == crate::types::hmm_mrf_space::PROB {
+        moved
+            .par_iter()
+            .map(|x| [prior_value(p, x[0]), prior_value(p, x[1])])
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let fv = |i: usize| {
+        if prior_at.is_empty() {
+            moved[i]
+        } else {
+            prior_at[i]
+        }
+    };
     let sq = |x: [f64; 2], y: [f64; 2]| (x[0] - y[0]).powi(2) + (x[1] - y[1]).powi(2);
     (0..p.height as usize)
         .into_par_iter()
@@ -78,24 +96,25 @@ pub fn hmm_mrf_objective(
                 let [n00, n01, n10, n11] = n[i];
                 acc[0] += n01 * lu + n00 * lu1 + n10 * lv + n11 * lv1;
                 // The half stencil: right, up, up-right, up-left.
+                let fx = fv(i);
                 let mut pairs = 0.0;
                 if c + 1 < w {
-                    pairs += sq(x, moved[i + 1]);
+                    pairs += sq(fx, fv(i + 1));
                 }
                 if k + 1 < p.height as usize {
-                    pairs += sq(x, moved[i + w]);
+                    pairs += sq(fx, fv(i + w));
                     if p.w_diag != 0.0 {
                         let mut diag = 0.0;
                         if c + 1 < w {
-                            diag += sq(x, moved[i + w + 1]);
+                            diag += sq(fx, fv(i + w + 1));
                         }
                         if c > 0 {
-                            diag += sq(x, moved[i + w - 1]);
+                            diag += sq(fx, fv(i + w - 1));
                         }
                         pairs += p.w_diag * diag;
                     }
                 }
-                acc[1] += -0.5 * p.lambda * ((x[0] - p.mu_u).powi(2) + (x[1] - p.mu_v).powi(2))
+                acc[1] += -0.5 * p.lambda * ((fx[0] - p.mu_u).powi(2) + (fx[1] - p.mu_v).powi(2))
                     - p.beta * pairs;
                 acc[2] += loglik[i];
                 acc[3] = acc[3].max(grad[i][0].abs().max(grad[i][1].abs()));
@@ -223,10 +242,14 @@ mod tests {
 
     #[test]
     fn objective_along_the_direction_is_q_map_of_the_moved_parameters() {
-        let (p, n, uv) = random_problem(4, 19, 9);
-        let grad = grad_of(&p, &n, &uv);
-        let ll = vec![0.0; uv.len()];
-        for alpha in [0.0, 0.3, -1.7] {
+        // Seed 4: log odds; seed 6: the prob-space variant.
+        for (seed, alpha) in [4, 6]
+            .into_iter()
+            .flat_map(|s| [(s, 0.0), (s, 0.3), (s, -1.7)])
+        {
+            let (p, n, uv) = random_problem(seed, 19, 9);
+            let grad = grad_of(&p, &n, &uv);
+            let ll = vec![0.0; uv.len()];
             let p = HmmMrfParams { alpha, ..p };
             let [data, prior, _, gmax] = hmm_mrf_objective(&p, &n, &ll, &uv, &grad);
             let mut moved = uv.clone();

@@ -246,20 +246,29 @@ pub struct HmmMrfParams {
     pub height: u32,
     /// `width × height`.
     pub n_cells: u32,
-    /// Padding.
-    pub pad: u32,
+    /// Where the prior's energy lives ([`hmm_mrf_space`]): on the log odds `u, v` themselves, or on
+    /// the probabilities `σ(u), σ(v)` (G.1's `prob-space` variant; the iterate stays in log odds).
+    pub space: u32,
     /// Coupling β.
     pub beta: f64,
     /// Weak prior precision λ towards `(mu_u, mu_v)`.
     pub lambda: f64,
-    /// Prior mean of `u`.
+    /// Prior mean of the first map, in the prior's space (a log odds, or a probability).
     pub mu_u: f64,
-    /// Prior mean of `v`.
+    /// Prior mean of the second map.
     pub mu_v: f64,
     /// Diagonal pair weight (0: first-order neighbourhood).
     pub w_diag: f64,
     /// Step along the preconditioned ascent direction `d = g ⊘ |h|` (objective and step kernels).
     pub alpha: f64,
+}
+
+/// Values of [`HmmMrfParams::space`]. Keep in sync with `shaders/shared/hmm_mrf.wgsl`.
+pub mod hmm_mrf_space {
+    /// The Gaussian MRF energy on the log odds `u = logit(p01)`, `v = logit(p10)` (G.1).
+    pub const LOGIT: u32 = 0;
+    /// The same energy on `p01 = σ(u)`, `p10 = σ(v)` (G.1's `prob-space` variant).
+    pub const PROB: u32 = 1;
 }
 
 /// One cell's HMM state across EM iterations. Keep in sync with `struct HmmCell` in

@@ -1,5 +1,5 @@
 // Shared by the M-step kernels of hmm-mrf (hmm_mrf_grad, hmm_mrf_objective, hmm_mrf_step;
-// ALGORITHMS.md G.2–G.4): the f64 parameters, the stencil of the Gaussian MRF prior, the
+// ALGORITHMS.md G.2–G.4): the f64 parameters, the prior's space, the stencil of the Gaussian MRF prior, the
 // preconditioned ascent direction, and f64 exp / log1p / sigmoid. CPU twins: HmmMrfParams in
 // kernels_ref/src/types.rs, the functions of kernels_ref/src/hmm_mrf_grad.rs.
 //
@@ -14,7 +14,7 @@ struct HmmMrfParams {
     width: u32,
     height: u32,
     n_cells: u32,
-    pad: u32,
+    space: u32, // HMM_MRF_LOGIT or HMM_MRF_PROB: where the prior's energy lives (G.1)
     beta: f64,
     lambda: f64,
     mu_u: f64,
@@ -81,13 +81,31 @@ fn sigmoid_f64(x: f64) -> f64 {
     return select(e * s, s, x >= f64(0.0));
 }
 
-// The preconditioned ascent direction d = g ⊘ |h| of a gradient record (g_u, g_v, h_u, h_v);
-// 0 where the curvature is 0 (a zeroed record: before the first gradient).
+// Values of HmmMrfParams.space (kernels_ref::types::hmm_mrf_space).
+const HMM_MRF_LOGIT = 0u;
+const HMM_MRF_PROB = 1u;
+
+// The prior's variables f(x) for log-odds parameters x: x itself, or σ(x) in G.1's prob-space
+// variant (the iterate stays in log odds; kernels_ref/src/hmm_mrf_grad.rs says why).
+fn prior_value(x: vec2<f64>) -> vec2<f64> {
+    if params.space == HMM_MRF_PROB {
+        return vec2<f64>(sigmoid_f64(x.x), sigmoid_f64(x.y));
+    }
+    return x;
+}
+
+// Per-cell trust region of the ascent direction, in log odds (kernels_ref::hmm_mrf_grad::MAX_STEP
+// says why: one line-search α for every cell).
+const MAX_STEP: f64 = 4.0;
+
+// The preconditioned ascent direction d = g ⊘ |h| of a gradient record (g_u, g_v, h_u, h_v), each
+// component clamped to ±MAX_STEP; 0 where the curvature is 0 (a zeroed record: before the first
+// gradient).
 fn direction(g: vec4<f64>) -> vec2<f64> {
     let zero = f64(0.0);
     return vec2<f64>(
-        select(g.x / abs(g.z), zero, g.z == zero),
-        select(g.y / abs(g.w), zero, g.w == zero),
+        select(clamp(g.x / abs(g.z), -MAX_STEP, MAX_STEP), zero, g.z == zero),
+        select(clamp(g.y / abs(g.w), -MAX_STEP, MAX_STEP), zero, g.w == zero),
     );
 }
 

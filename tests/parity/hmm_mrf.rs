@@ -13,24 +13,20 @@
 //! 1e-4 relative (measured: 5e-7 in probability, 3e-8 relative).
 
 use fieldmap::gpu::hmm_mrf::GpuMapEm;
-use fieldmap::methods::dynamic::hmm_mrf::{CpuMapEm, HmmMrfConfig, MapEmOps, map_em};
+use fieldmap::methods::dynamic::hmm_mrf::{CpuMapEm, HmmMrfConfig, MapEmOps, PriorSpace, map_em};
 use kernels_ref::rng::SplitMix64;
 use kernels_ref::types::{HmmMrfParams, HmmParams, HmmStats, hmm_flag};
 
 use super::hmm_em::random_sequences;
 
-fn prior(w: u32, h: u32, w_diag: f64) -> HmmMrfParams {
-    HmmMrfParams {
-        width: w,
-        height: h,
-        n_cells: w * h,
+fn prior(w: u32, h: u32, w_diag: f64, space: PriorSpace) -> HmmMrfParams {
+    HmmMrfConfig {
+        space,
         beta: 0.7,
-        lambda: 1e-4,
-        mu_u: (0.05f64 / 0.95).ln(),
-        mu_v: (0.05f64 / 0.95).ln(),
         w_diag,
-        ..HmmMrfParams::default()
+        ..HmmMrfConfig::default()
     }
+    .params(w, h)
 }
 
 /// Random E-step state: counts (30 % of cells none), log-likelihoods; and parameters.
@@ -73,8 +69,14 @@ fn counts(stats: &[HmmStats]) -> Vec<[f64; 4]> {
 #[test]
 fn hmm_mrf_grad_objective_and_step_match_their_references() {
     let gpu = crate::common::gpu();
-    for (w, h, w_diag, seed) in [(37u32, 23u32, 0.5, 1u64), (61, 17, 0.0, 2), (1, 5, 1.0, 3)] {
-        let pr = prior(w, h, w_diag);
+    for (w, h, w_diag, seed, space) in [
+        (37u32, 23u32, 0.5, 1u64, PriorSpace::Logit),
+        (61, 17, 0.0, 2, PriorSpace::Logit),
+        (1, 5, 1.0, 3, PriorSpace::Logit),
+        (37, 23, 1.0, 4, PriorSpace::Prob),
+        (61, 17, 0.0, 5, PriorSpace::Prob),
+    ] {
+        let pr = prior(w, h, w_diag, space);
         let n_cells = (w * h) as usize;
         let (stats, uv) = random_state(n_cells, seed);
         let n = counts(&stats);
@@ -83,7 +85,7 @@ fn hmm_mrf_grad_objective_and_step_match_their_references() {
         let hp = HmmParams::new(w * h, 1, 0.9, 0.9, 0.0, 0.0);
         let codes = vec![0u32; hp.words_per_step as usize];
         let mut g = GpuMapEm::new(gpu, &hp, &codes, pr, &uv, &stats).unwrap();
-        let what = format!("{w}×{h}, w_diag {w_diag}");
+        let what = format!("{w}×{h}, w_diag {w_diag}, {space:?}");
 
         g.gradient().unwrap();
         let gg = g.read_gradient().unwrap();
@@ -151,7 +153,7 @@ fn hmm_stats_matches_its_reference_in_ranges() {
             .collect();
         let mut cpu = stats.clone();
         kernels_ref::hmm_stats(&p, &codes, &uv, &mut cpu);
-        let pr = prior(cells, 1, 1.0);
+        let pr = prior(cells, 1, 1.0, PriorSpace::Prob);
         for words in [None, Some(3)] {
             let mut g = GpuMapEm::with_ranges(gpu, &p, &codes, pr, &uv, &stats, words).unwrap();
             g.e_step().unwrap();
@@ -183,63 +185,67 @@ fn map_em_on_the_gpu_matches_the_cpu() {
     let cells = w * h;
     let (codes, _) = random_sequences(cells, steps, 8);
     let p = HmmParams::new(cells, steps, 0.9, 0.9, 0.0, 0.0);
-    let pr = prior(w, h, 1.0);
-    let uv = vec![[(0.1f64 / 0.9).ln(); 2]; cells as usize];
-    // Unobserved cells flagged as the method does.
-    let stats: Vec<HmmStats> = (0..cells)
-        .map(|i| {
-            let seen = (0..steps).any(|t| {
-                kernels_ref::hmm_em::code_at(&codes, p.words_per_step, i, t)
-                    != kernels_ref::types::hmm_code::NONE
-            });
-            HmmStats {
-                rho1: 0.5,
-                flags: if seen { 0 } else { hmm_flag::UNOBSERVED },
-                ..HmmStats::default()
-            }
-        })
-        .collect();
-    let cfg = HmmMrfConfig {
-        max_iter: 30,
-        ..HmmMrfConfig::default()
-    };
-    let quiet = indicatif::ProgressBar::hidden();
-    let mut c = CpuMapEm::new(&p, &codes, pr, uv.clone(), &stats);
-    let rc = map_em(&mut c, &cfg, 1e-3, &[], &quiet).unwrap();
-    let mut g = GpuMapEm::new(gpu, &p, &codes, pr, &uv, &stats).unwrap();
-    let rg = map_em(&mut g, &cfg, 1e-3, &[], &quiet).unwrap();
-    eprintln!(
-        "MAP-EM: cpu {} iterations, {} gradients, {} evaluations, log posterior {:.6} ; gpu {} / {} / {}, {:.6}",
-        rc.iterations,
-        rc.gradients,
-        rc.evaluations,
-        rc.log_posterior.last().unwrap(),
-        rg.iterations,
-        rg.gradients,
-        rg.evaluations,
-        rg.log_posterior.last().unwrap()
-    );
-    for (k, (a, b)) in rc.log_posterior.iter().zip(&rg.log_posterior).enumerate() {
-        assert!(
-            (a - b).abs() <= 1e-4 * a.abs(),
-            "iteration {k}: log posterior cpu {a} gpu {b}"
+    for space in [PriorSpace::Logit, PriorSpace::Prob] {
+        let pr = prior(w, h, 1.0, space);
+        let uv = vec![[(0.1f64 / 0.9).ln(); 2]; cells as usize];
+        // Unobserved cells flagged as the method does.
+        let stats: Vec<HmmStats> = (0..cells)
+            .map(|i| {
+                let seen = (0..steps).any(|t| {
+                    kernels_ref::hmm_em::code_at(&codes, p.words_per_step, i, t)
+                        != kernels_ref::types::hmm_code::NONE
+                });
+                HmmStats {
+                    rho1: 0.5,
+                    flags: if seen { 0 } else { hmm_flag::UNOBSERVED },
+                    ..HmmStats::default()
+                }
+            })
+            .collect();
+        let cfg = HmmMrfConfig {
+            space,
+            beta: 0.7,
+            max_iter: 30,
+            ..HmmMrfConfig::default()
+        };
+        let quiet = indicatif::ProgressBar::hidden();
+        let mut c = CpuMapEm::new(&p, &codes, pr, uv.clone(), &stats);
+        let rc = map_em(&mut c, &cfg, 1e-3, &[], &quiet).unwrap();
+        let mut g = GpuMapEm::new(gpu, &p, &codes, pr, &uv, &stats).unwrap();
+        let rg = map_em(&mut g, &cfg, 1e-3, &[], &quiet).unwrap();
+        eprintln!(
+            "MAP-EM: cpu {} iterations, {} gradients, {} evaluations, log posterior {:.6} ; gpu {} / {} / {}, {:.6}",
+            rc.iterations,
+            rc.gradients,
+            rc.evaluations,
+            rc.log_posterior.last().unwrap(),
+            rg.iterations,
+            rg.gradients,
+            rg.evaluations,
+            rg.log_posterior.last().unwrap()
         );
-    }
-    // Generalised EM on both: the log posterior never decreases (f32 E-step: within its rounding).
-    for r in [&rc, &rg] {
-        for w in r.log_posterior.windows(2) {
-            assert!(w[1] >= w[0] - 1e-6 * w[0].abs(), "{:?}", r.log_posterior);
+        for (k, (a, b)) in rc.log_posterior.iter().zip(&rg.log_posterior).enumerate() {
+            assert!(
+                (a - b).abs() <= 1e-4 * a.abs(),
+                "iteration {k}: log posterior cpu {a} gpu {b}"
+            );
         }
-    }
-    let (sc, sg) = (c.state().unwrap(), g.state().unwrap());
-    let sig = |x: f64| 1.0 / (1.0 + (-x).exp());
-    let mut worst = 0.0f64;
-    for (i, (a, b)) in sc.uv.iter().zip(&sg.uv).enumerate() {
-        for q in 0..2 {
-            let e = (sig(a[q]) - sig(b[q])).abs();
-            worst = worst.max(e);
-            assert!(e <= 2e-3, "cell {i}: cpu {a:?} gpu {b:?}");
+        // Generalised EM on both: the log posterior never decreases (f32 E-step: within its rounding).
+        for r in [&rc, &rg] {
+            for w in r.log_posterior.windows(2) {
+                assert!(w[1] >= w[0] - 1e-6 * w[0].abs(), "{:?}", r.log_posterior);
+            }
         }
+        let (sc, sg) = (c.state().unwrap(), g.state().unwrap());
+        let sig = |x: f64| 1.0 / (1.0 + (-x).exp());
+        let mut worst = 0.0f64;
+        for (i, (a, b)) in sc.uv.iter().zip(&sg.uv).enumerate() {
+            for q in 0..2 {
+                let e = (sig(a[q]) - sig(b[q])).abs();
+                worst = worst.max(e);
+                assert!(e <= 2e-3, "cell {i}: cpu {a:?} gpu {b:?}");
+            }
+        }
+        eprintln!("MAP-EM GPU vs CPU ({space:?}): max |Δ probability| {worst:.1e}");
     }
-    eprintln!("MAP-EM GPU vs CPU: max |Δ probability| {worst:.1e}");
 }

@@ -1,6 +1,6 @@
 //! The thesis's dynamic-map experiments on a scene with ground truth (ALGORITHMS.md §K and §N:
-//! Table 5.5, Figs. 5.7–5.18, Tables 5.1–5.3), run by `fieldmap demo`: `hmm`, `hmm-mrf` and
-//! `hmm-grf` fitted to the same sequences and scored per group of cells — well observed (≥ 20
+//! Table 5.5, Figs. 5.7–5.18, Tables 5.1–5.3), run by `fieldmap demo`: `hmm`, `hmm-mrf` (with the
+//! default prior on probabilities, and with G.1's log-odds prior) and `hmm-grf` fitted to the same sequences and scored per group of cells — well observed (≥ 20
 //! steps), sparsely observed (1–19), never observed, and **hidden**: truth-dynamic cells whose every
 //! observation the experiment removes (30 % of the well-observed dynamic cells, seeded), so that
 //! "unobserved cells inside a dynamic region" exist with a known answer. `hmm` says nothing there;
@@ -33,6 +33,8 @@ pub const TRACE_ITERATIONS: u32 = 100;
 /// One row of Table 5.5.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct Row {
+    /// The method, with the prior's space for `hmm-mrf` when it is not the default.
+    pub label: String,
     /// Method.
     pub method: DynamicMethod,
     /// Backend it ran on.
@@ -179,13 +181,22 @@ pub fn run(
     let mut rows = Vec::new();
     let mut maps: Vec<(DynamicMethod, LayerSet)> = Vec::new();
     let mut mrf_trace = Vec::new();
-    for method in [
-        DynamicMethod::Hmm,
-        DynamicMethod::HmmMrf,
-        DynamicMethod::HmmGrf,
+    // hmm-mrf twice: with the default prior (on probabilities) and with G.1's log-odds prior, the
+    // comparison that chose the default. Traces and parameter maps come from the first.
+    let logit = super::hmm_mrf::HmmMrfConfig {
+        space: super::hmm_mrf::PriorSpace::Logit,
+        ..base.mrf
+    };
+    for (label, method, mrf) in [
+        ("hmm", DynamicMethod::Hmm, base.mrf),
+        ("hmm-mrf", DynamicMethod::HmmMrf, base.mrf),
+        ("hmm-mrf logit", DynamicMethod::HmmMrf, logit),
+        ("hmm-grf", DynamicMethod::HmmGrf, base.mrf),
     ] {
+        let variant = label.contains(' ');
         let cfg = DynamicConfig {
             method,
+            mrf,
             ..base.clone()
         };
         let backend = backend_for(method);
@@ -198,10 +209,13 @@ pub fn run(
             grf,
         } = fit(&edited, &cfg, backend, &watch, progress)?;
         let seconds = t.elapsed().as_secs_f64();
-        if let Some(r) = &mrf {
+        if let Some(r) = &mrf
+            && !variant
+        {
             mrf_trace = r.trace.clone();
         }
         let row = Row {
+            label: label.to_string(),
             method,
             backend: backend.device_name(),
             seconds,
@@ -220,13 +234,12 @@ pub fn run(
             mrf: mrf.into_iter().collect(),
             grf: grf.into_iter().collect(),
         };
-        let name = serde_json::to_value(method)
-            .ok()
-            .and_then(|v| v.as_str().map(String::from))
-            .unwrap_or_default();
+        let name = label.replace(' ', "-");
         let extra = serde_json::json!({ "experiment": { "row": &row, "hidden_cells": hidden.iter().filter(|&&h| h).count() } });
         write_dynamic_outputs(&dir.join(&name), &cfg, &run, backend, extra)?;
-        maps.push((method, run.layers));
+        if !variant {
+            maps.push((method, run.layers));
+        }
         rows.push(row);
     }
     // Traces.

@@ -1,6 +1,7 @@
 //! `hmm-mrf` (ALGORITHMS.md §G, the thesis's Algorithm 5), CPU: the per-cell HMMs of `hmm` with a
-//! Gaussian MRF prior coupling neighbouring cells' transition parameters in log odds
-//! (`u = logit(p01)`, `v = logit(p10)`), all estimated jointly by MAP-EM. The E-step is `hmm`'s
+//! Gaussian MRF prior coupling neighbouring cells' transition parameters (on the probabilities or
+//! on their log odds; the iterate is always the log odds `u = logit(p01)`, `v = logit(p10)`), all
+//! estimated jointly by MAP-EM. The E-step is `hmm`'s
 //! (per cell, gaps in closed form, `kernels_ref::hmm_em::stats_gaps`); the M-step maximises
 //! `Q_MAP` over all `2N` parameters by diagonally preconditioned ascent with Algorithm 7's line
 //! search (`kernels_ref::hmm_mrf_grad`). Cells never observed enter only through the prior: their
@@ -12,8 +13,15 @@
 //! ([`map_em`]) runs both: on the CPU the references (f64 throughout), on the GPU the WGSL kernels
 //! (`crate::gpu::hmm_mrf`: f32 E-step as `hmm_em`, f64 M-step).
 //!
-//! Choices where the spec is open: β = 1, λ = 1e-4 towards logit(0.05), second order with diagonal
-//! weight 1 (as the static MRF methods), at most 20 inner ascent steps per M-step (G.5's m_max),
+//! Choices where the spec is open: the prior's energy on the probabilities (G.1's `prob-space`
+//! variant, `--prior-space prob`, the default) rather than on the log odds — measured on the
+//! dynamic scene's Table 5.5 (`fieldmap demo`): in log odds a well-observed static cell (≈ −14)
+//! outweighs a dynamic neighbour (≈ −2), so small dynamic objects were smoothed into their static
+//! surroundings and not one hidden dynamic cell was predicted dynamic; on probabilities they keep
+//! their dynamics and hidden cells are predicted from them, at some cost on sparsely observed static
+//! cells (README, "Dynamic maps"). β = 1, λ = 1e-4 towards 0.05 (logit(0.05) in log odds), second
+//! order with diagonal weight 1 (as the static MRF methods), a per-cell trust region of 4 in log
+//! odds on the ascent direction, at most 20 inner ascent steps per M-step (G.5's m_max),
 //! stopping the inner loop when ‖g‖∞ ≤ 1e-6·(1 + max_i n_i) (G.5's tol_g) or Q_MAP rises by less
 //! than 1e-10 relative, and at most 100 EM iterations, stopping when the log posterior changes by
 //! less than 1e-8 relative. ρ₁ of an observed cell is replaced by its γ₀(1) at every E-step.
@@ -21,7 +29,7 @@
 use kernels_ref::hmm_em::Stats;
 use kernels_ref::hmm_mrf_objective::{hmm_mrf_objective, line_search};
 use kernels_ref::hmm_stats::{hmm_stats_main, prob};
-use kernels_ref::types::{HmmCell, HmmMrfParams, HmmParams, HmmStats, hmm_flag};
+use kernels_ref::types::{HmmCell, HmmMrfParams, HmmParams, HmmStats, hmm_flag, hmm_mrf_space};
 use kernels_ref::{hmm_mrf_grad, hmm_mrf_step};
 use rayon::prelude::*;
 
@@ -30,9 +38,21 @@ use crate::evidence::Backend;
 use crate::methods::dynamic::hmm::HmmConfig;
 use crate::methods::dynamic::sequence::Sequences;
 
+/// Where the MRF prior's energy lives (G.1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum PriorSpace {
+    /// On the log odds `logit(p01)`, `logit(p10)` (G.1's model).
+    Logit,
+    /// On the probabilities `p01`, `p10` themselves (G.1's `prob-space` variant).
+    Prob,
+}
+
 /// Parameters of the MRF prior over the transition maps.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct HmmMrfConfig {
+    /// Where the energy lives.
+    pub space: PriorSpace,
     /// Coupling β.
     pub beta: f64,
     /// Weak prior precision λ.
@@ -47,9 +67,32 @@ pub struct HmmMrfConfig {
     pub inner: u32,
 }
 
+impl HmmMrfConfig {
+    /// The M-step kernels' parameters for a `width × height` grid (`alpha` 0).
+    pub fn params(&self, width: u32, height: u32) -> HmmMrfParams {
+        let (space, mu) = match self.space {
+            PriorSpace::Logit => (hmm_mrf_space::LOGIT, logit(self.mu)),
+            PriorSpace::Prob => (hmm_mrf_space::PROB, self.mu),
+        };
+        HmmMrfParams {
+            width,
+            height,
+            n_cells: width * height,
+            space,
+            beta: self.beta,
+            lambda: self.lambda,
+            mu_u: mu,
+            mu_v: mu,
+            w_diag: self.w_diag,
+            alpha: 0.0,
+        }
+    }
+}
+
 impl Default for HmmMrfConfig {
     fn default() -> Self {
         HmmMrfConfig {
+            space: PriorSpace::Prob,
             beta: 1.0,
             lambda: 1e-4,
             mu: 0.05,
@@ -342,17 +385,7 @@ pub fn run_hmm_mrf(
     }
     let g = seqs.geometry;
     let n_cells = g.len();
-    let prior = HmmMrfParams {
-        width: g.width,
-        height: g.height,
-        n_cells: n_cells as u32,
-        beta: cfg.beta,
-        lambda: cfg.lambda,
-        mu_u: logit(cfg.mu),
-        mu_v: logit(cfg.mu),
-        w_diag: cfg.w_diag,
-        ..HmmMrfParams::default()
-    };
+    let prior = cfg.params(g.width, g.height);
     // E-step only: EM's own convergence tolerances do not apply.
     let p = HmmParams {
         tol_ll: 0.0,
