@@ -168,6 +168,7 @@ fn interior(counts: &Counts, geometry: &GridGeometry, band: RowBand, window: Row
         geometry: geometry.rows(band),
         hits: counts.hits[k0..k1].to_vec(),
         misses: counts.misses[k0..k1].to_vec(),
+        weight: counts.weight,
     }
 }
 
@@ -213,10 +214,16 @@ pub fn run_banded(
         solver_converged: true,
         ..BandedReport::default()
     };
+    // Banded runs integrate at the mean poses: the sigma-point weighting of `run_static` is not
+    // carried through the bands (README, "The robot side").
+    let sensor = evidence::SensorConfig {
+        pose_uncertainty: false,
+        ..cfg.sensor.clone()
+    };
     let source = evidence::LogSource {
         path: &cfg.input,
         read: &cfg.read,
-        sensor: &cfg.sensor,
+        sensor: &sensor,
     };
     let geometry = geometry_for(cfg, &survey)?;
     rep.timings_s[0] = survey_s;

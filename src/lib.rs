@@ -4,7 +4,8 @@
 //! Data flow (DESIGN.md): log readers ([`log`]) stream [`scan::Scan`]s → [`evidence`] turns beams into
 //! per-cell counts on a backend (CPU reference in `kernels_ref`, or [`gpu`]) → a method
 //! ([`methods`]) turns evidence into named layers → writers ([`output`]) put them on disk atomically.
-//! [`mapping`] strings these together; [`sim`] and [`eval`] make and score test worlds.
+//! [`mapping`] strings these together; [`sim`] and [`eval`] make and score test worlds; [`robot`] is
+//! the serial capture, localisation and pose-uncertain input of a small robot.
 
 pub mod banded;
 pub mod error;
@@ -16,6 +17,7 @@ pub mod log;
 pub mod mapping;
 pub mod methods;
 pub mod output;
+pub mod robot;
 pub mod scan;
 pub mod sim;
 

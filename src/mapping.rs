@@ -175,10 +175,16 @@ pub fn run_static_surveyed(
         survey_s,
         ..Timings::default()
     };
+    // Sigma points only where there is a pose covariance to integrate over (ALGORITHMS.md I.6):
+    // for a log without one they would only repeat every beam six times.
+    let sensor = evidence::SensorConfig {
+        pose_uncertainty: cfg.sensor.pose_uncertainty && survey.scans_with_pose_cov > 0,
+        ..cfg.sensor.clone()
+    };
     let source = evidence::LogSource {
         path: &cfg.input,
         read: &cfg.read,
-        sensor: &cfg.sensor,
+        sensor: &sensor,
     };
     let geometry = geometry_for(cfg, &survey)?;
 
@@ -196,7 +202,10 @@ pub fn run_static_surveyed(
     )?;
     timings.prepare_s = accumulate.prepare_s;
     let t = Instant::now();
-    let counts = acc.finish()?;
+    let mut counts = acc.finish()?;
+    if sensor.pose_uncertainty {
+        counts.weight = 1.0 / evidence::POSE_SIGMA_POINTS as f64;
+    }
     timings.traverse_s = accumulate.traverse_s + t.elapsed().as_secs_f64();
 
     let t = Instant::now();

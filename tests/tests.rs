@@ -8,4 +8,5 @@ mod methods;
 mod output_formats;
 mod parity;
 mod real_logs;
+mod robot;
 mod shaders;

@@ -28,6 +28,17 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Map(MapCommand::Dynamic(a)) => map_dynamic(*a),
         Command::Simulate(SimulateCommand::Static(a)) => simulate_static(a),
         Command::Simulate(SimulateCommand::Dynamic(a)) => simulate_dynamic(a),
+        Command::Simulate(SimulateCommand::Robot(a)) => {
+            let cfg = crate::robot::sim::RobotSimConfig {
+                laps: a.laps,
+                seed: a.seed,
+                ..Default::default()
+            };
+            let (track, port) = (a.track.as_deref(), a.port.as_deref());
+            Ok(crate::robot::sim::simulate_robot_command(
+                &a.out, track, &cfg, port, a.quiet,
+            )?)
+        }
         Command::Convert(a) => convert(a),
         Command::Eval(a) => eval_cmd(a),
         Command::Bench(a) if a.hmm.is_some() => {
@@ -61,6 +72,10 @@ pub fn run(cli: Cli) -> Result<()> {
                 a.repeat,
             ),
         },
+        Command::Capture(a) => {
+            crate::robot::capture::run_capture_cli(&a.port, a.baud, &a.out, a.duration, a.quiet)
+        }
+        Command::Localize(a) => crate::robot::localize::run_localize_cli(&a),
         Command::Info => info(),
     }
 }
@@ -137,6 +152,7 @@ fn static_config(input: PathBuf, method: StaticMethod, e: &EvidenceArgs) -> Resu
             free_range: e.free_range,
             usable_range: e.usable_range,
             alpha: e.alpha,
+            pose_uncertainty: !e.mean_poses,
         },
         read: ReadOptions { lenient: e.lenient },
         holdout_every: e.holdout,
@@ -183,6 +199,7 @@ fn map_dynamic(a: MapDynamicArgs) -> Result<()> {
         codes_budget_bytes: a.codes_budget_mib.map(|m| m << 20),
         mrf: crate::methods::dynamic::hmm_mrf::HmmMrfConfig {
             beta: a.prior_beta,
+            space: a.prior_space,
             ..Default::default()
         },
         grf,
@@ -715,7 +732,7 @@ fn demo_table_5_5(
         x.hidden_cells
     );
     println!(
-        "{:<8} {:>22} {:>22} {:>14} {:>28} {:>8}",
+        "{:<14} {:>22} {:>22} {:>14} {:>28} {:>8}",
         "method",
         "observed ≥20 fr/occ acc",
         "sparse 1–19 fr/occ acc",
@@ -735,8 +752,8 @@ fn demo_table_5_5(
         let dyn_share = r.hidden.recall[crate::methods::dynamic::hmm::class::DYNAMIC as usize]
             .map_or("–".into(), |v| format!("{:.0}%", 100.0 * v));
         println!(
-            "{:<8} {:>22} {:>22} {:>14} {:>28} {:>8.2}",
-            serde_json::to_value(r.method)?.as_str().unwrap_or(""),
+            "{:<14} {:>22} {:>22} {:>14} {:>28} {:>8.2}",
+            r.label,
             format!(
                 "{}/{} {}",
                 f(r.observed.mae_p01_static_free),

@@ -8,6 +8,7 @@ use std::path::PathBuf;
 use clap::{Args, Parser, Subcommand};
 
 use crate::evidence::BackendChoice;
+use crate::methods::dynamic::hmm_mrf::PriorSpace;
 use crate::methods::static_map::StaticMethod;
 use crate::methods::static_map::grf::GrfKernel;
 use crate::methods::static_map::mrf::{MrfConfig, NoiseModel};
@@ -41,6 +42,26 @@ pub enum Command {
     Eval(EvalArgs),
     /// Measure beam integration throughput, CPU vs GPU, on a log.
     Bench(BenchArgs),
+    /// Record the robot's serial frames into an .fmlog (until Ctrl-C, --duration or disconnect).
+    ///
+    /// Each valid frame (CRC checked; duplicates dropped) is appended at once as one record
+    /// (host time | raw frame), so the file is always a valid fmlog and a crash loses at most one
+    /// frame. A disconnect (adapter unplugged, the other end closed) ends the capture normally,
+    /// keeping everything written. At the end two lines go to stdout and nothing else: a summary
+    /// ("captured N frames to OUT in S s: C CRC failures, B bad lengths, L lost, D duplicates,
+    /// K bytes skipped, R SEQ restarts; disconnected (why)") and the same report as one JSON object
+    /// {"output", "frames_written", "seconds", "disconnected", "disconnect_reason", "ended_by"
+    /// (stopped | duration | disconnected), "parser": {"bytes_in", "frames_ok", "crc_failures",
+    /// "bad_length", "bytes_skipped", "lost_frames", "duplicates", "seq_restarts"}}.
+    Capture(CaptureArgs),
+    /// Localise a captured run against its track: dead reckoning, UKF and unscented RTS smoother.
+    ///
+    /// Writes to --out DIR: `scans.fmlog` (the IR readings as one-beam scans at the smoothed poses
+    /// with their covariances: `map static --input DIR/scans.fmlog` integrates them with the pose
+    /// uncertainty), `scans_mean.fmlog` (the same at the mean poses, no covariance), `poses.csv`
+    /// (per frame: dead reckoning, UKF, URTS means and the URTS covariance) and `report.json`
+    /// (update counts; with --truth the RMSE of each estimate).
+    Localize(LocalizeArgs),
     /// List GPU adapters, their limits and features.
     Info,
 }
@@ -62,6 +83,9 @@ pub enum SimulateCommand {
     /// The dynamic scene: the static one plus a door, boxes and furniture that appear and disappear
     /// by known 2-state Markov chains (one step per lap); CARMEN log + per-cell truth.
     Dynamic(SimDynamicArgs),
+    /// A line-following 3pi robot on a track (ALGORITHMS.md J.3): serial frames (run.fmlog),
+    /// true poses, the track and the truth grid of its walls.
+    Robot(SimRobotArgs),
 }
 
 /// Flags shared by every command that reads a log and builds evidence.
@@ -83,6 +107,10 @@ pub struct EvidenceArgs {
     /// No-return beams mark their ray free (up to --free-range) instead of being ignored.
     #[arg(long)]
     pub max_range_free: bool,
+    /// Ignore the scans' pose covariances (`localize` writes them): integrate at the mean poses
+    /// instead of over 6 sigma points of each pose (ALGORITHMS.md I.6).
+    #[arg(long)]
+    pub mean_poses: bool,
     /// How far a no-return beam clears with --max-range-free (m).
     #[arg(long)]
     pub free_range: Option<f64>,
@@ -264,9 +292,14 @@ pub struct MapDynamicArgs {
     /// runs are processed in bands of rows, one pass over the log each.
     #[arg(long)]
     pub codes_budget_mib: Option<u64>,
-    /// hmm-mrf: coupling β of the MRF prior over the log-odds transition maps.
+    /// hmm-mrf: coupling β of the MRF prior over the transition maps.
     #[arg(long, default_value_t = 1.0)]
     pub prior_beta: f64,
+    /// hmm-mrf: where the MRF prior's energy lives — on the transition probabilities (`prob`:
+    /// small dynamic objects keep their dynamics, unobserved cells take their neighbours' mean
+    /// probability) or on their log odds (`logit`: G.1's model; smooths harder).
+    #[arg(long, value_enum, default_value_t = PriorSpace::Prob)]
+    pub prior_space: PriorSpace,
     /// hmm-grf: prior mean of both log-odds transition maps, as a probability (default: each map's
     /// mean over the training cells). The GRF's kernel, ℓ, s_f², tile and margin are the static
     /// grf's flags (--kernel, --ell, --sf2, --grf-tile, --grf-margin).
@@ -292,6 +325,29 @@ pub struct SimDynamicArgs {
     /// Laps of the trajectory = time steps of the objects' Markov chains.
     #[arg(long, default_value_t = 100)]
     pub laps: usize,
+    /// No summary.
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+/// `simulate robot` flags.
+#[derive(Debug, Args)]
+pub struct SimRobotArgs {
+    /// Output folder: run.fmlog, truth_poses.csv, track.toml, truth.{exr,pgm,yaml}.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Track file (TOML; default: the builtin arena).
+    #[arg(long)]
+    pub track: Option<PathBuf>,
+    /// Laps to drive.
+    #[arg(long, default_value_t = 3)]
+    pub laps: usize,
+    /// Random seed (true wheel gains and all noise).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Also write the frames in real time (20 ms each) to this serial device, e.g. a pseudo-terminal.
+    #[arg(long)]
+    pub port: Option<PathBuf>,
     /// No summary.
     #[arg(long, short)]
     pub quiet: bool,
@@ -414,4 +470,49 @@ pub struct BenchArgs {
     /// --hmm-steps steps (e.g. 1000000).
     #[arg(long, conflicts_with_all = ["mrf", "grf", "hmm"])]
     pub hmm_mrf: Option<u32>,
+}
+
+/// `localize` flags.
+#[derive(Debug, Args)]
+pub struct LocalizeArgs {
+    /// The run: an .fmlog of robot frames (`fieldmap capture` or `simulate robot`).
+    pub run: PathBuf,
+    /// The track file (line, marks, walls, robot and IR parameters), as `simulate robot` writes it.
+    #[arg(long)]
+    pub track: PathBuf,
+    /// Output folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Ground-truth poses (`truth_poses.csv` of `simulate robot`): report pose RMSEs.
+    #[arg(long)]
+    pub truth: Option<PathBuf>,
+    /// Also correct with the IR ranges to the track's walls (off: the map is built from them).
+    #[arg(long)]
+    pub ir_updates: bool,
+    /// Sigma-point spread α (β = 2, κ = 0).
+    #[arg(long, default_value_t = 1.0)]
+    pub alpha: f64,
+    /// No summary.
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+/// `capture` flags.
+#[derive(Debug, Args)]
+pub struct CaptureArgs {
+    /// Serial port of the robot's radio (e.g. /dev/ttyUSB0; a pseudo-terminal works too).
+    #[arg(long)]
+    pub port: String,
+    /// Baud rate.
+    #[arg(long, default_value_t = 115_200)]
+    pub baud: u32,
+    /// Output .fmlog (created or truncated; written as frames arrive).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Stop after this many seconds (default: until Ctrl-C or disconnect).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// No live status line on stderr (the final summary is still printed).
+    #[arg(long, short)]
+    pub quiet: bool,
 }

@@ -85,6 +85,10 @@ pub struct Counts {
     pub hits: Vec<u32>,
     /// Beams whose inverse sensor model said "free" for the cell.
     pub misses: Vec<u32>,
+    /// Evidence per count: 1, or `1/K` when every scan was split into `K` pose sigma points
+    /// ([`SensorConfig::pose_uncertainty`]), so that `weight·hits` and `weight·misses` are the
+    /// sigma-weighted beam counts of ALGORITHMS.md I.6.
+    pub weight: f64,
 }
 
 /// Accumulates beams into counts on a backend.
@@ -194,6 +198,7 @@ impl Accumulator {
                 geometry: geometry.rows(window),
                 hits: hits.into_iter().map(AtomicU32::into_inner).collect(),
                 misses: misses.into_iter().map(AtomicU32::into_inner).collect(),
+                weight: 1.0,
             }),
             Accumulator::Gpu(g) => {
                 let geometry = g.geometry();
@@ -202,6 +207,7 @@ impl Accumulator {
                     geometry,
                     hits,
                     misses,
+                    weight: 1.0,
                 })
             }
         }
@@ -214,7 +220,35 @@ pub fn is_heldout(index: u64, every: Option<u32>) -> bool {
     every.is_some_and(|n| n > 0 && index.is_multiple_of(n as u64))
 }
 
-/// Turn one scan into beam records against `frame`, appending to `out`.
+/// Sigma points per scan under [`SensorConfig::pose_uncertainty`]: `2L` for the pose's `L = 3`.
+pub const POSE_SIGMA_POINTS: usize = 6;
+
+/// The `2L = 6` sigma points of a pose `N(m, P)` with α = 1, κ = 0 (λ = 0): `m ± columns of
+/// chol(3P)`, each of weight 1/6 (the centre's weight is 0). These are ALGORITHMS.md I.6's
+/// non-negative weights: the map is an average over poses, which negative weights would break. A
+/// covariance that is not positive definite (e.g. zero) gives the mean six times.
+pub fn pose_sigma_points(m: [f64; 3], cov: &[f64; 9]) -> [[f64; 3]; POSE_SIGMA_POINTS] {
+    let p = nalgebra::Matrix3::from_row_slice(cov) * 3.0;
+    let mut out = [m; POSE_SIGMA_POINTS];
+    if let Some(c) = nalgebra::Cholesky::new(p) {
+        let l = c.l();
+        for j in 0..3 {
+            for d in 0..3 {
+                out[j][d] = m[d] + l[(d, j)];
+                out[j + 3][d] = m[d] - l[(d, j)];
+            }
+        }
+    }
+    out
+}
+
+/// Turn one scan into beam records against `frame`, appending to `out`. Under
+/// [`SensorConfig::pose_uncertainty`] every scan becomes [`POSE_SIGMA_POINTS`] scans at the sigma
+/// points of its pose covariance (at its pose, repeated, when it has none), so that each count is
+/// worth `1/6` of a beam ([`Counts::weight`]): the "mean log-odds" variant of ALGORITHMS.md I.6,
+/// `Δy = Σ_j ω_j (logit p^j − l₀)`, `Δn = Σ_j ω_j 1[touched by X^j]`. Why that variant and not the
+/// expected inverse model `logit(Σ_j ω_j p^j)`: it is linear in the per-sigma-point beams, so it
+/// runs through the same integer counters, the same traversal kernel and both backends unchanged.
 pub fn scan_beams(
     scan: &Scan,
     frame: &BeamFrame,
@@ -223,11 +257,26 @@ pub fn scan_beams(
     out: &mut Vec<Beam>,
 ) {
     let model = sensor.model_for(scan, no_return, frame.resolution);
-    let (sx, sy) = (scan.sensor_pose.x, scan.sensor_pose.y);
-    for (i, &z) in scan.ranges.iter().enumerate() {
-        if let Some(b) = prepare_beam(frame, &model, sx, sy, scan.beam_angle(i), z as f64) {
-            out.push(b);
+    let pose = &scan.sensor_pose;
+    let mut one = |sx: f64, sy: f64, dtheta: f64| {
+        for (i, &z) in scan.ranges.iter().enumerate() {
+            let a = scan.beam_angle(i) + dtheta;
+            if let Some(b) = prepare_beam(frame, &model, sx, sy, a, z as f64) {
+                out.push(b);
+            }
         }
+    };
+    if !sensor.pose_uncertainty {
+        one(pose.x, pose.y, 0.0);
+        return;
+    }
+    let m = [pose.x, pose.y, pose.theta];
+    let points = match &scan.pose_cov {
+        Some(cov) => pose_sigma_points(m, cov),
+        None => [m; POSE_SIGMA_POINTS],
+    };
+    for x in points {
+        one(x[0], x[1], x[2] - pose.theta);
     }
 }
 
@@ -249,6 +298,8 @@ pub struct Survey {
     pub scans: u64,
     /// Readings read.
     pub readings: u64,
+    /// Scans that carry a pose covariance.
+    pub scans_with_pose_cov: u64,
     /// The no-return rule in force.
     pub no_return: NoReturn,
     /// `[min_x, min_y, max_x, max_y]` of sensor positions and hit points (before the margin).
@@ -264,10 +315,12 @@ pub fn survey(source: &LogSource<'_>) -> Result<Survey> {
     let mut det = sensor::Detector::new(sensor);
     let mut scans = 0u64;
     let mut readings = 0u64;
+    let mut with_cov = 0u64;
     for scan in reader.by_ref() {
         let scan = scan?;
         det.add(&scan);
         scans += 1;
+        with_cov += scan.pose_cov.is_some() as u64;
         readings += scan.ranges.len() as u64;
     }
     let stats = reader.stats().clone();
@@ -282,6 +335,7 @@ pub fn survey(source: &LogSource<'_>) -> Result<Survey> {
     Ok(Survey {
         scans,
         readings,
+        scans_with_pose_cov: with_cov,
         no_return,
         bounds,
         stats,
@@ -377,7 +431,13 @@ pub fn stream_beams(
                 .collect();
             beams.clear();
             for (s, v) in batch.iter().zip(&per_scan) {
-                rep.readings_dropped += (s.ranges.len() - v.len()) as u64;
+                let k = if sensor.pose_uncertainty {
+                    POSE_SIGMA_POINTS
+                } else {
+                    1
+                };
+                rep.readings_dropped +=
+                    (s.ranges.len() * k).saturating_sub(v.len()).div_ceil(k) as u64;
                 beams.extend_from_slice(v);
             }
             rep.scans_used += batch.len() as u64;

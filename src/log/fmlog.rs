@@ -15,8 +15,9 @@
 //! while writing leaves at most one truncated record at the end, which the reader reports (or, in
 //! lenient mode, drops). Lengths above [`MAX_RECORD_LEN`] are corruption.
 //!
-//! Record kinds: [`KIND_SCAN`] = 1; 2 ([`KIND_ROBOT_FRAME`], raw robot frames of a serial capture)
-//! and 3 ([`KIND_POSE`]) are reserved. A reader skips (and counts) kinds it does not know, so a
+//! Record kinds: [`KIND_SCAN`] = 1; 2 ([`KIND_ROBOT_FRAME`]: `f64 host time | frame bytes`, the
+//! raw robot frames of a serial capture, read back by `crate::robot::capture::read_frames`);
+//! 3 ([`KIND_POSE`]) is reserved. The scan reader skips (and counts) kinds it does not use, so a
 //! version-1 reader can read files that carry later kinds.
 //!
 //! Scan payload (kind 1):
@@ -48,7 +49,7 @@ pub const HEADER_LEN: usize = 16;
 pub const MAX_RECORD_LEN: u32 = 64 << 20;
 /// Record kind: one [`Scan`].
 pub const KIND_SCAN: u8 = 1;
-/// Record kind (reserved): a raw robot frame of a serial capture.
+/// Record kind: a raw robot frame of a serial capture (`f64 host time | frame bytes`).
 pub const KIND_ROBOT_FRAME: u8 = 2;
 /// Record kind (reserved): a pose.
 pub const KIND_POSE: u8 = 3;
@@ -129,6 +130,16 @@ impl FmlogWriter {
             p.extend_from_slice(&r.to_le_bytes());
         }
         self.append_record(KIND_SCAN, &p)
+    }
+
+    /// Append one raw robot frame of a serial capture ([`KIND_ROBOT_FRAME`]): payload
+    /// `f64 host_time_s | frame bytes` (the frame as received, sync through CRC; see
+    /// `crate::robot::frame`). Flushed before returning, so a crash loses at most this frame.
+    pub fn append_robot_frame(&mut self, host_time_s: f64, frame: &[u8]) -> Result<()> {
+        let mut p = Vec::with_capacity(8 + frame.len());
+        p.extend_from_slice(&host_time_s.to_le_bytes());
+        p.extend_from_slice(frame);
+        self.append_record(KIND_ROBOT_FRAME, &p)
     }
 
     /// Append one record of any kind: framing, CRC, a single `write_all`, flush.
@@ -240,77 +251,136 @@ impl<R: Read> FmlogReader<R> {
     }
 }
 
+/// Where a record read by [`FmlogReader::next_record`] is, and its kind; its payload is
+/// [`FmlogReader::payload`] until the next read.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct RecordHead {
+    /// Record kind.
+    pub kind: u8,
+    /// Byte offset of the record in the file.
+    pub offset: u64,
+    /// 1-based index of the record in the file.
+    pub index: u64,
+}
+
+impl<R: Read> FmlogReader<R> {
+    /// Read the next record into `self.record` (its payload, the CRC removed). `Ok(None)`: the
+    /// clean end of the file. `Err`: reading cannot go on (I/O error, truncated record, corrupt
+    /// length). `Ok(Some((head, Err(m))))`: a whole record whose CRC does not match (`m` says so;
+    /// the records after it can still be read).
+    fn read_record(&mut self) -> Result<Option<(RecordHead, Result<(), String>)>> {
+        let start = self.offset;
+        let truncated = |r: &Self| {
+            r.error(
+                start,
+                format!(
+                    "truncated record at byte offset {start} (a crash while writing loses at most this record; \
+                     --lenient reads the records before it)"
+                ),
+            )
+        };
+        let mut framing = [0u8; 5];
+        let got = read_full(&mut self.src, &mut framing).map_err(|e| Error::io(&self.path, e))?;
+        if got == 0 {
+            return Ok(None);
+        }
+        if got < framing.len() {
+            return Err(truncated(self));
+        }
+        let [l0, l1, l2, l3, kind] = framing;
+        let len = u32::from_le_bytes([l0, l1, l2, l3]);
+        if len > MAX_RECORD_LEN {
+            return Err(self.error(
+                start,
+                format!("record at byte offset {start} declares {len} bytes, over the 64 MiB limit: corrupt file"),
+            ));
+        }
+        // Read payload and CRC; `take` grows the buffer only as far as the file really goes.
+        self.record.clear();
+        let want = u64::from(len) + 4;
+        (&mut self.src)
+            .take(want)
+            .read_to_end(&mut self.record)
+            .map_err(|e| Error::io(&self.path, e))?;
+        if (self.record.len() as u64) < want {
+            return Err(truncated(self));
+        }
+        self.offset += FRAMING + u64::from(len);
+        self.index += 1;
+        self.stats.lines += 1;
+        let (payload, crc) = self.record.split_at(len as usize);
+        let stored = u32::from_le_bytes(crc.try_into().unwrap_or_default());
+        let mut hasher = crc32fast::Hasher::new();
+        hasher.update(&framing);
+        hasher.update(payload);
+        let computed = hasher.finalize();
+        let check = if stored != computed {
+            Err(format!(
+                "CRC mismatch in record {} at byte offset {start} (stored 0x{stored:08x}, computed 0x{computed:08x}): \
+                 the file is corrupt",
+                self.index
+            ))
+        } else {
+            Ok(())
+        };
+        self.record.truncate(len as usize);
+        let head = RecordHead {
+            kind,
+            offset: start,
+            index: self.index,
+        };
+        Ok(Some((head, check)))
+    }
+
+    /// The payload of the record last returned by [`next_record`](Self::next_record).
+    pub(crate) fn payload(&self) -> &[u8] {
+        &self.record
+    }
+
+    /// The next record of any kind (its payload is [`payload`](Self::payload)), always strictly:
+    /// a truncated or corrupt record is an error naming the file and its byte offset, after which
+    /// this returns `None`, as it does at the end of the file.
+    pub(crate) fn next_record(&mut self) -> Option<Result<RecordHead>> {
+        if self.done {
+            return None;
+        }
+        let r = match self.read_record() {
+            Ok(None) => None,
+            Ok(Some((head, Ok(())))) => return Some(Ok(head)),
+            Ok(Some((head, Err(m)))) => Some(Err(self.error(head.offset, m))),
+            Err(e) => Some(Err(e)),
+        };
+        self.done = true;
+        r
+    }
+}
+
 impl<R: Read> Iterator for FmlogReader<R> {
     type Item = Result<Scan>;
 
     fn next(&mut self) -> Option<Result<Scan>> {
         while !self.done {
-            let start = self.offset;
-            let truncated = |r: &Self| {
-                r.error(
-                    start,
-                    format!(
-                        "truncated record at byte offset {start} (a crash while writing loses at most this record; \
-                         --lenient reads the records before it)"
-                    ),
-                )
+            let (head, check) = match self.read_record() {
+                Ok(Some(r)) => r,
+                Ok(None) => {
+                    self.done = true;
+                    return None;
+                }
+                Err(e) => return self.fail(e),
             };
-            let mut head = [0u8; 5];
-            let got = match read_full(&mut self.src, &mut head) {
-                Ok(g) => g,
-                Err(e) => return self.fail(Error::io(&self.path, e)),
-            };
-            if got == 0 {
-                self.done = true;
-                return None;
-            }
-            if got < head.len() {
-                return self.fail(truncated(self));
-            }
-            let [l0, l1, l2, l3, kind] = head;
-            let len = u32::from_le_bytes([l0, l1, l2, l3]);
-            if len > MAX_RECORD_LEN {
-                let e = self.error(
-                    start,
-                    format!("record at byte offset {start} declares {len} bytes, over the 64 MiB limit: corrupt file"),
-                );
-                return self.fail(e);
-            }
-            // Read payload and CRC; `take` grows the buffer only as far as the file really goes.
-            self.record.clear();
-            let want = u64::from(len) + 4;
-            match (&mut self.src).take(want).read_to_end(&mut self.record) {
-                Ok(_) => {}
-                Err(e) => return self.fail(Error::io(&self.path, e)),
-            }
-            if (self.record.len() as u64) < want {
-                return self.fail(truncated(self));
-            }
-            self.offset += FRAMING + u64::from(len);
-            self.index += 1;
-            self.stats.lines += 1;
-            let (payload, crc) = self.record.split_at(len as usize);
-            let stored = u32::from_le_bytes(crc.try_into().unwrap_or_default());
-            let mut hasher = crc32fast::Hasher::new();
-            hasher.update(&head);
-            hasher.update(payload);
-            let computed = hasher.finalize();
-            let decoded = if stored != computed {
-                Err(format!(
-                    "CRC mismatch in record {} at byte offset {start} (stored 0x{stored:08x}, computed 0x{computed:08x}): \
-                     the file is corrupt",
-                    self.index
-                ))
-            } else if kind == KIND_SCAN {
-                decode_scan(payload, self.index)
+            let start = head.offset;
+            let decoded = match check {
+                Err(m) => Err(m),
+                Ok(()) if head.kind == KIND_SCAN => decode_scan(&self.record, head.index)
                     .and_then(|s| check_scan(&s).map(|()| s))
                     .map_err(|m| {
-                        format!("bad scan record {} at byte offset {start}: {m}", self.index)
-                    })
-            } else {
-                self.stats
-                    .note_unknown(&format!("fmlog record kind {kind}"));
-                continue;
+                        format!("bad scan record {} at byte offset {start}: {m}", head.index)
+                    }),
+                Ok(()) => {
+                    self.stats
+                        .note_unknown(&format!("fmlog record kind {}", head.kind));
+                    continue;
+                }
             };
             match decoded {
                 Ok(scan) => {

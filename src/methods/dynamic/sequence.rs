@@ -185,6 +185,13 @@ pub fn build_sequences_window(
         origin_y: geometry.origin_y,
         resolution: geometry.resolution,
     };
+    // I.6 for the dynamic methods: a step's symbol is the sign of its summed evidence over the
+    // sigma-point beams, so their common 1/6 weight needs no carrying (it does not change a sign);
+    // without a pose covariance in the log they would only repeat every beam.
+    let sensor = evidence::SensorConfig {
+        pose_uncertainty: cfg.sensor.pose_uncertainty && survey.scans_with_pose_cov > 0,
+        ..cfg.sensor.clone()
+    };
     let mut seqs = Sequences::empty(geometry.rows(window), 0);
     progress.set_length(survey.scans);
     let mut reader = open_scans(&cfg.input, &cfg.read)?;
@@ -244,7 +251,7 @@ pub fn build_sequences_window(
             scans_in_step = 0;
         }
         let before = beams.len();
-        evidence::scan_beams(&scan, &frame, &cfg.sensor, &survey.no_return, &mut beams);
+        evidence::scan_beams(&scan, &frame, &sensor, &survey.no_return, &mut beams);
         seqs.beams += (beams.len() - before) as u64;
         scans_in_step += 1;
         if beams.len() >= BEAM_BATCH

@@ -126,20 +126,32 @@ impl MrfConfig {
     }
 }
 
-/// Observation `y` and count `n` per cell (ALGORITHMS.md B.2).
+/// Observation `y` and count `n` per cell (ALGORITHMS.md B.2). With sigma-point counts
+/// ([`Counts::weight`] < 1) `y` is the weighted sum and `n` the weighted count rounded up to a
+/// whole number of beams (≥ 1 where touched): the MRF systems take integer counts, and rounding
+/// up never makes a touched cell unobserved (it can only overstate a partly-touched cell's
+/// precision by less than one beam).
 pub fn observations(counts: &Counts, ogm: &OgmParams) -> (Vec<f64>, Vec<u32>) {
     let (l0, lo, lf) = (logit(ogm.p0), logit(ogm.p_occ), logit(ogm.p_free));
+    let w = counts.weight;
     let y = counts
         .hits
         .iter()
         .zip(&counts.misses)
-        .map(|(&h, &m)| h as f64 * (lo - l0) + m as f64 * (lf - l0))
+        .map(|(&h, &m)| w * (h as f64 * (lo - l0) + m as f64 * (lf - l0)))
         .collect();
     let n = counts
         .hits
         .iter()
         .zip(&counts.misses)
-        .map(|(&h, &m)| h.saturating_add(m))
+        .map(|(&h, &m)| {
+            let c = h.saturating_add(m);
+            if w == 1.0 {
+                c
+            } else {
+                (w * c as f64).ceil() as u32
+            }
+        })
         .collect();
     (y, n)
 }
@@ -235,6 +247,7 @@ mod tests {
             geometry: GridGeometry::new(0.0, 0.0, 0.1, w, h).unwrap(),
             hits,
             misses,
+            weight: 1.0,
         }
     }
 

@@ -85,7 +85,8 @@ pub fn ogm(counts: &Counts, p: &OgmParams) -> Result<LayerSet> {
     let mut logodds = vec![0.0f32; n];
     let mut observed = vec![0.0f32; n];
     for i in 0..n {
-        let (h, m) = (counts.hits[i] as f64, counts.misses[i] as f64);
+        let w = counts.weight;
+        let (h, m) = (w * counts.hits[i] as f64, w * counts.misses[i] as f64);
         if h + m > 0.0 {
             let l = (l0 + h * (lo - l0) + m * (lf - l0)).clamp(p.clamp[0], p.clamp[1]);
             logodds[i] = l as f32;
@@ -117,6 +118,7 @@ mod tests {
             geometry: g,
             hits: vec![0, 2, 1],
             misses: vec![0, 1, 40],
+            weight: 1.0,
         };
         let m = ogm(&c, &OgmParams::default()).unwrap();
         let p = m.get("probability").unwrap();
@@ -151,7 +153,8 @@ mod tests {
                 &Counts {
                     geometry: GridGeometry::new(0.0, 0.0, 1.0, 1, 1).unwrap(),
                     hits: vec![0],
-                    misses: vec![0]
+                    misses: vec![0],
+                    weight: 1.0,
                 },
                 &bad
             )
