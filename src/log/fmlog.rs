@@ -489,15 +489,11 @@ fn raw_record(kind: u8, payload: &[u8]) -> Vec<u8> {
 mod tests {
     use super::*;
 
-    /// SplitMix64: a tiny deterministic generator, so the tests need no `rand`.
-    struct Rng(u64);
+    /// The project's SplitMix64 (kernels_ref::rng) with the draws these tests use.
+    struct Rng(kernels_ref::rng::SplitMix64);
     impl Rng {
         fn next(&mut self) -> u64 {
-            self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-            z ^ (z >> 31)
+            self.0.next_u64()
         }
         /// Uniform in [lo, hi).
         fn f64(&mut self, lo: f64, hi: f64) -> f64 {
@@ -568,7 +564,7 @@ mod tests {
 
     #[test]
     fn round_trip_is_bit_exact() {
-        let mut rng = Rng(42);
+        let mut rng = Rng(kernels_ref::rng::SplitMix64::new(42));
         let scans: Vec<Scan> = (0..60).map(|i| random_scan(&mut rng, i)).collect();
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("r.fmlog");
@@ -585,7 +581,7 @@ mod tests {
 
     #[test]
     fn truncating_the_last_record_anywhere_is_reported() {
-        let mut rng = Rng(7);
+        let mut rng = Rng(kernels_ref::rng::SplitMix64::new(7));
         let scans: Vec<Scan> = (0..3).map(|i| random_scan(&mut rng, i)).collect();
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("t.fmlog");
@@ -632,7 +628,7 @@ mod tests {
 
     #[test]
     fn every_flipped_byte_is_an_error() {
-        let mut rng = Rng(3);
+        let mut rng = Rng(kernels_ref::rng::SplitMix64::new(3));
         let scans: Vec<Scan> = (0..2).map(|i| random_scan(&mut rng, i)).collect();
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("f.fmlog");
@@ -686,7 +682,7 @@ mod tests {
 
     #[test]
     fn unknown_kinds_are_skipped_and_bad_payloads_reported() {
-        let mut rng = Rng(9);
+        let mut rng = Rng(kernels_ref::rng::SplitMix64::new(9));
         let scan = random_scan(&mut rng, 0);
         let mut buf = Vec::new();
         let mut w = FmlogWriter {
@@ -742,7 +738,7 @@ mod tests {
 
     #[test]
     fn writer_refuses_invalid_scans() {
-        let mut rng = Rng(5);
+        let mut rng = Rng(kernels_ref::rng::SplitMix64::new(5));
         let mut s = random_scan(&mut rng, 0);
         s.ranges = vec![1.0, f32::INFINITY];
         let dir = tempfile::tempdir().unwrap();

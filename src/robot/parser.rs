@@ -240,15 +240,11 @@ mod tests {
     use super::super::frame::{FRAME_BYTES, crc16, kind};
     use super::*;
 
-    /// SplitMix64: a tiny deterministic generator, so the tests need no `rand`.
-    struct Rng(u64);
+    /// The project's SplitMix64 (kernels_ref::rng) with the draws these tests use.
+    struct Rng(kernels_ref::rng::SplitMix64);
     impl Rng {
         fn next(&mut self) -> u64 {
-            self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-            z ^ (z >> 31)
+            self.0.next_u64()
         }
         fn below(&mut self, n: u64) -> u64 {
             self.next() % n
@@ -317,7 +313,7 @@ mod tests {
 
     #[test]
     fn clean_stream_and_one_byte_pushes() {
-        let mut rng = Rng(1);
+        let mut rng = Rng(kernels_ref::rng::SplitMix64::new(1));
         let frames: Vec<Frame> = (0..50).map(|s| frame(&mut rng, s)).collect();
         let stream: Vec<u8> = frames.iter().flat_map(|f| f.encode()).collect();
         let (out, s) = parse_all(&[&stream]);
@@ -337,7 +333,7 @@ mod tests {
 
     #[test]
     fn frames_are_found_in_seeded_garbage_at_every_split() {
-        let mut rng = Rng(42);
+        let mut rng = Rng(kernels_ref::rng::SplitMix64::new(42));
         let frames: Vec<Frame> = (0..40).map(|s| frame(&mut rng, s)).collect();
         let mut stream = garbage(&mut rng, 30);
         for f in &frames {
@@ -375,7 +371,7 @@ mod tests {
 
     #[test]
     fn a_frame_inside_a_false_candidate_is_found() {
-        let mut rng = Rng(5);
+        let mut rng = Rng(kernels_ref::rng::SplitMix64::new(5));
         let f = frame(&mut rng, 7);
         // A false sync with LEN 64 whose 70 bytes swallow a whole real frame.
         let mut stream = vec![SYNC0, SYNC1, MAX_LEN, 0x01, 0x02];
@@ -404,7 +400,7 @@ mod tests {
 
     #[test]
     fn corrupted_frames_are_rejected_and_their_neighbours_kept() {
-        let mut rng = Rng(9);
+        let mut rng = Rng(kernels_ref::rng::SplitMix64::new(9));
         let (a, b, c) = (frame(&mut rng, 1), frame(&mut rng, 2), frame(&mut rng, 3));
         for i in 0..FRAME_BYTES {
             for flip in [0x01u8, 0x10, 0x80, 0xff] {
@@ -431,7 +427,7 @@ mod tests {
 
     #[test]
     fn duplicates_gaps_wrap_and_restarts() {
-        let mut rng = Rng(11);
+        let mut rng = Rng(kernels_ref::rng::SplitMix64::new(11));
         let seqs = [65533u16, 65534, 65534, 65535, 0, 0, 0, 1, 4, 5, 9, 3, 4];
         let frames: Vec<Frame> = seqs.iter().map(|&s| frame(&mut rng, s)).collect();
         let mut stream = Vec::new();
@@ -463,7 +459,7 @@ mod tests {
 
     #[test]
     fn bad_lengths_and_longer_frames() {
-        let mut rng = Rng(13);
+        let mut rng = Rng(kernels_ref::rng::SplitMix64::new(13));
         let f = frame(&mut rng, 1);
         let mut stream = vec![
             SYNC0,

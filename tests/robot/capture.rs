@@ -15,15 +15,11 @@ use serialport::{SerialPort, TTYPort};
 /// Bytes of one robot frame record in the fmlog: length, kind, host time, frame, CRC.
 const RECORD_BYTES: u64 = 4 + 1 + 8 + FRAME_BYTES as u64 + 4;
 
-/// SplitMix64.
-struct Rng(u64);
+/// The project's SplitMix64 (kernels_ref::rng) with the draws these tests use.
+struct Rng(kernels_ref::rng::SplitMix64);
 impl Rng {
     fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
+        self.0.next_u64()
     }
     fn below(&mut self, n: u64) -> usize {
         (self.next() % n) as usize
@@ -209,7 +205,7 @@ fn fail(child: &mut Child, why: &str) -> ! {
 
 #[test]
 fn capture_over_a_pty_keeps_every_valid_frame_once_and_survives_a_disconnect() {
-    let mut rng = Rng(2024);
+    let mut rng = Rng(kernels_ref::rng::SplitMix64::new(2024));
     let plan = plan(&mut rng);
     let stream: Vec<u8> = plan.writes.concat();
 
