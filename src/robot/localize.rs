@@ -30,7 +30,7 @@ use nalgebra::{DMatrix, DVector};
 
 use super::frame::{Frame, flag, kind};
 use super::ir::IrReading;
-use super::track::{IrMount, Track};
+use super::track::Track;
 use super::ukf::{SigmaParams, Ukf, chi2_999, motion, process_noise};
 use crate::error::{Error, Location, Result};
 use crate::scan::{Pose2, Scan};
@@ -131,15 +131,6 @@ fn to_estimate(m: &DVector<f64>, p: &DMatrix<f64>) -> PoseEstimate {
 /// Sensor-array centre of pose `x`.
 fn array_centre(x: &DVector<f64>, d_s: f64) -> [f64; 2] {
     [x[0] + d_s * x[2].cos(), x[1] + d_s * x[2].sin()]
-}
-
-/// Pose of IR sensor `m` (origin, beam direction) for robot pose `x`.
-pub fn ir_sensor_pose(x: &[f64; 3], m: &IrMount) -> ([f64; 2], f64) {
-    let (c, s) = (x[2].cos(), x[2].sin());
-    (
-        [x[0] + c * m.x - s * m.y, x[1] + s * m.x + c * m.y],
-        x[2] + m.phi,
-    )
 }
 
 /// Robot time of every frame in seconds, `T_MS` unwrapped across its 2³² ms wrap; an error naming
@@ -299,7 +290,7 @@ pub fn localize(
                 };
                 let far = curve.d_max;
                 let h = |x: &DVector<f64>| {
-                    let (o, a) = ir_sensor_pose(&[x[0], x[1], x[2]], mount);
+                    let (o, a) = mount.world_pose(&[x[0], x[1], x[2]]);
                     DVector::from_element(1, track.ray_cast(o, a, far).unwrap_or(far))
                 };
                 let sz = curve.sigma(d);
@@ -406,7 +397,7 @@ pub fn ir_scans(
                 IrReading::TooClose => continue,
             };
             let x = est.mean;
-            let (o, a) = ir_sensor_pose(&x, mount);
+            let (o, a) = mount.world_pose(&x);
             let pose_cov = with_cov.then(|| {
                 let (c, s) = (x[2].cos(), x[2].sin());
                 let j = nalgebra::Matrix3::new(

@@ -157,15 +157,6 @@ pub fn true_gains(track: &Track, cfg: &RobotSimConfig) -> [f64; 2] {
     [kl, kr]
 }
 
-/// The sensor pose of IR mount `m` on the robot at `x`.
-fn sensor_pose(x: &[f64; 3], m: &super::track::IrMount) -> ([f64; 2], f64) {
-    let (c, s) = (x[2].cos(), x[2].sin());
-    (
-        [x[0] + m.x * c - m.y * s, x[1] + m.x * s + m.y * c],
-        x[2] + m.phi,
-    )
-}
-
 /// Arc-length difference `b − a` on a closed line of length `total`, wrapped to `[−total/2, total/2)`.
 fn ds_wrapped(a: f64, b: f64, total: f64) -> f64 {
     (b - a + 0.5 * total).rem_euclid(total) - 0.5 * total
@@ -274,7 +265,7 @@ pub fn simulate_robot(track: &Track, cfg: &RobotSimConfig) -> Result<RobotRun> {
         };
         let mut ir = [0u16; 2];
         for (j, m) in track.ir.mounts.iter().enumerate() {
-            let (o, a) = sensor_pose(&x, m);
+            let (o, a) = m.world_pose(&x);
             let d = track
                 .ray_cast(o, a, cfg.ir_max_range)
                 .unwrap_or(cfg.ir_max_range);
@@ -564,7 +555,7 @@ mod tests {
         let (mut n, mut ok, mut maxrange) = (0, 0, 0);
         for (f, (_, x)) in r.frames.iter().zip(&r.truth) {
             for (j, m) in t.ir.mounts.iter().enumerate() {
-                let (o, a) = sensor_pose(x, m);
+                let (o, a) = m.world_pose(x);
                 let d = t.ray_cast(o, a, 0.40);
                 match d {
                     Some(d)

@@ -365,6 +365,21 @@ pub struct IrMount {
     pub phi: f64,
 }
 
+impl IrMount {
+    /// The sensor's position and beam direction in the world for the robot at `x = (x, y, θ)`:
+    /// the one composition the simulator and the localiser share.
+    pub fn world_pose(&self, x: &[f64; 3]) -> ([f64; 2], f64) {
+        let (c, s) = (x[2].cos(), x[2].sin());
+        (
+            [
+                x[0] + self.x * c - self.y * s,
+                x[1] + self.x * s + self.y * c,
+            ],
+            x[2] + self.phi,
+        )
+    }
+}
+
 /// The two IR sensors: mounts (IR0, IR1) and the calibration curve.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
