@@ -25,7 +25,8 @@ use crate::error::{Error, Result};
 use crate::evidence::{self, Accumulator, Backend, Counts, Survey};
 use crate::grid::{GridGeometry, LayerSet, RowBand};
 use crate::mapping::{StaticConfig, geometry_for};
-use crate::methods::static_map::mrf::{self, MrfConfig};
+use crate::methods::static_map::beam_model::EvidenceModel;
+use crate::methods::static_map::mrf::{self, FitMode, MrfConfig};
 use crate::methods::static_map::{StaticMethod, ogm};
 use crate::output;
 use crate::output::exr::{EXR_BLOCK_LINES, ExrBandWriter};
@@ -46,7 +47,7 @@ pub const PREVIEW_MAX_SIDE: u32 = 4096;
 
 /// Rows of halo above and below each band that make the banded `mrf-filter` equal to the
 /// whole-grid one within [`HALO_EPSILON`] (module docs). 0 without coupling.
-pub fn filter_halo(cfg: &MrfConfig) -> Result<u32> {
+pub fn filter_halo(cfg: &MrfConfig, resolution: f64) -> Result<u32> {
     let c = 2.0 * cfg.j;
     if c == 0.0 {
         return Ok(0);
@@ -55,7 +56,13 @@ pub fn filter_halo(cfg: &MrfConfig) -> Result<u32> {
     // The smallest data precision of the filter: 1/σ² (unobserved cells, and every cell with
     // `summed`; observed cells with `averaged` have n/σ² ≥ 1/σ²). A smaller precision means slower
     // decay, so 1/σ² bounds every cell's.
-    let d_min = 1.0 / cfg.sigma2;
+    let d_min = if cfg.evidence == EvidenceModel::Bernoulli {
+        // The calibrated filter's Hessian has d = n σ(1−σ) + λ ≥ λ; its registration spread
+        // reaches 3σ_reg cells and its variance windows DEFAULT_LOCAL_RADIUS cells further.
+        cfg.lambda
+    } else {
+        1.0 / cfg.sigma2
+    };
     let a = d_min / (c * (1.0 + 2.0 * w_d));
     let rho = (2.0 + a - (a * a + 4.0 * a).sqrt()) / 2.0;
     let rows = (HALO_EPSILON.ln() / rho.ln()).ceil();
@@ -66,7 +73,14 @@ pub fn filter_halo(cfg: &MrfConfig) -> Result<u32> {
             cfg.j, cfg.sigma2
         )));
     }
-    Ok((rows as u32).max(1))
+    let extra = if cfg.evidence == EvidenceModel::Bernoulli {
+        // Counts outside the window are not spread in, and variance windows are clipped to it.
+        (3.0 * cfg.reg_sigma / resolution).ceil() as u32
+            + solver::variance::DEFAULT_LOCAL_RADIUS as u32
+    } else {
+        0
+    };
+    Ok((rows as u32).max(1) + extra)
 }
 
 /// What a banded run did (`report.json`, key `banded`).
@@ -190,7 +204,7 @@ pub fn run_banded(
         StaticMethod::Ogm => 0,
         StaticMethod::MrfFilter => {
             cfg.mrf.validate()?;
-            filter_halo(&cfg.mrf)?
+            filter_halo(&cfg.mrf, cfg.resolution)?
         }
         StaticMethod::MrfPredict => {
             return Err(Error::Param(
@@ -296,6 +310,44 @@ pub fn run_banded(
         let own = interior(&counts, &geometry, *band, window);
         let layers: LayerSet = match cfg.method {
             StaticMethod::Ogm => ogm::ogm(&own, &cfg.ogm)?,
+            _ if cfg.mrf.evidence == EvidenceModel::Bernoulli => {
+                // The calibrated filter on the window (Newton, Laplace variance, predictive
+                // probability), its own rows kept; hyperparameters as given (no fit in bands).
+                let fixed = MrfConfig {
+                    fit: FitMode::Off,
+                    ..cfg.mrf
+                };
+                let (l, crep) = mrf::calibrated_map(
+                    &counts,
+                    &fixed,
+                    cfg.ogm.break_even(),
+                    backend,
+                    cfg.max_tile_cells,
+                )?;
+                rep.solver_iterations_max = rep.solver_iterations_max.max(
+                    crep.newton
+                        .solver_iterations
+                        .iter()
+                        .copied()
+                        .max()
+                        .unwrap_or(0),
+                );
+                rep.solver_passes_total += crep.newton.stencil_passes;
+                rep.solver_converged &= crep.newton.converged;
+                let w = geometry.width as usize;
+                let k0 = (band.row0 - window.row0) as usize * w;
+                let take = |name: &str| -> Vec<f64> {
+                    l.get(name).map_or_else(Vec::new, |v| {
+                        v[k0..k0 + own.hits.len()]
+                            .iter()
+                            .map(|&x| x as f64)
+                            .collect()
+                    })
+                };
+                let (x, var) = (take("logodds"), take("variance"));
+                let p: Vec<f32> = take("probability").iter().map(|&p| p as f32).collect();
+                mrf::layers_with(&own, p, &x, Some(&var))
+            }
             _ => {
                 let sys = mrf::filter_system(&counts, &cfg.ogm, &cfg.mrf);
                 let (x, solve) =

@@ -6,11 +6,15 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use crate::error::{Error, Result};
-use crate::evidence::{self, AccumulateReport, Accumulator, Backend, Counts, SensorConfig, Survey};
+use crate::evidence::{
+    self, AccumulateReport, Accumulator, Backend, Counts, FitPart, SensorConfig, Survey,
+};
 use crate::grid::{GridGeometry, LayerSet};
 use crate::log::ReadOptions;
+use crate::methods::static_map::beam_model::EvidenceModel;
+use crate::methods::static_map::fit;
 use crate::methods::static_map::grf::{self, GrfConfig, GrfReport};
-use crate::methods::static_map::mrf::{self, MrfConfig};
+use crate::methods::static_map::mrf::{self, FitMode, MrfConfig};
 use crate::methods::static_map::{StaticMethod, ogm};
 use crate::output;
 use crate::solver::{self, SolveReport};
@@ -43,9 +47,27 @@ pub struct StaticConfig {
     pub mrf: MrfConfig,
     /// Parameters of `grf`.
     pub grf: GrfConfig,
+    /// Count the fit's two scan parts ([`FitSplit`]) even when this run's method does not fit
+    /// (the demo maps one run's counts with every method).
+    #[serde(skip)]
+    pub count_fit_parts: bool,
 }
 
 impl StaticConfig {
+    /// Does the run fit its method's hyperparameters (and so count its scans in two parts)?
+    pub fn fits(&self) -> bool {
+        self.count_fit_parts
+            || match self.method {
+                StaticMethod::Ogm => false,
+                StaticMethod::MrfFilter | StaticMethod::MrfPredict => {
+                    self.mrf.evidence == EvidenceModel::Bernoulli && self.mrf.fit == FitMode::Auto
+                }
+                StaticMethod::Grf => {
+                    self.grf.evidence == EvidenceModel::Bernoulli && self.grf.fit == FitMode::Auto
+                }
+            }
+    }
+
     /// Defaults for `input`: `ogm`, 0.05 m, fitted bounds with a 1 m margin.
     pub fn new(input: impl Into<PathBuf>) -> Self {
         StaticConfig {
@@ -61,6 +83,7 @@ impl StaticConfig {
             ogm: ogm::OgmParams::default(),
             mrf: MrfConfig::default(),
             grf: GrfConfig::default(),
+            count_fit_parts: false,
         }
     }
 
@@ -114,6 +137,18 @@ pub struct StaticRun {
     pub device: String,
     /// What the method did (solver report of the MRF methods, the GRF's counts).
     pub method_report: MethodReport,
+    /// The counts of the fit's two parts (when the method fits its hyperparameters).
+    pub fit_split: Option<FitSplit>,
+}
+
+/// The counts of a fit's training and validation scans ([`evidence::FitPart`]); `counts` of a run
+/// is their sum.
+#[derive(Debug, Clone)]
+pub struct FitSplit {
+    /// Counts of the training part.
+    pub train: Counts,
+    /// Counts of the validation part.
+    pub valid: Counts,
 }
 
 /// Fit a grid to survey bounds (plus margin) or use explicit bounds.
@@ -188,28 +223,65 @@ pub fn run_static_surveyed(
     };
     let geometry = geometry_for(cfg, &survey)?;
 
-    let t = Instant::now();
-    let mut acc = Accumulator::new(backend, geometry, cfg.max_tile_cells)?;
-    timings.setup_s = t.elapsed().as_secs_f64();
-    progress.set_length(survey.scans);
-    let accumulate = evidence::accumulate(
-        &source,
-        &survey.no_return,
-        &geometry,
-        cfg.holdout_every,
-        &mut acc,
-        progress,
-    )?;
-    timings.prepare_s = accumulate.prepare_s;
-    let t = Instant::now();
-    let mut counts = acc.finish()?;
-    if sensor.pose_uncertainty {
-        counts.weight = 1.0 / evidence::POSE_SIGMA_POINTS as f64;
+    let weight = if sensor.pose_uncertainty {
+        1.0 / evidence::POSE_SIGMA_POINTS as f64
+    } else {
+        1.0
+    };
+    // With a fit, the scans come in two parts (evidence::FitPart) counted apart; the map is made
+    // from their sum, which is exactly the counts of all scans.
+    let parts: &[Option<FitPart>] = if cfg.fits() {
+        &[Some(FitPart::Train), Some(FitPart::Valid)]
+    } else {
+        &[None]
+    };
+    progress.set_length(survey.scans * parts.len() as u64);
+    let mut counted = Vec::new();
+    let mut accumulate: Option<AccumulateReport> = None;
+    for &part in parts {
+        let t = Instant::now();
+        let mut acc = Accumulator::new(backend, geometry, cfg.max_tile_cells)?;
+        timings.setup_s += t.elapsed().as_secs_f64();
+        let rep = evidence::accumulate_part(
+            &source,
+            &survey.no_return,
+            &geometry,
+            cfg.holdout_every,
+            part,
+            &mut acc,
+            progress,
+        )?;
+        timings.prepare_s += rep.prepare_s;
+        let t = Instant::now();
+        let mut counts = acc.finish()?;
+        counts.weight = weight;
+        timings.traverse_s += rep.traverse_s + t.elapsed().as_secs_f64();
+        counted.push(counts);
+        accumulate = Some(match accumulate {
+            None => rep,
+            Some(a) => AccumulateReport {
+                scans_used: a.scans_used + rep.scans_used,
+                scans_held_out: a.scans_held_out,
+                beams_used: a.beams_used + rep.beams_used,
+                readings_dropped: a.readings_dropped + rep.readings_dropped,
+                prepare_s: a.prepare_s + rep.prepare_s,
+                traverse_s: a.traverse_s + rep.traverse_s,
+                tiles: a.tiles,
+            },
+        });
     }
-    timings.traverse_s = accumulate.traverse_s + t.elapsed().as_secs_f64();
+    let accumulate = accumulate.expect("at least one part");
+    let (counts, fit_split) = if counted.len() == 2 {
+        let valid = counted.pop().expect("two parts");
+        let train = counted.pop().expect("two parts");
+        (train.plus(&valid)?, Some(FitSplit { train, valid }))
+    } else {
+        (counted.pop().expect("one part"), None)
+    };
 
     let t = Instant::now();
-    let (layers, method_report) = apply_method(cfg.method, &counts, cfg, backend)?;
+    let (layers, method_report) =
+        apply_method(cfg.method, &counts, fit_split.as_ref(), cfg, backend)?;
     timings.method_s = t.elapsed().as_secs_f64();
     Ok(StaticRun {
         layers,
@@ -220,11 +292,12 @@ pub fn run_static_surveyed(
         backend: backend.name(),
         device: backend.device_name(),
         method_report,
+        fit_split,
     })
 }
 
 /// Grids up to this many cells get the exact variance of `mrf-predict` (about 0.5 s at 40 000).
-pub const VARIANCE_EXACT_CELLS: usize = 40_000;
+pub const VARIANCE_EXACT_CELLS: usize = mrf::VARIANCE_EXACT_CELLS;
 
 /// What a method reports besides its layers (`report.json`: `solver`, `grf`).
 #[derive(Debug, Clone, Default, serde::Serialize)]
@@ -233,6 +306,8 @@ pub struct MethodReport {
     pub solve: Option<SolveReport>,
     /// The GRF method's counts and timings.
     pub grf: Option<GrfReport>,
+    /// The calibrated MRF methods' parameters, Newton iteration and variance.
+    pub calibrated: Option<mrf::CalibratedReport>,
 }
 
 /// Run `method` on evidence `counts`: the method step of a static run, shared by `map static` and
@@ -240,6 +315,7 @@ pub struct MethodReport {
 pub fn apply_method(
     method: StaticMethod,
     counts: &Counts,
+    split: Option<&FitSplit>,
     cfg: &StaticConfig,
     backend: Backend,
 ) -> Result<(LayerSet, MethodReport)> {
@@ -247,18 +323,71 @@ pub fn apply_method(
         StaticMethod::Ogm => (ogm::ogm(counts, &cfg.ogm)?, MethodReport::default()),
         StaticMethod::Grf => {
             cfg.ogm.validate()?;
-            let (layers, rep) = grf::grf(
+            let mut gcfg = cfg.grf;
+            let fitted = if gcfg.evidence == EvidenceModel::Bernoulli && gcfg.fit == FitMode::Auto {
+                let split = split.ok_or_else(|| {
+                    Error::Param(
+                        "grf: --fit auto needs the run's fit split; pass --fit off with explicit \
+                         values instead"
+                            .into(),
+                    )
+                })?;
+                let (c, rep) = fit::fit_grf(split, &gcfg, backend)?;
+                gcfg = c;
+                Some(rep)
+            } else {
+                None
+            };
+            let (layers, mut rep) = grf::grf(
                 counts,
                 &cfg.ogm,
-                &cfg.grf,
+                &gcfg,
                 backend,
                 &indicatif::ProgressBar::hidden(),
             )?;
+            rep.fit = fitted;
             (
                 layers,
                 MethodReport {
-                    solve: None,
                     grf: Some(rep),
+                    ..MethodReport::default()
+                },
+            )
+        }
+        StaticMethod::MrfFilter | StaticMethod::MrfPredict
+            if cfg.mrf.evidence == EvidenceModel::Bernoulli =>
+        {
+            cfg.ogm.validate()?;
+            cfg.mrf.validate()?;
+            let mut mcfg = cfg.mrf;
+            let fit = match (mcfg.fit, split) {
+                (FitMode::Auto, Some(split)) => {
+                    let (fitted, rep) = fit::fit_mrf(split, &mcfg, backend, cfg.max_tile_cells)?;
+                    mcfg = fitted;
+                    Some(rep)
+                }
+                (FitMode::Auto, None) => {
+                    return Err(Error::Param(format!(
+                        "{}: --fit auto needs the run's fit split (made by run_static when the \
+                         method fits); pass --fit off with explicit values instead",
+                        method.name()
+                    )));
+                }
+                (FitMode::Off, _) => None,
+            };
+            let (layers, mut rep) = mrf::calibrated_map(
+                counts,
+                &mcfg,
+                cfg.ogm.break_even(),
+                backend,
+                cfg.max_tile_cells,
+            )?;
+            rep.fit = fit;
+            (
+                layers,
+                MethodReport {
+                    calibrated: Some(rep),
+                    ..MethodReport::default()
                 },
             )
         }
@@ -276,11 +405,10 @@ pub fn apply_method(
             // selected inversion on small grids, the windowed approximation (a lower bound with a
             // measured error, see solver::variance) on large ones. The filter's is a constant (C.5).
             let variance = if method == StaticMethod::MrfPredict {
-                Some(if sys.len() <= VARIANCE_EXACT_CELLS {
-                    solver::variance::variance_exact(&sys)?
-                } else {
-                    solver::variance::variance_local(&sys, solver::variance::DEFAULT_LOCAL_RADIUS)?
-                })
+                Some(mrf::posterior_variance(
+                    &sys,
+                    solver::variance::DEFAULT_LOCAL_RADIUS,
+                )?)
             } else {
                 None
             };
@@ -288,7 +416,7 @@ pub fn apply_method(
                 mrf::layers(counts, &x, variance.as_deref()),
                 MethodReport {
                     solve: Some(report),
-                    grf: None,
+                    ..MethodReport::default()
                 },
             )
         }
@@ -363,11 +491,13 @@ pub fn write_static_outputs(
         "scans_held_out": run.accumulate.scans_held_out,
         "beams_used": run.accumulate.beams_used,
         "readings_dropped": run.accumulate.readings_dropped,
+        "counts_weight": run.counts.weight,
         "cell_visits": run.counts.hits.iter().map(|&v| v as u64).sum::<u64>() + run.counts.misses.iter().map(|&v| v as u64).sum::<u64>(),
         "backend": { "used": run.backend, "device": run.device, "tiles": run.accumulate.tiles },
         "timings_s": run.timings,
         "solver": run.method_report.solve,
         "grf": run.method_report.grf,
+        "calibrated": run.method_report.calibrated,
         "extra": extra,
     });
     output::report::write_json(&dir.join("report.json"), &report)

@@ -12,7 +12,9 @@ struct Scored {
     unobserved: f64,
 }
 
-fn score_all() -> Vec<(StaticMethod, Scored)> {
+/// The thesis scene mapped with every method under the thesis's summed evidence (chapter 4).
+fn score_all_summed() -> Vec<(StaticMethod, Scored)> {
+    use fieldmap::methods::static_map::grf::GrfConfig;
     let dir = tempfile::tempdir().unwrap();
     let cfg_sim = sim::SimConfig::default();
     let (scene, scans) = sim::simulate_static(&cfg_sim).unwrap();
@@ -33,8 +35,9 @@ fn score_all() -> Vec<(StaticMethod, Scored)> {
     ] {
         let mut c = cfg.clone();
         c.method = method;
-        c.mrf = MrfConfig::for_method(method);
-        let (layers, report) = apply_method(method, &run.counts, &c, Backend::Cpu).unwrap();
+        c.mrf = MrfConfig::summed(method);
+        c.grf = GrfConfig::summed();
+        let (layers, report) = apply_method(method, &run.counts, None, &c, Backend::Cpu).unwrap();
         if let Some(s) = &report.solve {
             assert!(s.converged, "{method:?}: solver did not converge: {s:?}");
         }
@@ -57,9 +60,72 @@ fn score_all() -> Vec<(StaticMethod, Scored)> {
     out
 }
 
+/// The seeds of the random-layout claims (issue 13's done-means): ten scenes nobody tuned to.
+const LAYOUT_SEEDS: [u64; 10] = [1, 2, 3, 4, 5, 6, 7, 8, 9, 10];
+
+/// The calibrated `mrf-predict` (defaults: fitted β and registration spread) against `ogm` on
+/// randomised layouts: on cells the robot never observed its error stays at or below 0.15
+/// (`unknown = 0.5` scores 0.25), and on observed cells at or below `ogm`'s, at every seed.
+/// Measured (README, "Static maps that beat the grid"): unobserved 0.018–0.120, observed
+/// 0.009–0.022 against `ogm`'s 0.016–0.030.
 #[test]
-fn mrf_filter_beats_ogm_on_observed_cells_and_prediction_beats_half_on_unobserved() {
-    let s = score_all();
+fn calibrated_prediction_beats_the_grid_on_ten_random_layouts() {
+    for seed in LAYOUT_SEEDS {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg_sim = sim::SimConfig {
+            seed,
+            layout: sim::Layout::Random,
+            ..sim::SimConfig::default()
+        };
+        let (scene, scans) = sim::simulate_static(&cfg_sim).unwrap();
+        let log = dir.path().join("sim.log");
+        sim::write_carmen_robotlaser(&log, &scans, cfg_sim.seed).unwrap();
+        let mut cfg = StaticConfig::on_grid(&log, &scene.geometry);
+        cfg.method = StaticMethod::MrfPredict;
+        let run = run_static(&cfg, Backend::Cpu, &indicatif::ProgressBar::hidden()).unwrap();
+        let (ogm, _) =
+            apply_method(StaticMethod::Ogm, &run.counts, None, &cfg, Backend::Cpu).unwrap();
+        let truth: Vec<f32> = scene.occupied.iter().map(|&o| o as u8 as f32).collect();
+        let inside: Vec<f32> = scene.inside.iter().map(|&o| o as u8 as f32).collect();
+        let observed = run.layers.get("observed").unwrap();
+        let score = |l: &fieldmap::grid::LayerSet| {
+            eval::eval_truth(
+                l.get("probability").unwrap(),
+                observed,
+                &truth,
+                &inside,
+                0.05,
+            )
+            .unwrap()
+        };
+        let (m, o) = (score(&run.layers), score(&ogm));
+        let fit = run.method_report.calibrated.as_ref().unwrap();
+        eprintln!(
+            "seed {seed}: mrf-predict observed {:.4} unobserved {:.4} | ogm observed {:.4} \
+             (β {:.3}, σ_reg {} m)",
+            m.mse_observed.unwrap(),
+            m.mse_unobserved.unwrap(),
+            o.mse_observed.unwrap(),
+            fit.beta,
+            fit.reg_sigma
+        );
+        assert!(
+            m.mse_unobserved.unwrap() <= 0.15,
+            "seed {seed}: unobserved error {:?}",
+            m.mse_unobserved
+        );
+        assert!(
+            m.mse_observed.unwrap() <= o.mse_observed.unwrap(),
+            "seed {seed}: observed error {:?} against ogm's {:?}",
+            m.mse_observed,
+            o.mse_observed
+        );
+    }
+}
+
+#[test]
+fn summed_evidence_filter_beats_ogm_on_observed_cells_and_prediction_beats_half_on_unobserved() {
+    let s = score_all_summed();
     let get = |m: StaticMethod| &s.iter().find(|(k, _)| *k == m).unwrap().1;
     let (ogm, filter, predict, grf) = (
         get(StaticMethod::Ogm),
@@ -113,7 +179,7 @@ fn mrf_solvers_match_the_exact_solution_on_a_real_map() {
             filter_system(
                 &run.counts,
                 &cfg.ogm,
-                &MrfConfig::for_method(StaticMethod::MrfFilter),
+                &MrfConfig::summed(StaticMethod::MrfFilter),
             ),
         ),
         (
@@ -121,7 +187,7 @@ fn mrf_solvers_match_the_exact_solution_on_a_real_map() {
             predict_system(
                 &run.counts,
                 &cfg.ogm,
-                &MrfConfig::for_method(StaticMethod::MrfPredict),
+                &MrfConfig::summed(StaticMethod::MrfPredict),
             ),
         ),
     ] {
@@ -176,7 +242,7 @@ fn mrf_gpu_solver_matches_the_exact_solution_on_a_real_map_across_tiles() {
     let sys = filter_system(
         &run.counts,
         &cfg.ogm,
-        &MrfConfig::for_method(StaticMethod::MrfFilter),
+        &MrfConfig::summed(StaticMethod::MrfFilter),
     );
     let x_exact = exact::solve_exact(&sys).unwrap();
     let scale = x_exact.iter().fold(0.0f64, |m, v| m.max(v.abs()));
@@ -219,6 +285,7 @@ fn mrf_gpu_solver_matches_the_exact_solution_on_a_real_map_across_tiles() {
 /// read back from the banded run's map.exr, the two output folders)`.
 fn whole_and_banded(
     method: StaticMethod,
+    mrf: MrfConfig,
     backend: Backend,
     dir: &std::path::Path,
 ) -> (fieldmap::grid::LayerSet, fieldmap::grid::LayerSet) {
@@ -228,9 +295,10 @@ fn whole_and_banded(
     ));
     cfg.resolution = 0.1;
     cfg.method = method;
-    cfg.mrf = MrfConfig::for_method(method);
+    cfg.mrf = mrf;
     // Tight solves, so what differs is the banding, not where each solve stopped.
     cfg.mrf.solve.tol = 1e-11;
+    cfg.mrf.newton_tol = 1e-9;
     let pb = indicatif::ProgressBar::hidden();
     let mut whole = run_static(&cfg, Backend::Cpu, &pb).unwrap();
     write_static_outputs(
@@ -254,7 +322,8 @@ fn whole_and_banded(
 fn banded_ogm_equals_the_whole_grid_run_on_both_backends() {
     for backend in [Backend::Cpu, Backend::Gpu(crate::common::gpu())] {
         let dir = tempfile::tempdir().unwrap();
-        let (whole, banded) = whole_and_banded(StaticMethod::Ogm, backend, dir.path());
+        let (whole, banded) =
+            whole_and_banded(StaticMethod::Ogm, MrfConfig::default(), backend, dir.path());
         assert_eq!(whole.geometry, banded.geometry);
         assert_eq!(
             whole.layers,
@@ -276,10 +345,45 @@ fn banded_ogm_equals_the_whole_grid_run_on_both_backends() {
     }
 }
 
+/// The calibrated filter (no fit in bands: fixed β and spread) in bands against the whole grid:
+/// each band's Newton runs on its window, so the two agree to the Newton and solver tolerances.
+#[test]
+fn banded_calibrated_mrf_filter_equals_the_whole_grid_run() {
+    use fieldmap::methods::static_map::mrf::FitMode;
+    let dir = tempfile::tempdir().unwrap();
+    let mrf = MrfConfig {
+        fit: FitMode::Off,
+        reg_sigma: 0.05,
+        ..MrfConfig::for_method(StaticMethod::MrfFilter)
+    };
+    let (whole, banded) = whole_and_banded(StaticMethod::MrfFilter, mrf, Backend::Cpu, dir.path());
+    for name in ["hits", "misses", "observed"] {
+        assert_eq!(whole.get(name), banded.get(name), "{name}");
+    }
+    for (name, tol) in [
+        ("logodds", 1e-4),
+        ("probability", 1e-5),
+        ("beam_probability", 1e-5),
+    ] {
+        let (a, b) = (whole.get(name).unwrap(), banded.get(name).unwrap());
+        let err = a
+            .iter()
+            .zip(b)
+            .fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
+        eprintln!("calibrated banded filter: max |Δ {name}| {err:.2e}");
+        assert!(err <= tol, "banded vs whole: max |Δ {name}| {err}");
+    }
+}
+
 #[test]
 fn banded_mrf_filter_equals_the_whole_grid_solve() {
     let dir = tempfile::tempdir().unwrap();
-    let (whole, banded) = whole_and_banded(StaticMethod::MrfFilter, Backend::Cpu, dir.path());
+    let (whole, banded) = whole_and_banded(
+        StaticMethod::MrfFilter,
+        MrfConfig::summed(StaticMethod::MrfFilter),
+        Backend::Cpu,
+        dir.path(),
+    );
     for name in ["hits", "misses", "observed"] {
         assert_eq!(whole.get(name), banded.get(name), "{name}");
     }
@@ -356,7 +460,7 @@ fn grf_does_not_depend_on_the_local_map_size_beyond_the_margin_error() {
                     kernel,
                     tile: Some(tile),
                     margin_factor,
-                    ..GrfConfig::default()
+                    ..GrfConfig::summed()
                 };
                 let (l, _) = grf(&run.counts, &cfg.ogm, &c, Backend::Cpu, &pb).unwrap();
                 l.get("logodds").unwrap().to_vec()

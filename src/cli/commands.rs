@@ -16,7 +16,9 @@ use crate::log::ReadOptions;
 use crate::mapping::{
     StaticConfig, geometry_for, run_static, run_static_surveyed, survey_for, write_static_outputs,
 };
+use crate::methods::static_map::beam_model::EvidenceModel;
 use crate::methods::static_map::grf::{self, GrfConfig};
+use crate::methods::static_map::mrf::FitMode;
 use crate::methods::static_map::{StaticMethod, ogm::OgmParams};
 use crate::{eval, output, sim};
 
@@ -158,7 +160,24 @@ fn static_config(input: PathBuf, method: StaticMethod, e: &EvidenceArgs) -> Resu
         holdout_every: e.holdout,
         max_tile_cells: e.max_tile_cells,
         mrf: e.mrf.config(method),
+        count_fit_parts: false,
         grf: GrfConfig {
+            evidence: e.mrf.evidence,
+            fit: if e.mrf.evidence == EvidenceModel::Bernoulli {
+                e.mrf.fit
+            } else {
+                FitMode::Off
+            },
+            reg_sigma: e.mrf.reg_sigma.unwrap_or(0.0),
+            rates: e.mrf.rates(),
+            fixed: grf::GrfFixed {
+                ell: e.grf.ell.is_some(),
+                sf2: e.grf.sf2.is_some(),
+                reg_sigma: e.mrf.reg_sigma.is_some(),
+                mu0: e.mrf.mu0.is_some(),
+                rates: e.mrf.false_hit.is_some() || e.mrf.missed_hit.is_some(),
+            },
+            mu0: e.mrf.mu0.unwrap_or(0.0),
             kernel: e.grf.kernel,
             ell: e.grf.ell,
             sf2: e.grf.sf2,
@@ -331,6 +350,7 @@ fn simulate_static(a: SimStaticArgs) -> Result<()> {
         sim::SimConfig::default()
     };
     cfg.seed = a.seed;
+    cfg.layout = a.layout;
     if !a.ir {
         cfg.beams = a.beams;
     }
@@ -343,11 +363,25 @@ fn simulate_static(a: SimStaticArgs) -> Result<()> {
     sim::write_carmen_robotlaser(&a.out.join("sim.log"), &scans, cfg.seed)?;
     sim::write_truth(&a.out, &scene)?;
     if !a.quiet {
+        let g = scene.geometry;
+        let (mx, my) = g.max_corner();
+        let eps = g.resolution * 1e-3;
         eprintln!(
-            "{} scans of {} beams → {}",
+            "{} scans of {} beams ({} m range) → {}; map it on the truth's grid with\n  \
+             fieldmap map static --input {} --resolution {} --bounds {},{},{},{} --max-range-free --out MAP",
             scans.len(),
             cfg.beams,
-            a.out.join("sim.log").display()
+            scans
+                .first()
+                .and_then(|s| s.sensor_max)
+                .unwrap_or(cfg.z_max as f32),
+            a.out.join("sim.log").display(),
+            a.out.join("sim.log").display(),
+            g.resolution,
+            g.origin_x + eps,
+            g.origin_y + eps,
+            mx - eps,
+            my - eps
         );
     }
     Ok(())
@@ -461,8 +495,8 @@ fn eval_cmd(a: EvalArgs) -> Result<()> {
             .context("report.json: sensor.config")?;
         let no_return: NoReturn = serde_json::from_value(report["sensor"]["no_return"].clone())
             .context("report.json: sensor.no_return")?;
-        let m = eval::eval_heldout(
-            &map,
+        let labels = eval::heldout_labels(
+            &map.geometry,
             log,
             &ReadOptions::default(),
             &sensor,
@@ -470,8 +504,74 @@ fn eval_cmd(a: EvalArgs) -> Result<()> {
             every,
         )
         .with_context(|| format!("scoring on held-out scans of {}", log.display()))?;
-        println!("{}", serde_json::to_string_pretty(&m)?);
-        serde_json::to_value(&m)?
+        // The map's own ROS export, as a planner loads it.
+        let yaml = a.map.join("map.yaml");
+        let ros_occupied: Option<Vec<bool>> = if yaml.exists() {
+            let ros = output::ros::read_ros_map(&yaml)?;
+            (ros.geometry.width == map.geometry.width && ros.geometry.height == map.geometry.height)
+                .then(|| {
+                    ros.cells
+                        .iter()
+                        .map(|&c| c == output::ros::RosCell::Occupied)
+                        .collect()
+                })
+        } else {
+            None
+        };
+        // Held-out beams score the map's prediction of beams: a calibrated map's beam layer
+        // (occupancy through the sensor's rates), any other map's probability.
+        let beam = map.get("beam_probability").unwrap_or(prob);
+        let m = eval::score_heldout(
+            &labels,
+            beam,
+            Some(prob),
+            map.get("observed"),
+            ros_occupied.as_deref(),
+        )?;
+        if a.baselines {
+            let (hits, misses) = match (map.get("hits"), map.get("misses")) {
+                (Some(h), Some(m)) => (h, m),
+                _ => bail!("map.exr has no hits/misses channels to build the baselines from"),
+            };
+            let ogm: OgmParams = serde_json::from_value(report["parameters"]["ogm"].clone())
+                .context("report.json: parameters.ogm")?;
+            let weight = report["counts_weight"].as_f64().unwrap_or(1.0);
+            let method = report["method"].as_str().unwrap_or("map").to_string();
+            let mut rows = vec![(method, m)];
+            for b in eval::baselines(&map.geometry, hits, misses, weight, &ogm) {
+                let mb = eval::score_heldout(
+                    &labels,
+                    &b.probability,
+                    None,
+                    map.get("observed"),
+                    Some(&b.ros_occupied),
+                )?;
+                rows.push((b.name.to_string(), mb));
+            }
+            println!(
+                "{:<16} {:>8} {:>9} {:>10} {:>12}",
+                "map", "AUC", "log loss", "hits p>0.5", "hits in ROS"
+            );
+            let f = |v: Option<f64>, d: usize| v.map_or("-".to_string(), |v| format!("{v:.d$}"));
+            for (name, r) in &rows {
+                println!(
+                    "{:<16} {:>8} {:>9} {:>10} {:>12}",
+                    name,
+                    f(r.auc, 4),
+                    f(r.log_loss, 4),
+                    f(r.hits_above_half, 3),
+                    f(r.hits_marked_occupied, 3)
+                );
+            }
+            let mut obj = serde_json::Map::new();
+            for (name, r) in &rows {
+                obj.insert(name.clone(), serde_json::to_value(r)?);
+            }
+            serde_json::json!({ "holdout_every": every, "maps": obj })
+        } else {
+            println!("{}", serde_json::to_string_pretty(&m)?);
+            serde_json::to_value(&m)?
+        }
     };
     if let Some(p) = &a.json {
         output::report::write_json(p, &value)?;
@@ -489,7 +589,9 @@ fn demo(a: DemoArgs) -> Result<()> {
     sim::write_truth(&a.out, &scene)?;
     let backend = resolve_backend(a.backend, a.quiet)?;
     let g = scene.geometry;
-    let cfg = StaticConfig::on_grid(&log, &g);
+    let mut cfg = StaticConfig::on_grid(&log, &g);
+    // Count the fit's two scan parts once for all methods.
+    cfg.count_fit_parts = true;
     let pb = progress(a.quiet, "ogm");
     let run = run_static(&cfg, backend, &pb)?;
     pb.finish_and_clear();
@@ -525,20 +627,37 @@ fn demo(a: DemoArgs) -> Result<()> {
         region_auc(&half),
         0.0,
     )];
-    for method in [
-        StaticMethod::Ogm,
-        StaticMethod::MrfFilter,
-        StaticMethod::MrfPredict,
-        StaticMethod::Grf,
-    ] {
+    // The calibrated defaults (B.3b, hyperparameters fitted on the log), then the thesis's
+    // summed-evidence models of chapter 4 for comparison.
+    let plans = [
+        (StaticMethod::Ogm, false),
+        (StaticMethod::MrfFilter, false),
+        (StaticMethod::MrfPredict, false),
+        (StaticMethod::Grf, false),
+        (StaticMethod::MrfFilter, true),
+        (StaticMethod::MrfPredict, true),
+        (StaticMethod::Grf, true),
+    ];
+    for (method, summed) in plans {
         let mut r = run.clone();
         let mut mcfg = cfg.clone();
         mcfg.method = method;
         let t = Instant::now();
-        mcfg.mrf = crate::methods::static_map::mrf::MrfConfig::for_method(method);
+        if summed {
+            mcfg.mrf = crate::methods::static_map::mrf::MrfConfig::summed(method);
+            mcfg.grf = GrfConfig::summed();
+        } else {
+            mcfg.mrf = crate::methods::static_map::mrf::MrfConfig::for_method(method);
+        }
+        let name = if summed {
+            format!("{}-summed", method.name())
+        } else {
+            method.name().to_string()
+        };
         let (layers, report) = crate::mapping::apply_method(
             method,
             &run.counts,
+            run.fit_split.as_ref(),
             &mcfg,
             demo_backend(method, backend),
         )?;
@@ -552,13 +671,8 @@ fn demo(a: DemoArgs) -> Result<()> {
         let m = eval::eval_truth(p, &observed, &truth_occ, &inside, 0.05)?;
         let auc = region_auc(p);
         let extra = serde_json::json!({ "demo": { "truth": m, "auc_truth": auc, "unknown_half": prior, "sim": format!("{sim_cfg:?}") } });
-        write_static_outputs(&a.out.join(method.name()), &mcfg, &mut r, extra)?;
-        rows.push((
-            method.name().to_string(),
-            m,
-            auc,
-            evidence_s + r.timings.method_s,
-        ));
+        write_static_outputs(&a.out.join(&name), &mcfg, &mut r, extra)?;
+        rows.push((name, m, auc, evidence_s + r.timings.method_s));
     }
     let sweeps = demo_sweeps(
         &a.out.join("sweeps"),
@@ -846,9 +960,11 @@ fn demo_sweeps(
     use crate::methods::static_map::mrf::MrfConfig;
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let with = |method: StaticMethod, f: &dyn Fn(&mut StaticConfig)| {
+        // The thesis's sweeps: its summed evidence (chapter 4).
         let mut c = cfg.clone();
         c.method = method;
-        c.mrf = MrfConfig::for_method(method);
+        c.mrf = MrfConfig::summed(method);
+        c.grf = GrfConfig::summed();
         f(&mut c);
         c
     };
@@ -945,7 +1061,7 @@ fn demo_sweeps(
         let mut rows = Vec::new();
         for (label, c) in settings {
             let b = demo_backend(c.method, backend);
-            let (layers, _) = crate::mapping::apply_method(c.method, counts, &c, b)?;
+            let (layers, _) = crate::mapping::apply_method(c.method, counts, None, &c, b)?;
             let p = layers
                 .get("probability")
                 .expect("every method writes probability")

@@ -10,8 +10,9 @@ use clap::{Args, Parser, Subcommand};
 use crate::evidence::BackendChoice;
 use crate::methods::dynamic::hmm_mrf::PriorSpace;
 use crate::methods::static_map::StaticMethod;
+use crate::methods::static_map::beam_model::{EvidenceModel, SensorRates};
 use crate::methods::static_map::grf::GrfKernel;
-use crate::methods::static_map::mrf::{MrfConfig, NoiseModel};
+use crate::methods::static_map::mrf::{FitMode, FixedParams, MrfConfig, NoiseModel};
 use crate::solver::{SolveOptions, SolverKind};
 
 pub use commands::run;
@@ -179,33 +180,62 @@ pub struct GrfArgs {
     pub grf_margin: Option<f64>,
 }
 
-/// Parameters of the MRF methods (ALGORITHMS.md §C–§D).
+/// Parameters of the MRF methods (ALGORITHMS.md §C–§D, B.3b).
 #[derive(Debug, Clone, Args)]
 pub struct MrfArgs {
+    /// Observation model of mrf-filter, mrf-predict and grf: the calibrated beam likelihood of the
+    /// hit/miss counts (MAP by Newton, Laplace variance, predictive probability), or the thesis's
+    /// summed log odds as a Gaussian observation (reproduces chapter 4).
+    #[arg(long, value_enum, default_value_t = EvidenceModel::Bernoulli)]
+    pub evidence: EvidenceModel,
+    /// Fit the hyperparameters (β and the registration spread; grf: ℓ, s_f² and the spread) by
+    /// held-out likelihood on the log's own scans, or use the given/default values as they are.
+    /// Values given on the command line are never fitted. Bernoulli evidence only.
+    #[arg(long, value_enum, default_value_t = FitMode::Auto)]
+    pub fit: FitMode,
     /// Coupling β of neighbouring cells' log odds (the thesis's J, coupling reading). Default:
-    /// 0.1 for mrf-filter, 1 for mrf-predict (see README, "MRF methods").
+    /// fitted (bernoulli), 0.3 with --fit off; summed: 0.1 for mrf-filter, 1 for mrf-predict.
     #[arg(long)]
     pub j: Option<f64>,
-    /// Observation noise variance σ² of the log-odds observation.
+    /// Registration-error spread σ in metres: each beam and its cells spread over a Gaussian of
+    /// this σ before the fit (bernoulli). Default: fitted; 0 with --fit off.
+    #[arg(long)]
+    pub reg_sigma: Option<f64>,
+    /// The sensor's false-hit rate ε_f in the beam likelihood: a beam through free space reports an
+    /// end there with this probability (bernoulli). Default: fitted; 0 with --fit off.
+    #[arg(long)]
+    pub false_hit: Option<f64>,
+    /// The sensor's missed-hit rate ε_m: a beam into an obstacle passes with this probability
+    /// (bernoulli). Default: fitted; 0 with --fit off.
+    #[arg(long)]
+    pub missed_hit: Option<f64>,
+    /// Observation noise variance σ² of the summed log-odds observation; under bernoulli evidence
+    /// mrf-filter's singleton prior is 1/σ².
     #[arg(long, default_value_t = 1.0)]
     pub sigma2: f64,
     /// Neighbourhood: 1 (4 neighbours) or 2 (8 neighbours).
     #[arg(long, default_value_t = 2)]
     pub order: u8,
-    /// Observation noise model: the summed log odds, or the per-beam mean with σ²/n.
+    /// Observation noise model of the summed evidence: the summed log odds, or the per-beam mean
+    /// with σ²/n.
     #[arg(long, value_enum, default_value_t = NoiseModel::Summed)]
     pub noise: NoiseModel,
-    /// Weak prior precision λ of mrf-predict (keeps regions without data at p = 0.5).
-    #[arg(long, default_value_t = 1e-4)]
-    pub lambda: f64,
+    /// Weak prior precision λ of mrf-predict towards μ₀ (default 1e-3 bernoulli, 1e-4 summed).
+    #[arg(long)]
+    pub lambda: Option<f64>,
+    /// Prior mean μ₀ of the log odds (default: bernoulli, fitted; summed, 0 = p 0.5).
+    #[arg(long, allow_negative_numbers = true)]
+    pub mu0: Option<f64>,
     /// Linear solver: Jacobi-preconditioned CG (both backends), multigrid-preconditioned CG (CPU only;
     /// fewest passes on large grids with unobserved regions), or SOR / Gauss–Seidel sweeps.
-    #[arg(long, value_enum, default_value_t = SolverKind::Cg)]
-    pub solver: SolverKind,
+    /// Default: mg for the Newton steps of bernoulli evidence on the CPU (cg on the GPU), cg for
+    /// summed evidence.
+    #[arg(long, value_enum)]
+    pub solver: Option<SolverKind>,
     /// SOR relaxation factor (1 = Gauss–Seidel).
     #[arg(long, default_value_t = 1.0)]
     pub omega: f64,
-    /// Stop at this relative residual ‖b − Hx‖/‖b‖.
+    /// Stop at this relative residual ‖b − Hx‖/‖b‖ (the finest forcing term of Newton's steps).
     #[arg(long, default_value_t = 1e-6)]
     pub tol: f64,
     /// Give up after this many sweeps or iterations.
@@ -214,22 +244,57 @@ pub struct MrfArgs {
 }
 
 impl MrfArgs {
+    /// The sensor rates given (missing ones 0).
+    pub fn rates(&self) -> SensorRates {
+        SensorRates {
+            false_hit: self.false_hit.unwrap_or(0.0),
+            missed_hit: self.missed_hit.unwrap_or(0.0),
+        }
+    }
+
     /// The library configuration for `method`.
     pub fn config(&self, method: StaticMethod) -> MrfConfig {
+        let base = match self.evidence {
+            EvidenceModel::Bernoulli => MrfConfig::for_method(method),
+            EvidenceModel::Summed => MrfConfig::summed(method),
+        };
+        let bernoulli = self.evidence == EvidenceModel::Bernoulli;
+        let default_solver = if bernoulli {
+            SolverKind::Mg
+        } else {
+            SolverKind::Cg
+        };
+        let filter = method == StaticMethod::MrfFilter;
         MrfConfig {
-            j: self.j.unwrap_or(MrfConfig::default_j(method)),
+            evidence: self.evidence,
+            fit: if bernoulli { self.fit } else { FitMode::Off },
+            j: self.j.unwrap_or(base.j),
+            reg_sigma: self.reg_sigma.unwrap_or(0.0),
+            fixed: FixedParams {
+                beta: self.j.is_some(),
+                reg_sigma: self.reg_sigma.is_some(),
+                lambda: self.lambda.is_some() || filter,
+                mu0: self.mu0.is_some(),
+                rates: self.false_hit.is_some() || self.missed_hit.is_some(),
+            },
+            rates: self.rates(),
             sigma2: self.sigma2,
             order: self.order,
             noise: self.noise,
-            lambda: self.lambda,
+            lambda: self.lambda.unwrap_or(if bernoulli && filter {
+                1.0 / self.sigma2
+            } else {
+                base.lambda
+            }),
+            mu0: self.mu0.unwrap_or(base.mu0),
             solve: SolveOptions {
-                kind: self.solver,
+                kind: self.solver.unwrap_or(default_solver),
                 omega: self.omega,
                 tol: self.tol,
                 max_iters: self.max_iters,
                 ..SolveOptions::default()
             },
-            ..MrfConfig::default()
+            ..base
         }
     }
 }
@@ -359,9 +424,13 @@ pub struct SimStaticArgs {
     /// Output folder: sim.log (CARMEN ROBOTLASER1) and truth.{exr,pgm,yaml}.
     #[arg(long)]
     pub out: PathBuf,
-    /// Random seed.
+    /// Random seed: the beam noise, and with --layout random the scene itself (rooms, doors,
+    /// furniture, never-entered rooms, sensor range).
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// The scene: one drawn from the seed, or the fixed scene of the thesis's chapter 4 (the demo's).
+    #[arg(long, value_enum, default_value_t = crate::sim::Layout::Random)]
+    pub layout: crate::sim::Layout,
     /// Beams per scan over the field of view.
     #[arg(long, default_value_t = 19)]
     pub beams: usize,
@@ -423,6 +492,12 @@ pub struct EvalArgs {
     /// Write the metrics as JSON here (atomically) besides printing them.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// With --heldout: also score, in the same run and on the same labels, the baselines made from
+    /// the map's own counts — `ogm`, the unclamped `ogm` and a σ = 1-cell blur of the unclamped
+    /// probability — and print one table (AUC, log loss, share of held-out beam ends on cells with
+    /// p > 0.5 and on cells the ROS export marks occupied).
+    #[arg(long, requires = "heldout")]
+    pub baselines: bool,
 }
 
 /// `bench` flags.

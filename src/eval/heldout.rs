@@ -11,7 +11,7 @@
 //! long the log is, and the AUC is computed on the distinct cells in `O(cells log cells)`.
 
 use std::path::Path;
-use std::sync::atomic::{AtomicU32, Ordering};
+use std::sync::atomic::AtomicU32;
 
 use kernels_ref::beams::BeamFrame;
 use kernels_ref::types::{Beam, EvidenceParams};
@@ -20,7 +20,7 @@ use rayon::prelude::*;
 use super::{flag, log_loss_term, sanitize};
 use crate::error::{Error, Result};
 use crate::evidence::{NoReturn, SensorConfig, is_heldout, scan_beams};
-use crate::grid::LayerSet;
+use crate::grid::{GridGeometry, LayerSet};
 use crate::log::{ReadOptions, open_scans};
 use crate::scan::Scan;
 
@@ -46,44 +46,53 @@ pub struct HeldoutMetrics {
     /// Labels that fell on cells the map did not observe (its `observed` layer is 0 there) — those
     /// the map could only predict; `None` when the map has no `observed` layer.
     pub labels_on_unobserved: Option<u64>,
+    /// Share of the occupied labels (held-out beam ends) on cells whose occupancy (the map's
+    /// `probability` layer) is above 0.5.
+    pub hits_above_half: Option<f64>,
+    /// Share of the occupied labels on cells marked occupied by a given classification (the map's
+    /// ROS export in `eval --baselines`); `None` when none was given.
+    pub hits_marked_occupied: Option<f64>,
 }
 
-/// Score the map `map` (layer `probability` required, `observed` optional) on the held-out scans of
-/// the log at `path`: scans whose 0-based index `i` has `is_heldout(i, Some(holdout_every))`.
+/// The labels of a log's held-out beams on a grid: per cell, how many held-out beams ended there
+/// (occupied labels) and passed through it (free labels). Computed once, they score any number of
+/// maps on that grid ([`score_heldout`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct HeldoutLabels {
+    /// The grid the beams were traversed on.
+    pub geometry: GridGeometry,
+    /// Held-out scans read.
+    pub scans: u64,
+    /// Beams of those scans that were traversed.
+    pub beams: u64,
+    /// Occupied labels per cell.
+    pub occupied: Vec<u32>,
+    /// Free labels per cell.
+    pub free: Vec<u32>,
+}
+
+/// Traverse the held-out scans of the log at `path` (0-based index `i` with
+/// `is_heldout(i, Some(holdout_every))`) on `geometry`, exactly as mapping traverses beams.
 ///
 /// `sensor` and `no_return` must be those the map was made with (they decide which cells a beam
-/// labels). Labels outside the map's grid are dropped, as in mapping.
+/// labels). Labels outside the grid are dropped, as in mapping.
 ///
-/// Errors: [`Error::Param`] for `holdout_every == 0`, a missing `probability` layer or layers of the
-/// wrong length; the log reader's errors (naming the file and line).
-pub fn eval_heldout(
-    map: &LayerSet,
+/// Errors: [`Error::Param`] for `holdout_every == 0`; the log reader's errors (naming the file and
+/// line).
+pub fn heldout_labels(
+    geometry: &GridGeometry,
     path: &Path,
     read: &ReadOptions,
     sensor: &SensorConfig,
     no_return: &NoReturn,
     holdout_every: u32,
-) -> Result<HeldoutMetrics> {
+) -> Result<HeldoutLabels> {
     if holdout_every == 0 {
         return Err(Error::Param(
             "holdout must be at least 1 (every N-th scan is held out)".into(),
         ));
     }
-    let g = map.geometry;
-    let probability = map
-        .get("probability")
-        .ok_or_else(|| Error::Param("the map has no `probability` layer to evaluate".into()))?;
-    let observed = map.get("observed");
-    for (name, layer) in [("probability", Some(probability)), ("observed", observed)] {
-        if let Some(l) = layer.filter(|l| l.len() != g.len()) {
-            return Err(Error::Param(format!(
-                "the map's {name} layer has {} cells, its grid {}",
-                l.len(),
-                g.len()
-            )));
-        }
-    }
-
+    let g = *geometry;
     let frame = BeamFrame {
         origin_x: g.origin_x,
         origin_y: g.origin_y,
@@ -134,15 +143,49 @@ pub fn eval_heldout(
     if !batch.is_empty() {
         flush(&mut batch, &mut beams);
     }
+    Ok(HeldoutLabels {
+        geometry: g,
+        scans,
+        beams: n_beams,
+        occupied: occ.into_iter().map(AtomicU32::into_inner).collect(),
+        free: free.into_iter().map(AtomicU32::into_inner).collect(),
+    })
+}
 
+/// Score a map on held-out labels of its grid: `probability` is the map's probability that a beam
+/// reaching a cell ends there (AUC, log loss); `occupancy` (default: the same) the layer a user
+/// thresholds, for [`HeldoutMetrics::hits_above_half`]. `observed` (optional) counts the labels on
+/// cells the map did not observe; `marked_occupied` (optional: e.g. the cells a ROS export marks
+/// occupied) gives [`HeldoutMetrics::hits_marked_occupied`].
+///
+/// Errors: [`Error::Param`] for layers whose length is not the grid's.
+pub fn score_heldout(
+    labels: &HeldoutLabels,
+    probability: &[f32],
+    occupancy: Option<&[f32]>,
+    observed: Option<&[f32]>,
+    marked_occupied: Option<&[bool]>,
+) -> Result<HeldoutMetrics> {
+    let occupancy = occupancy.unwrap_or(probability);
+    let n = labels.geometry.len();
+    for (name, len) in [
+        ("probability", Some(probability.len())),
+        ("occupancy", Some(occupancy.len())),
+        ("observed", observed.map(<[f32]>::len)),
+        ("marked-occupied", marked_occupied.map(<[bool]>::len)),
+    ] {
+        if let Some(l) = len.filter(|&l| l != n) {
+            return Err(Error::Param(format!(
+                "the map's {name} layer has {l} cells, its grid {n}"
+            )));
+        }
+    }
     let (mut labels_occupied, mut labels_free, mut on_unobserved) = (0u64, 0u64, 0u64);
+    let (mut above_half, mut marked) = (0u64, 0u64);
     let mut log_loss = 0.0f64;
     let mut cells: Vec<(f32, u64, u64)> = Vec::new();
-    for i in 0..g.len() {
-        let (o, f) = (
-            occ[i].load(Ordering::Relaxed) as u64,
-            free[i].load(Ordering::Relaxed) as u64,
-        );
+    for i in 0..n {
+        let (o, f) = (labels.occupied[i] as u64, labels.free[i] as u64);
         if o + f == 0 {
             continue;
         }
@@ -153,18 +196,58 @@ pub fn eval_heldout(
         if observed.is_some_and(|obs| !flag(obs[i], 0.0)) {
             on_unobserved += o + f;
         }
+        if sanitize(occupancy[i]) > 0.5 {
+            above_half += o;
+        }
+        if marked_occupied.is_some_and(|m| m[i]) {
+            marked += o;
+        }
         cells.push((p as f32, o, f));
     }
-    let labels = labels_occupied + labels_free;
+    let labels_n = labels_occupied + labels_free;
+    let share = |k: u64| (labels_occupied > 0).then(|| k as f64 / labels_occupied as f64);
     Ok(HeldoutMetrics {
-        scans,
-        beams: n_beams,
+        scans: labels.scans,
+        beams: labels.beams,
         labels_occupied,
         labels_free,
         auc: auc_of_counts(&mut cells),
-        log_loss: (labels > 0).then(|| log_loss / labels as f64),
+        log_loss: (labels_n > 0).then(|| log_loss / labels_n as f64),
         labels_on_unobserved: observed.map(|_| on_unobserved),
+        hits_above_half: share(above_half),
+        hits_marked_occupied: marked_occupied.and_then(|_| share(marked)),
     })
+}
+
+/// Score the map `map` (layer `probability` required; `beam_probability`, when present, is what
+/// the beams are scored on; `observed` optional) on the held-out scans of the log at `path`
+/// ([`heldout_labels`] then [`score_heldout`]).
+///
+/// Errors: [`Error::Param`] for `holdout_every == 0`, a missing `probability` layer or layers of the
+/// wrong length; the log reader's errors (naming the file and line).
+pub fn eval_heldout(
+    map: &LayerSet,
+    path: &Path,
+    read: &ReadOptions,
+    sensor: &SensorConfig,
+    no_return: &NoReturn,
+    holdout_every: u32,
+) -> Result<HeldoutMetrics> {
+    let probability = map
+        .get("probability")
+        .ok_or_else(|| Error::Param("the map has no `probability` layer to evaluate".into()))?;
+    let g = map.geometry;
+    if probability.len() != g.len() {
+        return Err(Error::Param(format!(
+            "the map's probability layer has {} cells, its grid {}",
+            probability.len(),
+            g.len()
+        )));
+    }
+    let labels = heldout_labels(&g, path, read, sensor, no_return, holdout_every)?;
+    // A calibrated map predicts beams by its beam layer; every other map by its probability.
+    let beam = map.get("beam_probability").unwrap_or(probability);
+    score_heldout(&labels, beam, Some(probability), map.get("observed"), None)
 }
 
 /// ROC AUC of `scores` for binary `labels` (`true` = positive) by the rank statistic

@@ -14,12 +14,16 @@
 //!   occupied), coverage is the fraction decided.
 //! * A metric over an empty set is `None` (`null` in JSON), never NaN.
 
+mod baselines;
 mod dynamic;
 mod heldout;
 mod truth;
 
+pub use baselines::{Baseline, baselines};
 pub use dynamic::{DynamicMetrics, eval_dynamic, eval_dynamic_between, eval_dynamic_cells};
-pub use heldout::{HeldoutMetrics, auc, eval_heldout};
+pub use heldout::{
+    HeldoutLabels, HeldoutMetrics, auc, eval_heldout, heldout_labels, score_heldout,
+};
 pub use truth::{TruthMetrics, eval_truth};
 
 /// Bounds of the clamp applied to probabilities before taking logarithms.

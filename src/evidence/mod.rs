@@ -91,6 +91,26 @@ pub struct Counts {
     pub weight: f64,
 }
 
+impl Counts {
+    /// The sum of two count sets of one grid and weight (e.g. a fit's training and validation
+    /// parts: their sum is exactly the counts of all their scans).
+    pub fn plus(&self, other: &Counts) -> Result<Counts> {
+        if self.geometry != other.geometry || self.weight != other.weight {
+            return Err(Error::Param(
+                "counts of different grids or weights cannot be added".into(),
+            ));
+        }
+        let add =
+            |a: &[u32], b: &[u32]| a.iter().zip(b).map(|(x, y)| x.saturating_add(*y)).collect();
+        Ok(Counts {
+            geometry: self.geometry,
+            hits: add(&self.hits, &other.hits),
+            misses: add(&self.misses, &other.misses),
+            weight: self.weight,
+        })
+    }
+}
+
 /// Accumulates beams into counts on a backend.
 pub enum Accumulator {
     /// CPU counters (atomics, like the GPU's).
@@ -218,6 +238,33 @@ impl Accumulator {
 /// Convention shared by `map static --holdout N` and `eval --heldout LOG --holdout N`.
 pub fn is_heldout(index: u64, every: Option<u32>) -> bool {
     every.is_some_and(|n| n > 0 && index.is_multiple_of(n as u64))
+}
+
+/// Every this many-th scan of those a map is built from (not held out for `eval`) is held out
+/// once more, for the hyperparameter fit ([`FitPart`]).
+pub const FIT_EVERY: u64 = 10;
+
+/// The two parts of a map's scans when its hyperparameters are fitted: the `k`-th scan that is
+/// not held out for evaluation (0-based, in log order) validates the fit when
+/// `k % FIT_EVERY == FIT_EVERY / 2`, and trains it otherwise. The map itself is then made from
+/// both parts (their counts add).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FitPart {
+    /// The scans the fit's candidate maps are built from.
+    Train,
+    /// The scans that score them.
+    Valid,
+}
+
+impl FitPart {
+    /// The part of the `k`-th non-held-out scan.
+    pub fn of(k: u64) -> FitPart {
+        if k % FIT_EVERY == FIT_EVERY / 2 {
+            FitPart::Valid
+        } else {
+            FitPart::Train
+        }
+    }
 }
 
 /// Sigma points per scan under [`SensorConfig::pose_uncertainty`]: `2L` for the pose's `L = 3`.
@@ -370,9 +417,36 @@ pub fn accumulate(
     acc: &mut Accumulator,
     progress: &indicatif::ProgressBar,
 ) -> Result<AccumulateReport> {
-    let mut rep = stream_beams(source, no_return, geometry, holdout_every, progress, |b| {
-        acc.add(b)
-    })?;
+    accumulate_part(
+        source,
+        no_return,
+        geometry,
+        holdout_every,
+        None,
+        acc,
+        progress,
+    )
+}
+
+/// [`accumulate`] of one [`FitPart`] of the scans only (`None`: both).
+pub fn accumulate_part(
+    source: &LogSource<'_>,
+    no_return: &NoReturn,
+    geometry: &GridGeometry,
+    holdout_every: Option<u32>,
+    part: Option<FitPart>,
+    acc: &mut Accumulator,
+    progress: &indicatif::ProgressBar,
+) -> Result<AccumulateReport> {
+    let mut rep = stream_part(
+        source,
+        no_return,
+        geometry,
+        holdout_every,
+        part,
+        progress,
+        |b| acc.add(b),
+    )?;
     rep.tiles = acc.tiles();
     Ok(rep)
 }
@@ -385,6 +459,28 @@ pub fn stream_beams(
     no_return: &NoReturn,
     geometry: &GridGeometry,
     holdout_every: Option<u32>,
+    progress: &indicatif::ProgressBar,
+    sink: impl FnMut(&[Beam]) -> Result<()>,
+) -> Result<AccumulateReport> {
+    stream_part(
+        source,
+        no_return,
+        geometry,
+        holdout_every,
+        None,
+        progress,
+        sink,
+    )
+}
+
+/// [`stream_beams`] of one [`FitPart`] of the scans (`None`: both); the other part's scans are
+/// skipped (and not counted as used or held out).
+pub fn stream_part(
+    source: &LogSource<'_>,
+    no_return: &NoReturn,
+    geometry: &GridGeometry,
+    holdout_every: Option<u32>,
+    part: Option<FitPart>,
     progress: &indicatif::ProgressBar,
     mut sink: impl FnMut(&[Beam]) -> Result<()>,
 ) -> Result<AccumulateReport> {
@@ -407,6 +503,7 @@ pub fn stream_beams(
     let mut batch: Vec<Scan> = Vec::with_capacity(SCAN_BATCH);
     let mut beams: Vec<Beam> = Vec::new();
     let mut index = 0u64;
+    let mut rank = 0u64;
     let mut t0 = Instant::now();
     loop {
         let next = reader.next().transpose()?;
@@ -415,7 +512,12 @@ pub fn stream_beams(
             if is_heldout(index, holdout_every) {
                 rep.scans_held_out += 1;
             } else {
-                batch.push(scan);
+                if part.is_none_or(|p| FitPart::of(rank) == p) {
+                    batch.push(scan);
+                } else {
+                    progress.inc(1);
+                }
+                rank += 1;
             }
             index += 1;
         }

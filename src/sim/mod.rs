@@ -39,6 +39,20 @@
 //!   through a wall (A.2's failure modes): under 2 % of those cells. About a third of the interior
 //!   wall and box cells stay unobserved — what the prediction methods are for.
 //!
+//! # Random layouts ([`Layout::Random`], [`random_scene`])
+//!
+//! One map can only support claims about that map, so `simulate static --layout random --seed N`
+//! draws a scene of the same kind from the seed: 12–18 × 10–14 m, a corridor 1.6–2.4 m wide across
+//! it with a row of rooms (2.5–5 m wide, at least 3 m deep, one 0.8–1.2 m door each) on either side,
+//! 0–3 boxes a room and 0–2 along the corridor walls. The trajectory ([`trajectory_along`] its
+//! waypoints) drives east and back west along two lanes 0.4 m apart in the corridor and, at each
+//! door it passes, goes in once round a loop 0.6 m inside the room's walls; two rooms are never
+//! entered ([`RandomScene::unvisited_rooms`]) and are seen only through their doors. The sensor
+//! range is drawn too (3–5 m in 0.5 m steps) and replaces `z_max`. Walls lie on whole cells, every
+//! pose keeps [`MIN_CLEARANCE`], and the layout's random stream (seed ^ [`LAYOUT_SEED_XOR`]) is
+//! apart from the beam noise's. Because every other room is toured, more is observed than in the
+//! thesis scene: about 80–90 % of the interior wall and box cells (the thesis scene: two thirds).
+//!
 //! # The sensor (ALGORITHMS.md A.2)
 //!
 //! `z*` is the exact distance along the ray to the first occupied cell ([`ray_cast`]), capped at
@@ -55,6 +69,7 @@
 
 mod dynamic;
 mod io;
+mod layout;
 mod raycast;
 mod scene;
 
@@ -65,9 +80,11 @@ pub use dynamic::{
     write_dynamic_truth,
 };
 pub use io::{read_truth, write_carmen_robotlaser, write_truth};
+pub use layout::{LAYOUT_SEED_XOR, RandomScene, random_scene};
 pub use raycast::ray_cast;
 pub use scene::{
     MIN_CLEARANCE, StaticScene, UNVISITED_ROOM, lap_length, static_scene, static_trajectory,
+    trajectory_along,
 };
 
 use kernels_ref::rng::SplitMix64;
@@ -81,16 +98,45 @@ pub const SCAN_PERIOD: f64 = 0.1;
 /// The most readings (scans × beams) one simulation may produce (1 GiB of ranges).
 pub const MAX_READINGS: u64 = 1 << 28;
 
+/// Which scene [`simulate_static`] simulates.
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Layout {
+    /// The fixed thesis scene ([`static_scene`], [`static_trajectory`]); the seed only drives the
+    /// beam noise.
+    #[default]
+    Thesis,
+    /// A layout drawn from the seed ([`random_scene`]), simulated with its own sensor range.
+    Random,
+}
+
 /// Parameters of the static simulation: sensor, trajectory sampling and the A.2 beam model.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct SimConfig {
-    /// Seed of the random generator; the same seed gives the same scans.
+    /// Seed of the random generator; the same seed gives the same scans (and, for
+    /// [`Layout::Random`], the same scene).
     pub seed: u64,
+    /// The scene (default [`Layout::Thesis`]). Only [`simulate_static`] reads it: the dynamic
+    /// simulator always uses the thesis scene, whose objects it places by hand. Absent from older
+    /// serialised configurations, which meant the thesis scene.
+    #[serde(default)]
+    pub layout: Layout,
     /// Beams per scan (default 19). With one beam it points straight ahead.
     pub beams: usize,
     /// Field of view in degrees, first to last beam (default 180).
     pub fov_deg: f64,
-    /// Maximum range in metres (default 3.0); a reading of exactly `z_max` is "no return".
+    /// Maximum range in metres (default 3.0); a reading of exactly `z_max` is "no return". Ignored for
+    /// [`Layout::Random`], which simulates with the range the layout draws ([`RandomScene::z_max`]).
     pub z_max: f64,
     /// Arc length between poses, metres (default 0.1).
     pub pose_step: f64,
@@ -115,6 +161,7 @@ impl Default for SimConfig {
     fn default() -> Self {
         SimConfig {
             seed: 1,
+            layout: Layout::Thesis,
             beams: 19,
             fov_deg: 180.0,
             z_max: 3.0,
@@ -291,24 +338,43 @@ pub(crate) fn scan_at(
     scan
 }
 
-/// Simulate the static scene: the truth and one scan per trajectory pose (see the module docs).
+/// Simulate the static scene chosen by `cfg.layout`: the truth and one scan per trajectory pose (see
+/// the module docs).
 ///
 /// Scans have `angle_start = −fov/2`, `angle_step = fov/(beams − 1)` (one beam: straight ahead),
 /// `sensor_max = Some(z_max)` (readings equal to it are no return), timestamps 0, 0.1, 0.2, … s and
 /// `source_line` 1, 2, 3, …. Deterministic: the same configuration gives bit-identical scans.
 ///
+/// For [`Layout::Random`] the scene and trajectory are [`random_scene`]`(cfg.seed)` and `z_max` is
+/// the layout's own range, whatever `cfg.z_max` says: the range is part of what the seed varies
+/// (call [`random_scene`] for it and the unvisited rooms).
+///
 /// Errors: [`Error::Param`] for a configuration [`SimConfig::validate`] rejects, or one that would
 /// produce more than [`MAX_READINGS`] readings.
 pub fn simulate_static(cfg: &SimConfig) -> Result<(StaticScene, Vec<Scan>)> {
     cfg.validate()?;
-    let scene = static_scene();
     let max_poses = MAX_READINGS / cfg.beams as u64;
-    let poses = static_trajectory(cfg.pose_step, cfg.laps, max_poses)?;
+    let (scene, poses, cfg) = match cfg.layout {
+        Layout::Thesis => (
+            static_scene(),
+            static_trajectory(cfg.pose_step, cfg.laps, max_poses)?,
+            cfg.clone(),
+        ),
+        Layout::Random => {
+            let layout = random_scene(cfg.seed)?;
+            let poses = trajectory_along(&layout.waypoints, cfg.pose_step, cfg.laps, max_poses)?;
+            let cfg = SimConfig {
+                z_max: layout.z_max,
+                ..cfg.clone()
+            };
+            (layout.scene, poses, cfg)
+        }
+    };
     let mut rng = SplitMix64::new(cfg.seed);
     let scans = poses
         .into_iter()
         .enumerate()
-        .map(|(j, pose)| scan_at(cfg, &mut rng, j, pose, &scene.geometry, &scene.occupied))
+        .map(|(j, pose)| scan_at(&cfg, &mut rng, j, pose, &scene.geometry, &scene.occupied))
         .collect();
     Ok((scene, scans))
 }
@@ -480,8 +546,12 @@ mod tests {
         }
     }
 
-    /// Per-cell beam incidences (hits + misses) of all scans.
-    fn incidences(scene: &StaticScene, scans: &[Scan], max_range_is_free: bool) -> Vec<u32> {
+    /// Per-cell beam incidences (hits + misses) of all scans (also used by the layout tests).
+    pub(super) fn incidences(
+        scene: &StaticScene,
+        scans: &[Scan],
+        max_range_is_free: bool,
+    ) -> Vec<u32> {
         use crate::evidence::{NoReturn, SensorConfig, scan_beams};
         use kernels_ref::beams::BeamFrame;
         use kernels_ref::types::EvidenceParams;

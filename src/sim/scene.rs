@@ -10,9 +10,9 @@ use crate::scan::{Pose2, wrap_angle};
 /// Cells per side of the scene.
 const SIDE: u32 = 100;
 /// Cell side in metres.
-const RESOLUTION: f64 = 0.1;
+pub(super) const RESOLUTION: f64 = 0.1;
 /// Thickness of the outer walls in cells.
-const OUTER: u32 = 2;
+pub(super) const OUTER: u32 = 2;
 
 /// `[min_x, min_y, max_x, max_y]` (metres) of the room the trajectory never enters: the middle room
 /// of the northern row. Only what the sensor sees through its door from the hall is ever observed;
@@ -25,7 +25,8 @@ pub const MIN_CLEARANCE: f64 = 0.3;
 /// A ground-truth occupancy grid with its evaluation region.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StaticScene {
-    /// 100 × 100 cells of 0.1 m, origin (0, 0).
+    /// Cells of 0.1 m, origin (0, 0): 100 × 100 for the thesis scene, 120–180 × 100–140 for the
+    /// random layouts ([`super::random_scene`]).
     pub geometry: GridGeometry,
     /// Truth per cell (index `k·width + c`, row 0 south): `true` = occupied (wall or box).
     pub occupied: Vec<bool>,
@@ -77,15 +78,15 @@ impl StaticScene {
 }
 
 /// A rectangle of cells: columns `c0..c1`, rows `k0..k1` (ends exclusive).
-#[derive(Debug, Clone, Copy)]
-struct CellRect {
-    c0: u32,
-    c1: u32,
-    k0: u32,
-    k1: u32,
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) struct CellRect {
+    pub(super) c0: u32,
+    pub(super) c1: u32,
+    pub(super) k0: u32,
+    pub(super) k1: u32,
 }
 
-const fn rect(c0: u32, c1: u32, k0: u32, k1: u32) -> CellRect {
+pub(super) const fn rect(c0: u32, c1: u32, k0: u32, k1: u32) -> CellRect {
     CellRect { c0, c1, k0, k1 }
 }
 
@@ -114,27 +115,36 @@ const BOXES: &[CellRect] = &[
 
 /// The static scene of ALGORITHMS.md J.1 (see the module docs of [`crate::sim`] for the layout).
 pub fn static_scene() -> StaticScene {
+    let solid: Vec<CellRect> = INTERIOR_WALLS.iter().chain(BOXES).copied().collect();
+    scene_of_cells(SIDE, SIDE, &solid)
+}
+
+/// A `width × height` scene of [`RESOLUTION`] cells at origin (0, 0): outer walls [`OUTER`] cells
+/// thick, `E` every cell inside them, and every cell of `solid` occupied. Shared by the thesis scene
+/// and the random layouts, so both define `E` and the outer walls the same way.
+pub(super) fn scene_of_cells(width: u32, height: u32, solid: &[CellRect]) -> StaticScene {
     let geometry = GridGeometry {
         origin_x: 0.0,
         origin_y: 0.0,
         resolution: RESOLUTION,
-        width: SIDE,
-        height: SIDE,
+        width,
+        height,
     };
     let n = geometry.len();
     let mut occupied = vec![false; n];
     let mut inside = vec![false; n];
-    for k in 0..SIDE {
-        for c in 0..SIDE {
+    for k in 0..height {
+        for c in 0..width {
             let i = geometry.index(c, k);
-            let interior = (OUTER..SIDE - OUTER).contains(&c) && (OUTER..SIDE - OUTER).contains(&k);
+            let interior =
+                (OUTER..width - OUTER).contains(&c) && (OUTER..height - OUTER).contains(&k);
             inside[i] = interior;
             occupied[i] = !interior;
         }
     }
-    for r in INTERIOR_WALLS.iter().chain(BOXES) {
-        for k in r.k0..r.k1 {
-            for c in r.c0..r.c1 {
+    for r in solid {
+        for k in r.k0..r.k1.min(height) {
+            for c in r.c0..r.c1.min(width) {
                 occupied[geometry.index(c, k)] = true;
             }
         }
@@ -167,16 +177,16 @@ const WAYPOINTS: &[(f64, f64)] = &[
     // and south along the hall's west side back to the start
 ];
 
-/// Length (metres) of one lap of the trajectory.
+/// Length (metres) of one lap of the thesis trajectory.
 pub fn lap_length() -> f64 {
-    segments().map(|(_, _, len)| len).sum()
+    segments(WAYPOINTS).map(|(_, _, len)| len).sum()
 }
 
-/// The segments of the closed polyline: start, unit direction, length.
-fn segments() -> impl Iterator<Item = ((f64, f64), (f64, f64), f64)> {
-    (0..WAYPOINTS.len()).map(|i| {
-        let a = WAYPOINTS[i];
-        let b = WAYPOINTS[(i + 1) % WAYPOINTS.len()];
+/// The segments of the closed polyline through `waypoints`: start, unit direction, length.
+fn segments(waypoints: &[(f64, f64)]) -> impl Iterator<Item = ((f64, f64), (f64, f64), f64)> + '_ {
+    (0..waypoints.len()).map(|i| {
+        let a = waypoints[i];
+        let b = waypoints[(i + 1) % waypoints.len()];
         let (dx, dy) = (b.0 - a.0, b.1 - a.1);
         let len = dx.hypot(dy);
         (a, (dx / len, dy / len), len)
@@ -189,17 +199,49 @@ fn micro(v: f64) -> f64 {
     (v * 1e6).round() / 1e6
 }
 
-/// Poses along the closed trajectory, one every `pose_step` metres of arc length, `laps` times
-/// round, heading along the path (a corner is an instantaneous turn).
+/// Poses along the thesis trajectory ([`trajectory_along`] the scene's own waypoints).
+///
+/// Errors: as [`trajectory_along`].
+pub fn static_trajectory(pose_step: f64, laps: usize, max_poses: u64) -> Result<Vec<Pose2>> {
+    trajectory_along(WAYPOINTS, pose_step, laps, max_poses)
+}
+
+/// Poses along the closed polyline through `waypoints` (metres, visited in order and back to the
+/// first), one every `pose_step` metres of arc length, `laps` times round, heading along the path
+/// (a corner is an instantaneous turn).
 ///
 /// One lap has `round(L / pose_step)` poses when `L / pose_step` is (within 1e-6) a whole number,
 /// else `ceil(L / pose_step)`; the last step of a lap, back to the start, is then at most
 /// `pose_step`. Positions are rounded to micrometres.
 ///
-/// Errors: [`Error::Param`] if `pose_step` is not in `[0.001, L]` m, `laps` is 0, or the total
-/// exceeds `max_poses`.
-pub fn static_trajectory(pose_step: f64, laps: usize, max_poses: u64) -> Result<Vec<Pose2>> {
-    let total = lap_length();
+/// Errors: [`Error::Param`] if there are fewer than two waypoints, one is not finite or two
+/// consecutive ones (the last and the first included) coincide, if `pose_step` is not in
+/// `[0.001, L]` m, `laps` is 0, or the total exceeds `max_poses`.
+pub fn trajectory_along(
+    waypoints: &[(f64, f64)],
+    pose_step: f64,
+    laps: usize,
+    max_poses: u64,
+) -> Result<Vec<Pose2>> {
+    if waypoints.len() < 2 {
+        return Err(Error::Param(format!(
+            "a trajectory needs at least 2 waypoints, got {}",
+            waypoints.len()
+        )));
+    }
+    if let Some(p) = waypoints
+        .iter()
+        .find(|(x, y)| !(x.is_finite() && y.is_finite()))
+    {
+        return Err(Error::Param(format!("waypoint {p:?} is not finite")));
+    }
+    // A zero-length segment has no heading (its direction would be NaN).
+    if let Some((a, _, _)) = segments(waypoints).find(|(_, _, len)| *len <= 0.0) {
+        return Err(Error::Param(format!(
+            "consecutive waypoints coincide at {a:?}"
+        )));
+    }
+    let total: f64 = segments(waypoints).map(|(_, _, len)| len).sum();
     if !(pose_step.is_finite() && (0.001..=total).contains(&pose_step)) {
         return Err(Error::Param(format!(
             "pose step must be between 0.001 m and {total:.1} m, got {pose_step}"
@@ -217,7 +259,7 @@ pub fn static_trajectory(pose_step: f64, laps: usize, max_poses: u64) -> Result<
     let n = per_lap.checked_mul(laps as u64).filter(|&n| n <= max_poses).ok_or_else(|| {
         Error::Param(format!("{laps} laps at {pose_step} m make more than {max_poses} poses; use fewer laps or a longer step"))
     })?;
-    let segs: Vec<_> = segments().collect();
+    let segs: Vec<_> = segments(waypoints).collect();
     let mut lap = Vec::with_capacity(per_lap as usize);
     let mut seg = 0;
     let mut seg_start = 0.0;

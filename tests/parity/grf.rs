@@ -132,10 +132,12 @@ fn grf_method_gpu_matches_cpu_on_a_real_map() {
     cfg.resolution = 0.2;
     cfg.bounds = Some([-6.0, -6.0, 6.0, 6.0]);
     let run = run_static(&cfg, Backend::Cpu, &indicatif::ProgressBar::hidden()).unwrap();
+    // The summed evidence: one GP regression, the recursion on both backends.
     let gcfg = GrfConfig {
         refine: 2,
         tile: Some(8),
-        ..GrfConfig::default()
+        solver: fieldmap::methods::static_map::grf_solve::GrfSolver::Recursive,
+        ..GrfConfig::summed()
     };
     let pb = indicatif::ProgressBar::hidden();
     let (cpu, _) = grf(&run.counts, &cfg.ogm, &gcfg, Backend::Cpu, &pb).unwrap();

@@ -39,7 +39,9 @@ use rayon::prelude::*;
 use crate::error::{Error, Result};
 use crate::evidence::{Backend, Counts};
 use crate::grid::{GridGeometry, LayerSet};
-use crate::methods::static_map::mrf::{NoiseModel, observations};
+use crate::methods::static_map::beam_model::{EvidenceModel, SensorRates};
+use crate::methods::static_map::grf_solve::{GrfSolver, grf_update_cholesky};
+use crate::methods::static_map::mrf::{FitMode, NoiseModel, observations};
 use crate::methods::static_map::ogm::{OgmParams, sigmoid};
 
 /// Most training points of one local map (the GPU kernel's workgroup staging array).
@@ -85,6 +87,20 @@ impl GrfKernel {
         }
     }
 
+    /// The margin factor of the calibrated model (bernoulli evidence): 2 for the compact kernels.
+    /// Its pseudo-observations are precise where a cell saw many beams (noise `1/(n σ(1−σ))`), so
+    /// the posterior forgets distant training points faster than under the summed model's unit
+    /// noise: measured on the Intel log (Wendland, ℓ = 4.5 cells), the map at c = 2 differs from
+    /// c = 3 by at most 4.3e-3 in log odds (p99 1.1e-3) at a fifth of the cost (69 s against
+    /// 316 s); c = 1.5 by 1.1e-2. SE and OU keep their margins (not measured under this model).
+    pub fn calibrated_margin_factor(self) -> f64 {
+        match self {
+            GrfKernel::Se => 3.0,
+            GrfKernel::Ou => 5.0,
+            _ => 2.0,
+        }
+    }
+
     /// Margin factor `c` of E.4: training points beyond `c·ℓ` contribute (almost) nothing.
     pub fn margin_factor(self) -> f64 {
         match self {
@@ -98,6 +114,16 @@ impl GrfKernel {
 /// Parameters of `grf`.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct GrfConfig {
+    /// Observation model (the calibrated beam likelihood by default).
+    pub evidence: EvidenceModel,
+    /// Fit ℓ, `s_f²` and the registration spread from the log (bernoulli evidence only).
+    pub fit: FitMode,
+    /// Registration-error spread σ in metres (bernoulli evidence).
+    pub reg_sigma: f64,
+    /// The sensor's false-hit and missed-hit rates in the beam likelihood (bernoulli evidence).
+    pub rates: SensorRates,
+    /// Which of ℓ, `s_f²`, σ_reg the user fixed (the fit leaves those alone).
+    pub fixed: GrfFixed,
     /// Covariance function.
     pub kernel: GrfKernel,
     /// Length-scale ℓ in metres (`None`: [`GrfKernel::default_ell_cells`] evidence cells).
@@ -117,11 +143,33 @@ pub struct GrfConfig {
     pub margin_factor: Option<f64>,
     /// Test points per evidence cell side ρ (the query resolution is `r/ρ`).
     pub refine: u32,
+    /// The CPU's local-map solver.
+    pub solver: GrfSolver,
+}
+
+/// GRF parameters the user set explicitly.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct GrfFixed {
+    /// ℓ (`--ell`).
+    pub ell: bool,
+    /// `s_f²` (`--sf2`).
+    pub sf2: bool,
+    /// σ_reg (`--reg-sigma`).
+    pub reg_sigma: bool,
+    /// μ₀ (`--mu0`).
+    pub mu0: bool,
+    /// The sensor rates (`--false-hit`, `--missed-hit`).
+    pub rates: bool,
 }
 
 impl Default for GrfConfig {
     fn default() -> Self {
         GrfConfig {
+            evidence: EvidenceModel::Bernoulli,
+            fit: FitMode::Auto,
+            reg_sigma: 0.0,
+            rates: SensorRates::default(),
+            fixed: GrfFixed::default(),
             kernel: GrfKernel::Wendland,
             ell: None,
             sf2: None,
@@ -131,11 +179,21 @@ impl Default for GrfConfig {
             tile: None,
             margin_factor: None,
             refine: 1,
+            solver: GrfSolver::Cholesky,
         }
     }
 }
 
 impl GrfConfig {
+    /// The thesis's GRF (summed evidence, E.5's defaults but the Wendland kernel, nothing fitted).
+    pub fn summed() -> Self {
+        GrfConfig {
+            evidence: EvidenceModel::Summed,
+            fit: FitMode::Off,
+            ..GrfConfig::default()
+        }
+    }
+
     /// Reject parameters outside their domain.
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(Error::Param(m));
@@ -146,6 +204,7 @@ impl GrfConfig {
                 self.ell, self.sf2, self.sigma2
             ));
         }
+        self.rates.validate()?;
         if !self.mu0.is_finite() || !self.margin_factor.is_none_or(|c| c.is_finite() && c >= 0.0) {
             return bad("μ₀ and the margin factor must be finite (margin ≥ 0)".into());
         }
@@ -160,9 +219,13 @@ impl GrfConfig {
 
     /// Margin in evidence cells.
     pub fn margin_cells(&self, resolution: f64) -> u32 {
-        let c = self
-            .margin_factor
-            .unwrap_or_else(|| self.kernel.margin_factor());
+        let c = self.margin_factor.unwrap_or_else(|| {
+            if self.evidence == EvidenceModel::Bernoulli {
+                self.kernel.calibrated_margin_factor()
+            } else {
+                self.kernel.margin_factor()
+            }
+        });
         (c * self.ell_cells(resolution)).ceil() as u32
     }
 
@@ -240,6 +303,14 @@ pub struct GrfReport {
     pub refine: u32,
     /// Core side of the local maps, evidence cells.
     pub tile: u32,
+    /// The calibrated model's Newton iteration (bernoulli evidence).
+    pub newton: Option<super::grf_laplace::GrfNewtonReport>,
+    /// The hyperparameter fit (`--fit auto`).
+    pub fit: Option<super::fit::FitReport>,
+    /// μ₀ used (log odds).
+    pub mu0: f64,
+    /// Registration spread used, metres.
+    pub reg_sigma: f64,
 }
 
 /// The local maps of one row of tiles: kernel inputs.
@@ -261,9 +332,32 @@ pub fn grf(
     backend: Backend,
     progress: &indicatif::ProgressBar,
 ) -> Result<(LayerSet, GrfReport)> {
+    if cfg.evidence == EvidenceModel::Bernoulli {
+        cfg.validate()?;
+        let (q, mean, var, mut rep) =
+            super::grf_laplace::grf_calibrated_field(counts, cfg, backend)?;
+        rep.reg_sigma = cfg.reg_sigma;
+        let mut set = LayerSet::new(q);
+        let (m64, v64): (Vec<f64>, Vec<f64>) = mean
+            .iter()
+            .zip(&var)
+            .map(|(&m, &v)| (m as f64, v as f64))
+            .unzip();
+        set.push(
+            "probability",
+            m64.par_iter()
+                .zip(&v64)
+                .map(|(&m, &v)| super::beam_model::occupancy(m, v, ogm.break_even()) as f32)
+                .collect(),
+        );
+        set.push("logodds", mean);
+        set.push("variance", var);
+        super::mrf::push_beam_probability(&mut set, &m64, &v64, &cfg.rates);
+        push_evidence_layers(&mut set, counts, cfg.refine);
+        return Ok((set, rep));
+    }
     let Prepared {
         data,
-        n,
         params,
         margin,
         tile: t,
@@ -278,20 +372,14 @@ pub fn grf(
         ..g
     };
     GridGeometry::new(q.origin_x, q.origin_y, q.resolution, q.width, q.height)?;
-    let (mean_q, var_q) = predict_tiles(
-        &g,
-        &data,
-        params,
-        (t, rho),
+    let plan = TilePlan {
+        tile: t,
+        rho,
         margin,
         backend,
-        &mut rep,
-        progress,
-    )?;
-    let parent = |i: usize| {
-        let (qr, qc) = (i / q.width as usize, i % q.width as usize);
-        (qr / rho as usize) * g.width as usize + qc / rho as usize
+        solver: cfg.solver,
     };
+    let (mean_q, var_q) = predict_tiles(&g, &data, params, &plan, &mut rep, progress)?;
     let mut set = LayerSet::new(q);
     set.push(
         "probability",
@@ -302,6 +390,18 @@ pub fn grf(
     );
     set.push("logodds", mean_q);
     set.push("variance", var_q);
+    push_evidence_layers(&mut set, counts, rho);
+    Ok((set, rep))
+}
+
+/// `hits`, `misses` and `observed` of the evidence cell each query cell of `set` (the evidence grid
+/// refined `rho` times) lies in.
+fn push_evidence_layers(set: &mut LayerSet, counts: &Counts, rho: u32) {
+    let (g, q) = (counts.geometry, set.geometry);
+    let parent = |i: usize| {
+        let (qr, qc) = (i / q.width as usize, i % q.width as usize);
+        (qr / rho as usize) * g.width as usize + qc / rho as usize
+    };
     let up = |src: &[u32]| -> Vec<f32> {
         (0..q.len())
             .into_par_iter()
@@ -310,9 +410,13 @@ pub fn grf(
     };
     set.push("hits", up(&counts.hits));
     set.push("misses", up(&counts.misses));
-    let observed: Vec<u32> = n.iter().map(|&n| (n > 0) as u32).collect();
+    let observed: Vec<u32> = counts
+        .hits
+        .iter()
+        .zip(&counts.misses)
+        .map(|(&h, &m)| (h + m > 0) as u32)
+        .collect();
     set.push("observed", up(&observed));
-    Ok((set, rep))
 }
 
 /// The GP regression of E.3–E.4 on arbitrary per-cell data: `data[i]` is the observation `(y, σ²)`
@@ -344,35 +448,51 @@ pub fn grf_field(
         tile,
         ..GrfReport::default()
     };
+    let plan = TilePlan {
+        tile,
+        rho: 1,
+        margin,
+        backend,
+        solver: GrfSolver::Recursive,
+    };
     let (mean, var) = predict_tiles(
         geometry,
         data,
         params,
-        (tile, 1),
-        margin,
-        backend,
+        &plan,
         &mut rep,
         &indicatif::ProgressBar::hidden(),
     )?;
     Ok((mean, var, rep))
 }
 
-/// Every tile row of `g` through the update kernel on `backend`: posterior mean and variance on the
-/// grid refined `rho` times (row-major, `g.width·ρ` query cells a row); `rep` counts the work.
-#[allow(
-    clippy::too_many_arguments,
-    reason = "the tile-row loop of grf and grf_field: geometry, data, kernel, tiling, backend, report"
-)]
-fn predict_tiles(
+/// How the local maps of one GRF pass are laid out and solved.
+#[derive(Clone, Copy)]
+pub(crate) struct TilePlan {
+    /// Core side, evidence cells.
+    pub(crate) tile: u32,
+    /// Test points per evidence cell side.
+    pub(crate) rho: u32,
+    /// Training margin, evidence cells.
+    pub(crate) margin: u32,
+    /// Where the local maps run.
+    pub(crate) backend: Backend,
+    /// The CPU's local-map solver (the GPU runs the recursion).
+    pub(crate) solver: GrfSolver,
+}
+
+/// Every tile row of `g` through the local-map solver of `plan`: posterior mean and variance on
+/// the grid refined `plan.rho` times (row-major, `g.width·ρ` query cells a row); `rep` counts the
+/// work.
+pub(crate) fn predict_tiles(
     g: &GridGeometry,
     data: &[Option<(f64, f64)>],
     params: GrfParams,
-    (t, rho): (u32, u32),
-    margin: u32,
-    backend: Backend,
+    plan: &TilePlan,
     rep: &mut GrfReport,
     progress: &indicatif::ProgressBar,
 ) -> Result<(Vec<f32>, Vec<f32>)> {
+    let (t, rho, margin) = (plan.tile, plan.rho, plan.margin);
     let qw = g.width as usize * rho as usize;
     let q_len = qw * g.height as usize * rho as usize;
     let mut mean_q = vec![0.0f32; q_len];
@@ -388,8 +508,8 @@ fn predict_tiles(
             ..params
         };
         let clock = std::time::Instant::now();
-        match backend {
-            Backend::Cpu => kernels_ref::grf_update(
+        match (plan.backend, plan.solver) {
+            (Backend::Cpu, GrfSolver::Recursive) => kernels_ref::grf_update(
                 &p,
                 &batch.tiles,
                 &batch.points,
@@ -397,7 +517,16 @@ fn predict_tiles(
                 &mut mean,
                 &mut var,
             ),
-            Backend::Gpu(gpu) => crate::gpu::grf::grf_update_gpu(
+            (Backend::Cpu, GrfSolver::Cholesky) => grf_update_cholesky(
+                &p,
+                &batch.tiles,
+                &batch.points,
+                &batch.obs,
+                &mut mean,
+                &mut var,
+                Some(rho),
+            ),
+            (Backend::Gpu(gpu), _) => crate::gpu::grf::grf_update_gpu(
                 gpu,
                 &p,
                 &batch.tiles,
@@ -440,8 +569,6 @@ pub fn default_sf2(values: impl Iterator<Item = f64>) -> f64 {
 struct Prepared {
     /// Per evidence cell: `(y, σ²)` of its observation, `None` where unobserved.
     data: Vec<Option<(f64, f64)>>,
-    /// Per evidence cell: beams that observed it.
-    n: Vec<u32>,
     params: GrfParams,
     margin: u32,
     tile: u32,
@@ -488,7 +615,6 @@ fn prepare(counts: &Counts, ogm: &OgmParams, cfg: &GrfConfig) -> Result<Prepared
     };
     Ok(Prepared {
         data,
-        n,
         params,
         margin,
         tile,
@@ -566,7 +692,7 @@ pub fn local_maps(
     Ok(out)
 }
 
-fn too_big() -> Error {
+pub(crate) fn too_big() -> Error {
     Error::Grid("the refined query grid is larger than 2³² cells a side".into())
 }
 

@@ -1,7 +1,12 @@
 //! Static-environment methods. `ogm` is the classical baseline; `mrf-filter`, `mrf-predict` and `grf`
 //! (ALGORITHMS.md §C–§E) plug in here with the same input (counts) and output (layers).
 
+pub mod beam_model;
+pub mod fit;
 pub mod grf;
+pub mod grf_laplace;
+pub mod grf_solve;
+pub mod laplace;
 pub mod mrf;
 pub mod ogm;
 

@@ -16,7 +16,22 @@
 //!   `b = D_O Σ⁻¹ y + λ μ₀`. Unobserved cells become discrete-harmonic interpolations of their
 //!   neighbours; far from any data `x → μ₀` (p = 0.5).
 
+use crate::evidence::Backend;
 use crate::evidence::Counts;
+use crate::methods::static_map::beam_model::{BeamCounts, EvidenceModel, SensorRates};
+use crate::methods::static_map::beam_model::{occupancy, predictive};
+use crate::methods::static_map::laplace::{
+    MrfModel, MrfPrior, NewtonOptions, NewtonReport, newton_mrf, precision_at,
+};
+use rayon::prelude::*;
+
+/// β of the calibrated model when nothing is fitted (`--fit off`): the prototype's value of the
+/// issue that introduced the model; `--fit auto` replaces it by the log's own.
+pub const BERNOULLI_BETA: f64 = 0.3;
+
+/// λ of the calibrated `mrf-predict`: weak enough that the coupling, not the prior, fills holes a
+/// few tens of cells wide (the correlation length `sqrt(6β/λ)` ≈ 40 cells at β = 0.3).
+pub const BERNOULLI_LAMBDA: f64 = 1e-3;
 use crate::grid::LayerSet;
 use crate::methods::static_map::ogm::{OgmParams, logit, sigmoid};
 use crate::solver::{GridSystem, SolveOptions};
@@ -33,11 +48,34 @@ pub enum NoiseModel {
     Averaged,
 }
 
+/// Whether the static methods fit their hyperparameters to the log (`--fit`).
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum FitMode {
+    /// Fit by held-out likelihood on the log's own scans ([`crate::methods::static_map::fit`]);
+    /// values given on the command line are kept fixed.
+    Auto,
+    /// Use the given (or default) values as they are: a reproducible fixed run.
+    Off,
+}
+
 /// Parameters of both MRF methods.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct MrfConfig {
+    /// Observation model: the calibrated beam likelihood (default) or the thesis's summed log odds.
+    pub evidence: EvidenceModel,
+    /// Fit β and the registration spread from the log (bernoulli evidence only).
+    pub fit: FitMode,
     /// Coupling β of the pair potentials (`--j`).
     pub j: f64,
+    /// Registration-error spread σ in metres (bernoulli evidence; [`BeamCounts::registered`]).
+    pub reg_sigma: f64,
+    /// The sensor's false-hit and missed-hit rates in the beam likelihood (bernoulli evidence).
+    pub rates: SensorRates,
+    /// Which of β, σ_reg, λ, μ₀ the user fixed (the fit leaves those alone).
+    pub fixed: FixedParams,
     /// Observation noise variance σ² (`--sigma2`).
     pub sigma2: f64,
     /// Neighbourhood order: 1 (4 neighbours) or 2 (8 neighbours).
@@ -52,29 +90,57 @@ pub struct MrfConfig {
     pub noise: NoiseModel,
     /// Solver options.
     pub solve: SolveOptions,
+    /// The calibrated model's Newton stops when no cell moves by more than this (log odds).
+    pub newton_tol: f64,
+}
+
+/// Parameters the user set explicitly: `--fit auto` searches only the others.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct FixedParams {
+    /// β (`--j`).
+    pub beta: bool,
+    /// σ_reg (`--reg-sigma`).
+    pub reg_sigma: bool,
+    /// λ (`--lambda`).
+    pub lambda: bool,
+    /// μ₀ (`--mu0`).
+    pub mu0: bool,
+    /// The sensor rates (`--false-hit`, `--missed-hit`).
+    pub rates: bool,
 }
 
 impl Default for MrfConfig {
+    /// The calibrated `mrf-predict` before any fit (β = [`BERNOULLI_BETA`], λ =
+    /// [`BERNOULLI_LAMBDA`]), multigrid-PCG Newton steps.
     fn default() -> Self {
         MrfConfig {
-            j: 1.0,
+            evidence: EvidenceModel::Bernoulli,
+            fit: FitMode::Auto,
+            reg_sigma: 0.0,
+            rates: SensorRates::default(),
+            fixed: FixedParams::default(),
+            j: BERNOULLI_BETA,
             sigma2: 1.0,
             order: 2,
             w_diag: 1.0,
-            lambda: 1e-4,
+            lambda: BERNOULLI_LAMBDA,
             mu0: 0.0,
             noise: NoiseModel::Summed,
-            solve: SolveOptions::default(),
+            solve: SolveOptions {
+                kind: crate::solver::SolverKind::Mg,
+                ..SolveOptions::default()
+            },
+            newton_tol: NewtonOptions::default().step_tol,
         }
     }
 }
 
 impl MrfConfig {
-    /// The default coupling of each method. The spec's β = 1 (κ = βσ² = 1) over-smooths thin walls in
-    /// the filter: on the simulated scene the filter's error on observed cells is 0.0327 at κ = 1
-    /// against 0.0196 for `ogm`, and 0.0124 at κ = 0.1 (the sweep is in the README). Prediction
-    /// needs the stronger coupling to carry evidence into unobserved cells (error there 0.135 at
-    /// κ = 1 against 0.256 at κ = 0.1), so it keeps β = 1.
+    /// The default coupling of each method under the thesis's summed evidence. The spec's β = 1
+    /// (κ = βσ² = 1) over-smooths thin walls in the filter: on the simulated scene the filter's
+    /// error on observed cells is 0.0327 at κ = 1 against 0.0196 for `ogm`, and 0.0124 at κ = 0.1
+    /// (the sweep is in the README). Prediction needs the stronger coupling to carry evidence into
+    /// unobserved cells (error there 0.135 at κ = 1 against 0.256 at κ = 0.1), so it keeps β = 1.
     pub fn default_j(method: crate::methods::static_map::StaticMethod) -> f64 {
         match method {
             crate::methods::static_map::StaticMethod::MrfFilter => 0.1,
@@ -82,12 +148,52 @@ impl MrfConfig {
         }
     }
 
-    /// The defaults for `method` ([`MrfConfig::default`] with [`MrfConfig::default_j`]).
+    /// The defaults for `method` under the calibrated beam likelihood (B.3b), before any fit:
+    /// β = [`BERNOULLI_BETA`], λ = [`BERNOULLI_LAMBDA`] for `mrf-predict` and `1/σ²` for
+    /// `mrf-filter` (see [`crate::methods::static_map::laplace`]), no registration spread.
     pub fn for_method(method: crate::methods::static_map::StaticMethod) -> Self {
+        let filter = method == crate::methods::static_map::StaticMethod::MrfFilter;
+        let d = MrfConfig::default();
         MrfConfig {
+            j: BERNOULLI_BETA,
+            lambda: if filter {
+                1.0 / d.sigma2
+            } else {
+                BERNOULLI_LAMBDA
+            },
+            ..d
+        }
+    }
+
+    /// The thesis's defaults for `method` (summed evidence, B.3; [`MrfConfig::default_j`]).
+    pub fn summed(method: crate::methods::static_map::StaticMethod) -> Self {
+        MrfConfig {
+            evidence: EvidenceModel::Summed,
+            fit: FitMode::Off,
             j: Self::default_j(method),
+            lambda: 1e-4,
+            solve: SolveOptions::default(),
             ..MrfConfig::default()
         }
+    }
+
+    /// The calibrated model: the prior on the latent field (β and λ as configured) and the
+    /// sensor rates of its likelihood.
+    pub fn model(&self) -> MrfModel {
+        MrfModel {
+            prior: MrfPrior {
+                coupling: 2.0 * self.j,
+                w_diag: self.w_diag_eff(),
+                lambda: self.lambda,
+                mu0: self.mu0,
+            },
+            rates: self.rates,
+        }
+    }
+
+    /// The counts of the calibrated model: `counts` as reals, spread by the registration model.
+    pub fn beam_counts(&self, counts: &Counts) -> BeamCounts {
+        BeamCounts::from_counts(counts).registered(self.reg_sigma / counts.geometry.resolution)
     }
 
     /// Reject parameters outside their domain.
@@ -112,6 +218,13 @@ impl MrfConfig {
                 self.w_diag, self.lambda
             ));
         }
+        if !(self.reg_sigma.is_finite() && self.reg_sigma >= 0.0 && self.mu0.is_finite()) {
+            return bad(format!(
+                "--reg-sigma must be ≥ 0 m and --mu0 finite, got {} and {}",
+                self.reg_sigma, self.mu0
+            ));
+        }
+        self.rates.validate()?;
         if !(self.solve.tol > 0.0 && self.solve.max_iters > 0) {
             return bad(format!(
                 "--tol must be > 0 and --max-iters ≥ 1, got {} and {}",
@@ -121,7 +234,8 @@ impl MrfConfig {
         Ok(())
     }
 
-    fn w_diag_eff(&self) -> f64 {
+    /// The diagonal weight in force (0 for a first-order neighbourhood).
+    pub fn w_diag_eff(&self) -> f64 {
         if self.order == 2 { self.w_diag } else { 0.0 }
     }
 }
@@ -213,11 +327,19 @@ pub fn predict_system(counts: &Counts, ogm: &OgmParams, cfg: &MrfConfig) -> Grid
 /// `probability` = sigm(x) for every cell (these methods estimate unobserved cells too), `logodds`,
 /// `hits`, `misses`, `observed`, and `variance`.
 pub fn layers(counts: &Counts, x: &[f64], variance: Option<&[f64]>) -> LayerSet {
+    let p: Vec<f32> = x.iter().map(|&v| sigmoid(v) as f32).collect();
+    layers_with(counts, p, x, variance)
+}
+
+/// [`layers`] with a given `probability` layer (the calibrated model's predictive probability).
+pub fn layers_with(
+    counts: &Counts,
+    probability: Vec<f32>,
+    x: &[f64],
+    variance: Option<&[f64]>,
+) -> LayerSet {
     let mut set = LayerSet::new(counts.geometry);
-    set.push(
-        "probability",
-        x.iter().map(|&v| sigmoid(v) as f32).collect(),
-    );
+    set.push("probability", probability);
     set.push("logodds", x.iter().map(|&v| v as f32).collect());
     if let Some(v) = variance {
         set.push("variance", v.iter().map(|&v| v as f32).collect());
@@ -234,6 +356,100 @@ pub fn layers(counts: &Counts, x: &[f64], variance: Option<&[f64]>) -> LayerSet 
             .collect(),
     );
     set
+}
+
+/// Grids up to this many cells get the exact Laplace / posterior variance (about 0.5 s at 40 000);
+/// larger ones the windowed lower bound of [`crate::solver::variance::variance_local`].
+pub const VARIANCE_EXACT_CELLS: usize = 40_000;
+
+/// `diag(H⁻¹)` of a posterior precision: exact on small grids, windowed with `radius` on large ones.
+pub fn posterior_variance(sys: &GridSystem, radius: usize) -> crate::Result<Vec<f64>> {
+    if sys.len() <= VARIANCE_EXACT_CELLS {
+        crate::solver::variance::variance_exact(sys)
+    } else {
+        crate::solver::variance::variance_local(sys, radius)
+    }
+}
+
+/// Add `beam_probability`: the predictive probability that a beam reaching a cell ends there,
+/// `ε_f + (1 − ε_f − ε_m) E[σ(x)]` under the Laplace posterior of mean `x` and variance `var` —
+/// the layer held-out beams score (`eval --heldout`).
+pub fn push_beam_probability(set: &mut LayerSet, x: &[f64], var: &[f64], rates: &SensorRates) {
+    let beam: Vec<f32> = x
+        .par_iter()
+        .zip(var)
+        .map(|(&m, &v)| rates.beam_probability(predictive(m, v)) as f32)
+        .collect();
+    set.push("beam_probability", beam);
+}
+
+/// What the calibrated model did (`report.json` → `calibrated`).
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct CalibratedReport {
+    /// β used.
+    pub beta: f64,
+    /// λ used.
+    pub lambda: f64,
+    /// μ₀ used (log odds).
+    pub mu0: f64,
+    /// Registration spread σ used, metres.
+    pub reg_sigma: f64,
+    /// Sensor rates used.
+    pub rates: SensorRates,
+    /// The Newton iteration to the mode.
+    pub newton: NewtonReport,
+    /// Seconds for the Laplace variance.
+    pub variance_s: f64,
+    /// The hyperparameter fit (`--fit auto`).
+    pub fit: Option<crate::methods::static_map::fit::FitReport>,
+}
+
+/// The calibrated `mrf-predict` / `mrf-filter` (B.3b; the model by [`MrfConfig::model`], which
+/// holds the method's λ): MAP by damped Newton, Laplace variance at the mode. Layers as
+/// [`layers`], with `probability` the occupancy `P(σ(x) > θ)` ([`occupancy`]; `θ` the
+/// inverse model's break-even frequency, `OgmParams::break_even`) and
+/// `beam_probability` the predictive beam-end probability ([`push_beam_probability`]).
+pub fn calibrated_map(
+    counts: &Counts,
+    cfg: &MrfConfig,
+    theta: f64,
+    backend: Backend,
+    max_tile_cells: Option<u64>,
+) -> crate::Result<(LayerSet, CalibratedReport)> {
+    let beams = cfg.beam_counts(counts);
+    let model = cfg.model();
+    let opts = NewtonOptions {
+        solve: cfg.solve,
+        step_tol: cfg.newton_tol,
+        ..NewtonOptions::default()
+    };
+    let (x, newton) = newton_mrf(&beams, &model, None, &opts, backend, max_tile_cells)?;
+    let t = std::time::Instant::now();
+    let var = posterior_variance(
+        &precision_at(&beams, &model, &x),
+        crate::solver::variance::DEFAULT_LOCAL_RADIUS,
+    )?;
+    let variance_s = t.elapsed().as_secs_f64();
+    let p: Vec<f32> = x
+        .par_iter()
+        .zip(&var)
+        .map(|(&m, &v)| occupancy(m, v, theta) as f32)
+        .collect();
+    let mut set = layers_with(counts, p, &x, Some(&var));
+    push_beam_probability(&mut set, &x, &var, &cfg.rates);
+    Ok((
+        set,
+        CalibratedReport {
+            beta: cfg.j,
+            lambda: cfg.lambda,
+            mu0: cfg.mu0,
+            reg_sigma: cfg.reg_sigma,
+            rates: cfg.rates,
+            newton,
+            variance_s,
+            fit: None,
+        },
+    ))
 }
 
 #[cfg(test)]

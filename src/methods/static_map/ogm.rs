@@ -13,7 +13,7 @@ use crate::evidence::Counts;
 use crate::grid::LayerSet;
 
 /// Parameters of the inverse sensor model and the clamp.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct OgmParams {
     /// `p_occ` of a hit cell (default 0.7).
     pub p_occ: f64,
@@ -38,6 +38,15 @@ impl Default for OgmParams {
 }
 
 impl OgmParams {
+    /// The break-even beam-end frequency `θ = (l₀ − l_free)/(l_occ − l_free)`: a cell whose
+    /// beams end in it more often than this gains log odds with every beam, so the classical
+    /// grid calls it occupied in the limit (0.4223 at the defaults). The calibrated methods' occupancy is
+    /// `P(σ(x) > θ)` ([`crate::methods::static_map::beam_model::occupancy`]).
+    pub fn break_even(&self) -> f64 {
+        let (l0, lo, lf) = (logit(self.p0), logit(self.p_occ), logit(self.p_free));
+        (l0 - lf) / (lo - lf)
+    }
+
     /// Reject parameters outside their domain.
     pub fn validate(&self) -> Result<()> {
         for (name, p) in [

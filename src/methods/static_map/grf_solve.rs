@@ -1,0 +1,339 @@
+//! The local-map GP solve of `grf` on the CPU by a dense Cholesky factorisation per local map
+//! (faer), the alternative to the recursive update `grf_update` (ALGORITHMS.md E.3) that the thesis
+//! proposes and the GPU runs.
+//!
+//! Why: both compute the same posterior (E.2 ≡ E.3 in exact arithmetic; tested to 1e-9), but for
+//! `M` training and `T` test points the recursion costs `≈ M²(M + T)` multiply-adds in a loop the
+//! compiler cannot block, while the factorisation costs `M³/3 + M²T` in faer's blocked, vectorised
+//! kernels. On real local maps (`M` ≈ 250, `T` = 64) that is several times fewer flops at several
+//! times the rate (measured in `fieldmap bench --grf`, benches/PERFORMANCE.md), which is what makes
+//! the calibrated `grf` — a Newton iteration of GP regressions plus a hyperparameter search —
+//! affordable on the CPU. The recursion stays the reference and the GPU path
+//! (`--grf-solver recursive` selects it on the CPU).
+//!
+//! Per local map: `A = K_TT + diag(σ²)`, `A = L Lᵀ`; `r = L⁻¹(y − μ₀)`, `V = L⁻¹ K_T*`; mean
+//! `μ₀ + Vᵀ r`, variance `C(s, s) − ‖V_:j‖²` (clamped at 0, as the recursion clamps). A local map
+//! whose `A` is not positive definite in floating point (the Euclidean triangle kernel is not
+//! positive definite in 2-D) falls back to the recursion, which clamps its variances.
+
+use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::linalg::cholesky::llt::factor::{cholesky_in_place, cholesky_in_place_scratch};
+use faer::linalg::triangular_solve::solve_lower_triangular_in_place;
+use faer::{Mat, Par};
+use kernels_ref::grf_update::{grf_covariance, grf_update_main};
+use kernels_ref::types::{GrfParams, GrfTile};
+use rayon::prelude::*;
+
+/// Which solver runs the local maps on the CPU (`--grf-solver`; the GPU always runs the recursion).
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum GrfSolver {
+    /// Dense Cholesky per local map (faer): the CPU default.
+    Cholesky,
+    /// The thesis's recursive, inversion-free update (`kernels_ref::grf_update`).
+    Recursive,
+}
+
+/// Same contract as [`kernels_ref::grf_update`]: the mean and variance of every tile's test points
+/// (indexed like `points`), by [`tile_cholesky`] per tile in parallel. `rho`: the tiles are
+/// `grf`'s local maps (training points at cell centres, test points at the centres of cells split
+/// `ρ × ρ`), so covariances come from a lattice table; `None` for arbitrary points.
+pub fn grf_update_cholesky(
+    p: &GrfParams,
+    tiles: &[GrfTile],
+    points: &[[f32; 2]],
+    obs: &[[f32; 2]],
+    mean: &mut [f32],
+    var: &mut [f32],
+    rho: Option<u32>,
+) {
+    let tiles = &tiles[..(p.n_tiles as usize).min(tiles.len())];
+    // One table for the batch: offsets up to the widest local map.
+    let table = rho.and_then(|r| {
+        let widest = tiles
+            .iter()
+            .map(|t| extent(&points[t.point0 as usize..(t.point0 + t.n_points) as usize]))
+            .fold(0.0, f64::max);
+        CovTable::for_lattice(p, r, widest)
+    });
+    let results: Vec<(Vec<f64>, Vec<f64>)> = tiles
+        .par_iter()
+        .map(|t| tile_cholesky(p, t, points, obs, table.as_ref()))
+        .collect();
+    for (t, (m, v)) in tiles.iter().zip(results) {
+        let first = (t.point0 + t.n_train) as usize;
+        for (j, (mj, vj)) in m.iter().zip(&v).enumerate() {
+            mean[first + j] = *mj as f32;
+            var[first + j] = vj.max(0.0) as f32;
+        }
+    }
+}
+
+/// Covariances on a lattice of offsets: local-map points are cell centres (training) and sub-cell
+/// centres (test), so every offset between two of them is a multiple of `1/(2ρ)` cells; the
+/// kernel is evaluated once per lattice offset instead of once per pair (it was a third of the
+/// solve's time). Offsets off the lattice or beyond the table fall back to the kernel.
+pub struct CovTable {
+    step: f64,
+    half: i64,
+    side: usize,
+    values: Vec<f64>,
+}
+
+/// The largest coordinate span of a set of points.
+fn extent(pts: &[[f32; 2]]) -> f64 {
+    let b = pts
+        .iter()
+        .fold([f32::MAX, f32::MIN, f32::MAX, f32::MIN], |b, q| {
+            [
+                b[0].min(q[0]),
+                b[1].max(q[0]),
+                b[2].min(q[1]),
+                b[3].max(q[1]),
+            ]
+        });
+    ((b[1] - b[0]).max(b[3] - b[2])).max(0.0) as f64
+}
+
+impl CovTable {
+    /// The table of `grf`'s local maps at refinement `rho` (lattice `1/(2ρ)`) for offsets up to
+    /// `max_offset` cells; `None` when it would be unreasonably large (then the kernel is called).
+    pub fn for_lattice(p: &GrfParams, rho: u32, max_offset: f64) -> Option<CovTable> {
+        let step = 0.5 / rho.max(1) as f64;
+        (max_offset / step < 2048.0).then(|| CovTable::new(p, step, max_offset))
+    }
+
+    fn new(p: &GrfParams, step: f64, max_offset: f64) -> CovTable {
+        let half = (max_offset / step).ceil() as i64 + 1;
+        let side = (2 * half + 1) as usize;
+        let mut values = vec![0.0; side * side];
+        for iy in 0..side {
+            for ix in 0..side {
+                let (dx, dy) = (
+                    (ix as i64 - half) as f64 * step,
+                    (iy as i64 - half) as f64 * step,
+                );
+                values[iy * side + ix] = grf_covariance(p, [0.0, 0.0], [dx as f32, dy as f32]);
+            }
+        }
+        CovTable {
+            step,
+            half,
+            side,
+            values,
+        }
+    }
+
+    /// Lattice coordinates of `pts` (`None` if any is off the lattice).
+    fn coords(&self, pts: &[[f32; 2]]) -> Option<Vec<(i32, i32)>> {
+        pts.iter()
+            .map(|q| {
+                let (fx, fy) = (q[0] as f64 / self.step, q[1] as f64 / self.step);
+                let (ix, iy) = (fx.round(), fy.round());
+                ((fx - ix).abs() < 1e-3 && (fy - iy).abs() < 1e-3).then_some((ix as i32, iy as i32))
+            })
+            .collect()
+    }
+
+    /// `C` between two lattice points (offsets within the table: `half` covers the extent).
+    fn at(&self, a: (i32, i32), b: (i32, i32)) -> f64 {
+        let (dx, dy) = (
+            (b.0 - a.0) as i64 + self.half,
+            (b.1 - a.1) as i64 + self.half,
+        );
+        self.values[dy as usize * self.side + dx as usize]
+    }
+}
+
+/// One local map by Cholesky (module docs); the recursion where `K + Σ` does not factor.
+pub fn tile_cholesky(
+    p: &GrfParams,
+    t: &GrfTile,
+    points: &[[f32; 2]],
+    obs: &[[f32; 2]],
+    table: Option<&CovTable>,
+) -> (Vec<f64>, Vec<f64>) {
+    let (m, n) = (t.n_train as usize, t.n_points as usize);
+    let pts = &points[t.point0 as usize..t.point0 as usize + n];
+    let (train, test) = pts.split_at(m);
+    let mu0 = p.mu0 as f64;
+    if m == 0 {
+        return (
+            vec![mu0; test.len()],
+            test.iter().map(|&s| grf_covariance(p, s, s)).collect(),
+        );
+    }
+    // Offsets between cell centres and sub-cell centres lie on the lattice 1/(2ρ) of the table.
+    let lattice = table.and_then(|t| Some((t, t.coords(train)?, t.coords(test)?)));
+    let cov_tt = |i: usize, j: usize| match &lattice {
+        Some((t, c, _)) => t.at(c[i], c[j]),
+        None => grf_covariance(p, train[i], train[j]),
+    };
+    let cov_ts = |i: usize, j: usize| match &lattice {
+        Some((t, c, q)) => t.at(c[i], q[j]),
+        None => grf_covariance(p, train[i], test[j]),
+    };
+    let ob = &obs[t.point0 as usize..t.point0 as usize + m];
+    let mut a = Mat::<f64>::zeros(m, m);
+    for j in 0..m {
+        for i in j..m {
+            a[(i, j)] = cov_tt(i, j);
+        }
+        a[(j, j)] += ob[j][1] as f64;
+    }
+    let mut buf = MemBuffer::new(cholesky_in_place_scratch::<f64>(
+        m,
+        Par::Seq,
+        Default::default(),
+    ));
+    let factored = cholesky_in_place(
+        a.as_mut(),
+        Default::default(),
+        Par::Seq,
+        MemStack::new(&mut buf),
+        Default::default(),
+    );
+    if factored.is_err() {
+        return grf_update_main(p, t, points, obs);
+    }
+    let l = a.as_ref();
+    let mut r = Mat::<f64>::zeros(m, 1);
+    for i in 0..m {
+        r[(i, 0)] = ob[i][0] as f64 - mu0;
+    }
+    let mut v = Mat::<f64>::zeros(m, test.len());
+    for j in 0..test.len() {
+        for i in 0..m {
+            v[(i, j)] = cov_ts(i, j);
+        }
+    }
+    solve_lower_triangular_in_place(l, r.as_mut(), Par::Seq);
+    solve_lower_triangular_in_place(l, v.as_mut(), Par::Seq);
+    let c0 = grf_covariance(p, [0.0, 0.0], [0.0, 0.0]);
+    let rc = r.col(0);
+    let mean = (0..test.len())
+        .map(|j| {
+            mu0 + v
+                .col(j)
+                .iter()
+                .zip(rc.iter())
+                .map(|(a, b)| a * b)
+                .sum::<f64>()
+        })
+        .collect();
+    let var = (0..test.len())
+        .map(|j| c0 - v.col(j).iter().map(|a| a * a).sum::<f64>())
+        .collect();
+    (mean, var)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use kernels_ref::rng::SplitMix64;
+    use kernels_ref::types::grf_kernel;
+
+    #[test]
+    fn the_lattice_table_gives_the_kernel_values() {
+        // A grf-like local map: training cells at centres, test points at ρ = 3 sub-cells.
+        let p = GrfParams {
+            n_tiles: 1,
+            kernel: grf_kernel::WENDLAND,
+            ell: 3.0,
+            sf2: 4.0,
+            mu0: 0.5,
+            ..GrfParams::default()
+        };
+        let mut pts = Vec::new();
+        let mut obs = Vec::new();
+        let mut rng = SplitMix64::new(3);
+        for r in -3..7 {
+            for c in -3..7 {
+                if rng.uniform() < 0.6 {
+                    pts.push([c as f32 + 0.5, r as f32 + 0.5]);
+                    obs.push([rng.range(-6.0, 3.0) as f32, rng.range(0.1, 5.0) as f32]);
+                }
+            }
+        }
+        let m = pts.len();
+        for qr in 0..12 {
+            for qc in 0..12 {
+                pts.push([(qc as f32 + 0.5) / 3.0, (qr as f32 + 0.5) / 3.0]);
+                obs.push([0.0, 0.0]);
+            }
+        }
+        let tile = GrfTile {
+            point0: 0,
+            n_train: m as u32,
+            n_points: pts.len() as u32,
+            scratch0: 0,
+        };
+        let table = CovTable::for_lattice(&p, 3, extent(&pts)).unwrap();
+        let (ml, vl) = tile_cholesky(&p, &tile, &pts, &obs, Some(&table));
+        let (mr, vr) = grf_update_main(&p, &tile, &pts, &obs);
+        // Not 1e-9: the kernel on f32 positions sees the sub-cell centres (k + ½)/3 rounded to f32
+        // (~1e-7 relative); the table evaluates the exact lattice offsets.
+        for j in 0..ml.len() {
+            assert!(
+                (ml[j] - mr[j]).abs() < 1e-6 * (1.0 + mr[j].abs()) && (vl[j] - vr[j]).abs() < 1e-6,
+                "point {j}: {} vs {}, {} vs {}",
+                ml[j],
+                mr[j],
+                vl[j],
+                vr[j]
+            );
+        }
+    }
+
+    #[test]
+    fn cholesky_equals_the_recursion() {
+        let mut rng = SplitMix64::new(77);
+        for (kernel, ell) in [
+            (grf_kernel::SE, 2.0),
+            (grf_kernel::OU, 3.0),
+            (grf_kernel::WENDLAND, 4.0),
+        ] {
+            for (m, t) in [(0, 4), (1, 3), (57, 40), (300, 64)] {
+                let mut pts = Vec::new();
+                let mut obs = Vec::new();
+                for i in 0..m + t {
+                    pts.push([rng.range(0.0, 14.0) as f32, rng.range(0.0, 14.0) as f32]);
+                    obs.push(if i < m {
+                        [rng.range(-8.0, 4.0) as f32, rng.range(0.05, 20.0) as f32]
+                    } else {
+                        [0.0, 0.0]
+                    });
+                }
+                let p = GrfParams {
+                    n_tiles: 1,
+                    kernel,
+                    ell,
+                    sf2: 6.0,
+                    mu0: -1.5,
+                    ..GrfParams::default()
+                };
+                let tile = GrfTile {
+                    point0: 0,
+                    n_train: m as u32,
+                    n_points: (m + t) as u32,
+                    scratch0: 0,
+                };
+                let (mc, vc) = tile_cholesky(&p, &tile, &pts, &obs, None);
+                let (mr, vr) = grf_update_main(&p, &tile, &pts, &obs);
+                for j in 0..t {
+                    assert!(
+                        (mc[j] - mr[j]).abs() < 1e-9 * (1.0 + mr[j].abs())
+                            && (vc[j] - vr[j]).abs() < 1e-9 * 6.0,
+                        "kernel {kernel}, M {m}, point {j}: mean {} vs {}, var {} vs {}",
+                        mc[j],
+                        mr[j],
+                        vc[j],
+                        vr[j]
+                    );
+                }
+            }
+        }
+    }
+}
