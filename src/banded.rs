@@ -25,7 +25,7 @@ use crate::error::{Error, Result};
 use crate::evidence::{self, Accumulator, Backend, Counts, Survey};
 use crate::grid::{GridGeometry, LayerSet, RowBand};
 use crate::mapping::{StaticConfig, geometry_for};
-use crate::methods::static_map::beam_model::EvidenceModel;
+use crate::methods::static_map::beam_model::{BeamCounts, EvidenceModel, prior_moments};
 use crate::methods::static_map::mrf::{self, FitMode, MrfConfig};
 use crate::methods::static_map::{StaticMethod, ogm};
 use crate::output;
@@ -293,6 +293,7 @@ pub fn run_banded(
     progress.set_position(0);
     progress.set_length(bands.len() as u64);
     progress.set_message("bands");
+    let mut band_mu0: Option<f64> = None;
     for band in &bands {
         let lo = band.row0.saturating_sub(halo);
         let hi = (band.row0 + band.rows + halo).min(geometry.height);
@@ -313,8 +314,18 @@ pub fn run_banded(
             _ if cfg.mrf.evidence == EvidenceModel::Bernoulli => {
                 // The calibrated filter on the window (Newton, Laplace variance, predictive
                 // probability), its own rows kept; hyperparameters as given (no fit in bands).
+                // μ₀ when not given: the moment rule (as whole runs), of the first band's window
+                // — one value for every band, so bands meet without a seam.
+                let mu0 = *band_mu0.get_or_insert_with(|| {
+                    if cfg.mrf.fixed.mu0 {
+                        cfg.mrf.mu0
+                    } else {
+                        prior_moments(&BeamCounts::from_counts(&counts), 0.0).0
+                    }
+                });
                 let fixed = MrfConfig {
                     fit: FitMode::Off,
+                    mu0,
                     ..cfg.mrf
                 };
                 let (l, crep) = mrf::calibrated_map(
@@ -345,8 +356,10 @@ pub fn run_banded(
                     })
                 };
                 let (x, var) = (take("logodds"), take("variance"));
-                let p: Vec<f32> = take("probability").iter().map(|&p| p as f32).collect();
-                mrf::layers_with(&own, p, &x, Some(&var))
+                let f32s = |v: Vec<f64>| -> Vec<f32> { v.into_iter().map(|p| p as f32).collect() };
+                let mut set = mrf::layers_with(&own, f32s(take("probability")), &x, Some(&var));
+                set.push("beam_probability", f32s(take("beam_probability")));
+                set
             }
             _ => {
                 let sys = mrf::filter_system(&counts, &cfg.ogm, &cfg.mrf);

@@ -427,6 +427,30 @@ pub fn run_grf(path: &Path, resolution: f64, refine: u32, min_tiles: usize) -> R
         Ok(())
     })?;
     row("cpu", cpu_s);
+    // The same local maps by Cholesky (the CPU's default solver): the rates are in the
+    // recursion's flops, so "GFLOP/s" reads as recursion-equivalent throughput.
+    let (mut cm, mut cv) = (vec![0.0f32; n], vec![0.0f32; n]);
+    let chol_s = median(3, || {
+        crate::methods::static_map::grf_solve::grf_update_cholesky(
+            &lm.params,
+            &lm.tiles,
+            &lm.points,
+            &lm.obs,
+            &mut cm,
+            &mut cv,
+            Some(refine),
+        );
+        Ok(())
+    })?;
+    row("chol", chol_s);
+    let chol_diff = mean
+        .iter()
+        .zip(&cm)
+        .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+    println!(
+        "Cholesky / recursion speed-up on the CPU: {:.2}× (max |mean difference| {chol_diff:.2e})",
+        cpu_s / chol_s
+    );
     match Backend::resolve(crate::evidence::BackendChoice::Gpu) {
         Ok((Backend::Gpu(gpu), _)) if gpu.try_kernel(crate::gpu::KernelId::GrfUpdate).is_ok() => {
             let (mut gm, mut gv) = (vec![0.0f32; n], vec![0.0f32; n]);
@@ -457,6 +481,72 @@ pub fn run_grf(path: &Path, resolution: f64, refine: u32, min_tiles: usize) -> R
          training rows, plus the mean update)",
         r.flops / r.observations as f64
     );
+    Ok(())
+}
+
+/// End-to-end static mapping on one log, all methods with their defaults (hyperparameters fitted),
+/// every 10th scan held out, in one run on the CPU: wall time of `run_static` (both passes over
+/// the log, the fit, the method) per method, its fit's share, and the held-out scores, beside
+/// `ogm` (`fieldmap bench --end-to-end`).
+pub fn run_end_to_end(path: &Path, resolution: f64) -> Result<()> {
+    use crate::methods::static_map::StaticMethod;
+    println!(
+        "end to end on {} at {resolution} m, every 10th scan held out, CPU ({} threads):",
+        path.display(),
+        rayon::current_num_threads()
+    );
+    println!(
+        "{:<12} {:>10} {:>10} {:>10} {:>8} {:>9}",
+        "method", "total s", "fit s", "method s", "AUC", "log loss"
+    );
+    let mut ogm_s = None;
+    for method in [
+        StaticMethod::Ogm,
+        StaticMethod::MrfPredict,
+        StaticMethod::Grf,
+    ] {
+        let mut cfg = StaticConfig::new(path);
+        cfg.resolution = resolution;
+        cfg.method = method;
+        cfg.holdout_every = Some(10);
+        cfg.mrf = crate::methods::static_map::mrf::MrfConfig::for_method(method);
+        let t = Instant::now();
+        let run = crate::mapping::run_static(&cfg, Backend::Cpu, &indicatif::ProgressBar::hidden())
+            .with_context(|| format!("mapping {}", path.display()))?;
+        let total = t.elapsed().as_secs_f64();
+        let fit_s = run
+            .method_report
+            .calibrated
+            .as_ref()
+            .and_then(|c| c.fit.as_ref())
+            .or(run.method_report.grf.as_ref().and_then(|g| g.fit.as_ref()))
+            .map_or(0.0, |f| f.seconds);
+        let m = crate::eval::eval_heldout(
+            &run.layers,
+            path,
+            &cfg.read,
+            &crate::evidence::SensorConfig {
+                pose_uncertainty: false,
+                ..cfg.sensor.clone()
+            },
+            &run.survey.no_return,
+            10,
+        )?;
+        let f = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.4}"));
+        println!(
+            "{:<12} {:>10.2} {:>10.2} {:>10.2} {:>8} {:>9}",
+            method.name(),
+            total,
+            fit_s,
+            run.timings.method_s,
+            f(m.auc),
+            f(m.log_loss)
+        );
+        match ogm_s {
+            None => ogm_s = Some(total),
+            Some(o) => println!("{:<12} {:.0}× ogm's time", "", total / o),
+        }
+    }
     Ok(())
 }
 

@@ -11,7 +11,7 @@ use crate::evidence::{
 };
 use crate::grid::{GridGeometry, LayerSet};
 use crate::log::ReadOptions;
-use crate::methods::static_map::beam_model::EvidenceModel;
+use crate::methods::static_map::beam_model::{BeamCounts, EvidenceModel, prior_moments};
 use crate::methods::static_map::fit;
 use crate::methods::static_map::grf::{self, GrfConfig, GrfReport};
 use crate::methods::static_map::mrf::{self, FitMode, MrfConfig};
@@ -360,6 +360,9 @@ pub fn apply_method(
             cfg.ogm.validate()?;
             cfg.mrf.validate()?;
             let mut mcfg = cfg.mrf;
+            if !mcfg.fixed.mu0 {
+                mcfg.mu0 = prior_moments(&BeamCounts::from_counts(counts), 0.0).0;
+            }
             let fit = match (mcfg.fit, split) {
                 (FitMode::Auto, Some(split)) => {
                     let (fitted, rep) = fit::fit_mrf(split, &mcfg, backend, cfg.max_tile_cells)?;

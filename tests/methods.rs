@@ -351,9 +351,16 @@ fn banded_ogm_equals_the_whole_grid_run_on_both_backends() {
 fn banded_calibrated_mrf_filter_equals_the_whole_grid_run() {
     use fieldmap::methods::static_map::mrf::FitMode;
     let dir = tempfile::tempdir().unwrap();
+    use fieldmap::methods::static_map::mrf::FixedParams;
+    // μ₀ given: a banded run takes the rule's value from its first band, the whole run from all.
     let mrf = MrfConfig {
         fit: FitMode::Off,
         reg_sigma: 0.05,
+        mu0: -3.0,
+        fixed: FixedParams {
+            mu0: true,
+            ..FixedParams::default()
+        },
         ..MrfConfig::for_method(StaticMethod::MrfFilter)
     };
     let (whole, banded) = whole_and_banded(StaticMethod::MrfFilter, mrf, Backend::Cpu, dir.path());
@@ -482,5 +489,89 @@ fn grf_does_not_depend_on_the_local_map_size_beyond_the_margin_error() {
                  (max |x| {scale}), {dp} in p"
             );
         }
+    }
+}
+
+/// The hyperparameter fit against a sweep (issue 13): on three random layouts with a registration
+/// error of half a cell (σ = 0.05 m at 0.1 m), the fitted β and registration spread land near the
+/// best fixed values of a grid sweep scored on the log's *evaluation* scans (every 10th, which the
+/// fit never sees: it validates on every 10th of the others) — within a factor of 2 for β and half
+/// a cell for σ_reg. Measured: fitted β 0.089 / 0.110 / 0.082 against the sweep's 0.08 / 0.16 /
+/// 0.08, σ_reg 0 at every seed against the sweep's 0 / 0 / 0.035 m.
+#[test]
+fn fitted_hyperparameters_land_near_the_best_swept_values() {
+    use fieldmap::methods::static_map::mrf::FitMode;
+    for seed in [1u64, 2, 3] {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg_sim = sim::SimConfig {
+            seed,
+            layout: sim::Layout::Random,
+            pose_noise: 0.05,
+            ..sim::SimConfig::default()
+        };
+        let (scene, scans) = sim::simulate_static(&cfg_sim).unwrap();
+        let log = dir.path().join("sim.log");
+        sim::write_carmen_robotlaser(&log, &scans, cfg_sim.seed).unwrap();
+        let mut cfg = StaticConfig::on_grid(&log, &scene.geometry);
+        cfg.method = StaticMethod::MrfPredict;
+        cfg.holdout_every = Some(10);
+        let run = run_static(&cfg, Backend::Cpu, &indicatif::ProgressBar::hidden()).unwrap();
+        let fitted = run.method_report.calibrated.as_ref().unwrap();
+        let labels = eval::heldout_labels(
+            &scene.geometry,
+            &log,
+            &cfg.read,
+            &fieldmap::evidence::SensorConfig {
+                pose_uncertainty: false,
+                ..cfg.sensor.clone()
+            },
+            &run.survey.no_return,
+            10,
+        )
+        .unwrap();
+        let mut best = (f64::INFINITY, 0.0, 0.0);
+        for beta in [0.01, 0.02, 0.04, 0.08, 0.16, 0.32] {
+            for reg in [0.0, 0.035, 0.07, 0.1] {
+                let mut c = cfg.clone();
+                c.mrf = MrfConfig {
+                    fit: FitMode::Off,
+                    j: beta,
+                    reg_sigma: reg,
+                    ..cfg.mrf
+                };
+                let (l, _) = apply_method(
+                    StaticMethod::MrfPredict,
+                    &run.counts,
+                    None,
+                    &c,
+                    Backend::Cpu,
+                )
+                .unwrap();
+                let m = eval::score_heldout(
+                    &labels,
+                    l.get("beam_probability").unwrap(),
+                    l.get("probability"),
+                    None,
+                    None,
+                )
+                .unwrap();
+                let ll = m.log_loss.unwrap();
+                if ll < best.0 {
+                    best = (ll, beta, reg);
+                }
+            }
+        }
+        eprintln!(
+            "seed {seed}: fitted β {:.3} σ_reg {:.3} m; sweep best β {} σ_reg {} m (log loss {:.5})",
+            fitted.beta, fitted.reg_sigma, best.1, best.2, best.0
+        );
+        let ratio = (fitted.beta / best.1).max(best.1 / fitted.beta);
+        assert!(ratio <= 2.0, "seed {seed}: β {} vs {}", fitted.beta, best.1);
+        assert!(
+            (fitted.reg_sigma - best.2).abs() <= 0.05 + 1e-9,
+            "seed {seed}: σ_reg {} vs {}",
+            fitted.reg_sigma,
+            best.2
+        );
     }
 }

@@ -1,5 +1,6 @@
 //! One function per subcommand. Library errors get `anyhow` context naming what was being done.
 
+use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -57,6 +58,10 @@ pub fn run(cli: Cli) -> Result<()> {
             }
             crate::bench::run_hmm_mrf(cells, a.hmm_steps)
         }
+        Command::Bench(a) if a.end_to_end => crate::bench::run_end_to_end(
+            &a.input.unwrap_or_else(crate::bench::default_log),
+            a.resolution,
+        ),
         Command::Bench(a) if a.grf => crate::bench::run_grf(
             &a.input.unwrap_or_else(crate::bench::default_log),
             a.resolution,
@@ -351,6 +356,7 @@ fn simulate_static(a: SimStaticArgs) -> Result<()> {
     };
     cfg.seed = a.seed;
     cfg.layout = a.layout;
+    cfg.pose_noise = a.pose_noise;
     if !a.ir {
         cfg.beams = a.beams;
     }
@@ -563,11 +569,12 @@ fn eval_cmd(a: EvalArgs) -> Result<()> {
                     f(r.hits_marked_occupied, 3)
                 );
             }
-            let mut obj = serde_json::Map::new();
-            for (name, r) in &rows {
-                obj.insert(name.clone(), serde_json::to_value(r)?);
-            }
-            serde_json::json!({ "holdout_every": every, "maps": obj })
+            // A list, in order: the map first, then the baselines.
+            let maps: Vec<serde_json::Value> = rows
+                .iter()
+                .map(|(name, r)| serde_json::json!({ "map": name, "metrics": r }))
+                .collect();
+            serde_json::json!({ "holdout_every": every, "maps": maps })
         } else {
             println!("{}", serde_json::to_string_pretty(&m)?);
             serde_json::to_value(&m)?
@@ -729,8 +736,89 @@ fn demo(a: DemoArgs) -> Result<()> {
         evidence_s,
         a.out.display(),
     );
+    demo_seeds(&a.out.join("seeds"), backend, a.full)?;
     demo_dynamic(&a.out.join("dynamic"), backend, a.quiet)?;
     println!("demo total {:.2} s", t_all.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// The ten random layouts of the static claims (the seeds of the test
+/// `calibrated_prediction_beats_the_grid_on_ten_random_layouts`): each simulated, mapped on its
+/// truth's grid with the defaults (hyperparameters fitted) and scored against the truth. Writes
+/// `seeds/table.md` and each seed's scene and maps; prints the table.
+fn demo_seeds(dir: &Path, backend: Backend, full: bool) -> Result<()> {
+    const SEEDS: [u64; 10] = [1, 2, 3, 4, 5, 6, 7, 8, 9, 10];
+    let mut methods = vec![StaticMethod::Ogm, StaticMethod::MrfPredict];
+    if full {
+        methods.extend([StaticMethod::MrfFilter, StaticMethod::Grf]);
+    }
+    let mut table = String::from(
+        "| seed | grid | range (m) | observed / unobserved cells | method | MSE observed | MSE unobserved | time (s) |\n|---|---|---|---|---|---|---|---|\n",
+    );
+    for seed in SEEDS {
+        let sim_cfg = sim::SimConfig {
+            seed,
+            layout: sim::Layout::Random,
+            ..sim::SimConfig::default()
+        };
+        let (scene, scans) = sim::simulate_static(&sim_cfg)?;
+        let sd = dir.join(format!("seed{seed}"));
+        std::fs::create_dir_all(&sd).with_context(|| format!("creating {}", sd.display()))?;
+        let log = sd.join("sim.log");
+        sim::write_carmen_robotlaser(&log, &scans, seed)?;
+        sim::write_truth(&sd, &scene)?;
+        let g = scene.geometry;
+        let mut cfg = StaticConfig::on_grid(&log, &g);
+        cfg.count_fit_parts = true;
+        let run = run_static(&cfg, Backend::Cpu, &ProgressBar::hidden())?;
+        let truth: Vec<f32> = scene.occupied.iter().map(|&o| o as u8 as f32).collect();
+        let inside: Vec<f32> = scene.inside.iter().map(|&o| o as u8 as f32).collect();
+        let observed = run.layers.get("observed").expect("ogm writes observed");
+        let range = scans.first().and_then(|s| s.sensor_max).unwrap_or(0.0);
+        for &method in &methods {
+            let mut mcfg = cfg.clone();
+            mcfg.method = method;
+            mcfg.mrf = crate::methods::static_map::mrf::MrfConfig::for_method(method);
+            let t = Instant::now();
+            let (layers, report) = crate::mapping::apply_method(
+                method,
+                &run.counts,
+                run.fit_split.as_ref(),
+                &mcfg,
+                demo_backend(method, backend),
+            )?;
+            let secs = t.elapsed().as_secs_f64();
+            let m = eval::eval_truth(
+                layers.get("probability").expect("probability"),
+                observed,
+                &truth,
+                &inside,
+                0.05,
+            )?;
+            let mut r = run.clone();
+            r.layers = layers;
+            r.method_report = report;
+            let extra = serde_json::json!({ "demo_seed": { "seed": seed, "truth": m } });
+            write_static_outputs(&sd.join(method.name()), &mcfg, &mut r, extra)?;
+            let _ = writeln!(
+                table,
+                "| {seed} | {}×{} | {range} | {} / {} | {} | {:.4} | {:.4} | {secs:.1} |",
+                g.width,
+                g.height,
+                m.cells_observed,
+                m.cells_unobserved,
+                method.name(),
+                m.mse_observed.unwrap_or(f64::NAN),
+                m.mse_unobserved.unwrap_or(f64::NAN),
+            );
+        }
+    }
+    output::atomic::write_atomic_bytes(&dir.join("table.md"), table.as_bytes())?;
+    println!(
+        "random layouts (MSE against the truth; {}):",
+        dir.join("table.md").display()
+    );
+    print!("{table}");
     Ok(())
 }
 

@@ -273,7 +273,9 @@ impl MrfArgs {
             fixed: FixedParams {
                 beta: self.j.is_some(),
                 reg_sigma: self.reg_sigma.is_some(),
-                lambda: self.lambda.is_some() || filter,
+                // mrf-predict's λ is a rule (weak enough to interpolate holes); mrf-filter's,
+                // the strength of its local prior, is fitted.
+                lambda: self.lambda.is_some() || !filter,
                 mu0: self.mu0.is_some(),
                 rates: self.false_hit.is_some() || self.missed_hit.is_some(),
             },
@@ -440,6 +442,9 @@ pub struct SimStaticArgs {
     /// The IR-like preset (2 beams at ±90°).
     #[arg(long)]
     pub ir: bool,
+    /// Registration error σ (m): each logged pose is the true one plus N(0, σ²) in x and y.
+    #[arg(long, default_value_t = 0.0)]
+    pub pose_noise: f64,
     /// No summary.
     #[arg(long, short)]
     pub quiet: bool,
@@ -460,6 +465,10 @@ pub struct DemoArgs {
     /// No progress bar.
     #[arg(long, short)]
     pub quiet: bool,
+    /// Also the longer experiments: `grf` and `mrf-filter` on the ten random layouts (the default
+    /// demo runs `ogm` and `mrf-predict` there).
+    #[arg(long)]
+    pub full: bool,
 }
 
 /// `convert` arguments.
@@ -524,6 +533,10 @@ pub struct BenchArgs {
     /// Instead: benchmark the GRF local update (`grf_update`) on real local maps of the log.
     #[arg(long, conflicts_with = "mrf")]
     pub grf: bool,
+    /// Instead: time `map static` end to end on the log (ogm, mrf-predict, grf with their
+    /// defaults, hyperparameters fitted, every 10th scan held out and scored), CPU, one run.
+    #[arg(long, conflicts_with_all = ["mrf", "grf"])]
+    pub end_to_end: bool,
     /// With --grf: test points per evidence cell side ρ (5: a 0.01 m map from 0.05 m evidence).
     #[arg(long, default_value_t = 1)]
     pub grf_refine: u32,

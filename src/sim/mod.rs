@@ -140,6 +140,12 @@ pub struct SimConfig {
     pub z_max: f64,
     /// Arc length between poses, metres (default 0.1).
     pub pose_step: f64,
+    /// Registration error: the logged pose of every scan is its true pose plus an independent
+    /// `N(0, σ²)` in x and y, σ in metres (default 0: exact poses). The beams are drawn from the true
+    /// pose, so a map from the log sees walls blurred by σ — what SLAM-corrected real logs do at
+    /// about a cell.
+    #[serde(default)]
+    pub pose_noise: f64,
     /// How many times the trajectory is driven (default 1).
     pub laps: usize,
     /// Weight of the Gaussian "hit" part (default 0.90).
@@ -166,6 +172,7 @@ impl Default for SimConfig {
             fov_deg: 180.0,
             z_max: 3.0,
             pose_step: 0.1,
+            pose_noise: 0.0,
             laps: 1,
             w_hit: 0.90,
             w_short: 0.04,
@@ -242,6 +249,12 @@ impl SimConfig {
         }
         if self.laps == 0 {
             return bad("laps must be at least 1");
+        }
+        if !(self.pose_noise.is_finite() && (0.0..=10.0).contains(&self.pose_noise)) {
+            return bad(&format!(
+                "pose noise must be between 0 and 10 m, got {}",
+                self.pose_noise
+            ));
         }
         Ok(())
     }
@@ -371,13 +384,27 @@ pub fn simulate_static(cfg: &SimConfig) -> Result<(StaticScene, Vec<Scan>)> {
         }
     };
     let mut rng = SplitMix64::new(cfg.seed);
+    // Registration error: its own stream, so scans are those of the noise-free run but for the
+    // poses written with them.
+    let mut pose_rng = SplitMix64::new(cfg.seed ^ POSE_NOISE_SEED_XOR);
     let scans = poses
         .into_iter()
         .enumerate()
-        .map(|(j, pose)| scan_at(&cfg, &mut rng, j, pose, &scene.geometry, &scene.occupied))
+        .map(|(j, pose)| {
+            let mut scan = scan_at(&cfg, &mut rng, j, pose, &scene.geometry, &scene.occupied);
+            if cfg.pose_noise > 0.0 {
+                let p = &mut scan.sensor_pose;
+                p.x = ((p.x + cfg.pose_noise * pose_rng.normal()) * 1e6).round() / 1e6;
+                p.y = ((p.y + cfg.pose_noise * pose_rng.normal()) * 1e6).round() / 1e6;
+            }
+            scan
+        })
         .collect();
     Ok((scene, scans))
 }
+
+/// Seed offset of the pose-noise stream ([`SimConfig::pose_noise`]).
+pub const POSE_NOISE_SEED_XOR: u64 = 0x9e37_79b9;
 
 #[cfg(test)]
 mod tests {

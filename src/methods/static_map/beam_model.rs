@@ -85,7 +85,7 @@ impl BeamCounts {
     /// misses in front of a wall shift with its hits. Rotation errors are not modelled (at 0.05 m
     /// and a few metres of range they look locally like translations).
     pub fn registered(&self, sigma_cells: f64) -> BeamCounts {
-        if !(sigma_cells > 0.0) {
+        if sigma_cells.is_nan() || sigma_cells <= 0.0 {
             return self.clone();
         }
         let k = gaussian_kernel(sigma_cells);
@@ -111,7 +111,7 @@ impl BeamCounts {
 /// A field blurred by a Gaussian of `sigma_cells`, normalised by the kernel weight inside the grid
 /// (so a constant field stays constant up to the border): `G∗v / G∗1`.
 pub fn blur_normalised(v: &[f64], geometry: &GridGeometry, sigma_cells: f64) -> Vec<f64> {
-    if !(sigma_cells > 0.0) {
+    if sigma_cells.is_nan() || sigma_cells <= 0.0 {
         return v.to_vec();
     }
     let k = gaussian_kernel(sigma_cells);
@@ -161,6 +161,31 @@ fn convolve_separable(v: &[f64], g: &GridGeometry, k: &[f64]) -> Vec<f64> {
         }
     });
     out
+}
+
+/// The prior's mean and variance when not given, by moments of the latent field's starting values
+/// (Jeffreys-smoothed log-odds frequencies `logit((h + ½)/(n + 1))`, clamped to ±8) over the cells
+/// with at least `n_min` beams: μ₀ their mean, `s²` E.5's `max(1, variance)` — an
+/// empirical-Bayes rule, used for `grf`'s μ₀ and `s_f²` and the MRF methods' μ₀. Why not μ₀ = 0
+/// (p = ½): a prior of mean 0 pulls the many free cells (log odds −5 to −10) towards ½ with the
+/// strength of its precision, which costs calibration on exactly the cells most held-out beams
+/// cross (measured: `mrf-filter` on the Intel log, held-out log loss 0.088 at μ₀ = 0); centred on
+/// the field's mean the prior shrinks free and wall cells alike.
+pub fn prior_moments(beams: &BeamCounts, n_min: f64) -> (f64, f64) {
+    let x0: Vec<f64> = beams
+        .hits
+        .iter()
+        .zip(&beams.misses)
+        .filter(|(h, m)| **h + **m >= n_min.max(f64::MIN_POSITIVE))
+        .map(|(&h, &m)| {
+            let p = (h + 0.5) / (h + m + 1.0);
+            (p / (1.0 - p)).ln().clamp(-8.0, 8.0)
+        })
+        .collect();
+    let n = x0.len().max(1) as f64;
+    let mean = x0.iter().sum::<f64>() / n;
+    let var = x0.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n;
+    (mean, var.max(1.0))
 }
 
 /// `log(1 + eˣ)` without overflow.

@@ -10,7 +10,8 @@
 //! not built from), and it covers the registration spread, which changes the data rather than the
 //! prior. The search, per method:
 //! * `mrf-predict`, `mrf-filter`: β on a log scale (a coarse grid of half-decades, then golden-
-//!   section search on the bracket of the best to a factor [`BETA_TOL`]) at σ_reg = 0; then the
+//!   section search on the bracket of the best to a factor [`BETA_TOL`]) at σ_reg = 0; for
+//!   `mrf-filter` then its prior strength λ on [`LAMBDA_GRID`] and β again around its value; then the
 //!   registration spread σ_reg ∈ [`REG_SIGMA_CELLS`] cells at that β, in increasing order until one
 //!   scores worse than the best so far; when a spread wins, β is
 //!   searched again around its value. Values the user gave are not searched.
@@ -40,6 +41,10 @@ pub const BETA_GRID: [f64; 7] = [0.003, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0];
 /// Golden-section search on log β stops when the bracket is within this factor.
 pub const BETA_TOL: f64 = 1.25;
 
+/// `mrf-filter`'s singleton precisions λ tried (its default 1/σ² = 1 at the grid's end): the
+/// smaller, the farther the filter reaches (correlation length `sqrt(6β/λ)` cells).
+pub const LAMBDA_GRID: [f64; 5] = [0.01, 0.03, 0.1, 0.3, 1.0];
+
 /// Registration spreads tried, in cells (0 is the first search's).
 pub const REG_SIGMA_CELLS: [f64; 3] = [0.35, 0.7, 1.0];
 
@@ -66,6 +71,8 @@ pub struct FitPoint {
     pub beta: f64,
     /// Registration spread, metres.
     pub reg_sigma: f64,
+    /// MRF methods: λ (0 for grf).
+    pub lambda: f64,
     /// Sensor rates.
     pub rates: SensorRates,
     /// GRF only: ℓ in metres.
@@ -185,6 +192,7 @@ pub fn fit_mrf(
         rep.curve.push(FitPoint {
             beta: c.j,
             reg_sigma: reg,
+            lambda: c.lambda,
             rates: c.rates,
             ell: None,
             sf2: None,
@@ -206,6 +214,17 @@ pub fn fit_mrf(
     };
     if !cfg.fixed.beta {
         search_beta(&mut c, &BETA_GRID, &mut rep, &mut eval)?;
+    }
+    if !cfg.fixed.lambda {
+        // mrf-filter: the strength of its singleton prior on a log grid, then β again around.
+        let base = c;
+        c.lambda = search_log(&LAMBDA_GRID, |l| {
+            eval(&MrfConfig { lambda: l, ..base }, &mut rep)
+        })?;
+        if !cfg.fixed.beta {
+            let around = [c.j / 3.0, c.j, c.j * 3.0];
+            search_beta(&mut c, &around, &mut rep, &mut eval)?;
+        }
     }
     if !cfg.fixed.reg_sigma {
         let mut best = (c.reg_sigma, eval(&c, &mut rep)?);
@@ -237,7 +256,7 @@ pub fn fit_mrf(
 
 /// Whether a curve point is the candidate `c`.
 fn same(p: &FitPoint, c: &MrfConfig) -> bool {
-    p.beta == c.j && p.reg_sigma == c.reg_sigma && p.rates == c.rates
+    p.beta == c.j && p.reg_sigma == c.reg_sigma && p.rates == c.rates && p.lambda == c.lambda
 }
 
 /// Fit the calibrated `grf`'s ℓ, `s_f²` and registration spread (module docs): ℓ over
@@ -281,6 +300,7 @@ pub fn fit_grf(
         rep.curve.push(FitPoint {
             beta: 0.0,
             reg_sigma: cand.reg_sigma,
+            lambda: 0.0,
             rates: cand.rates,
             ell: Some(s.params.ell as f64 * res),
             sf2: Some(s.params.sf2 as f64),
@@ -293,7 +313,7 @@ pub fn fit_grf(
     };
     let mut c = *cfg;
     // s_f² starts at the moment rule of the training data (grf_laplace::prior_moments).
-    let rule_sf2 = grf_laplace::prior_moments(&beams0).1;
+    let rule_sf2 = super::beam_model::prior_moments(&beams0, grf_laplace::N_MIN).1;
     if !cfg.fixed.sf2 {
         c.sf2 = Some(rule_sf2);
     }

@@ -87,17 +87,19 @@ impl GrfKernel {
         }
     }
 
-    /// The margin factor of the calibrated model (bernoulli evidence): 2 for the compact kernels.
+    /// The margin factor of the calibrated model (bernoulli evidence): 1.5 for the compact kernels.
     /// Its pseudo-observations are precise where a cell saw many beams (noise `1/(n σ(1−σ))`), so
     /// the posterior forgets distant training points faster than under the summed model's unit
-    /// noise: measured on the Intel log (Wendland, ℓ = 4.5 cells), the map at c = 2 differs from
-    /// c = 3 by at most 4.3e-3 in log odds (p99 1.1e-3) at a fifth of the cost (69 s against
-    /// 316 s); c = 1.5 by 1.1e-2. SE and OU keep their margins (not measured under this model).
+    /// noise. Measured on the Intel log (Wendland): at ℓ = 4.5 cells the map at c = 2 differs from
+    /// c = 3 by at most 4.3e-3 in log odds (p99 1.1e-3) at a fifth of the cost (69 s against 316 s)
+    /// and c = 1.5 by 1.1e-2; at ℓ = 6 cells c = 1.5 differs from c = 2 by at most 2.3e-2 (p99
+    /// 1.1e-3; 81 s against about 300 s). The held-out scores agree to four digits in every case.
+    /// SE and OU keep their margins (not measured under this model).
     pub fn calibrated_margin_factor(self) -> f64 {
         match self {
             GrfKernel::Se => 3.0,
             GrfKernel::Ou => 5.0,
-            _ => 2.0,
+            _ => 1.5,
         }
     }
 

@@ -30,7 +30,7 @@ use rayon::prelude::*;
 
 #[cfg(test)]
 use super::beam_model::neg_log_lik_derivs;
-use super::beam_model::{BeamCounts, SensorRates};
+use super::beam_model::{BeamCounts, SensorRates, prior_moments};
 use super::grf::{GrfConfig, GrfReport, TilePlan, auto_tile, predict_tiles};
 use crate::error::Result;
 use crate::evidence::{Backend, Counts};
@@ -79,29 +79,10 @@ pub(crate) struct Setup {
     pub(crate) rates: SensorRates,
 }
 
-/// The prior's mean and variance when not given, by moments of the latent field's starting values
-/// (Jeffreys-smoothed log-odds frequencies) over the training cells: μ₀ their mean, `s_f²` E.5's
-/// `max(1, variance)` — an empirical-Bayes rule. Why not μ₀ = 0 (p = ½): a stationary prior with
-/// mean 0 pulls the many free cells (log odds −5 to −10) towards ½ with the strength `1/s_f²`,
-/// which costs calibration on exactly the cells most held-out beams cross; centred on the field's
-/// mean the prior shrinks free and wall cells alike.
-pub fn prior_moments(beams: &BeamCounts) -> (f64, f64) {
-    let x0: Vec<f64> = start(beams, 0.0)
-        .into_iter()
-        .zip(beams.hits.iter().zip(&beams.misses))
-        .filter(|(_, (h, m))| *h + *m >= N_MIN)
-        .map(|(x, _)| x)
-        .collect();
-    let n = x0.len().max(1) as f64;
-    let mean = x0.iter().sum::<f64>() / n;
-    let var = x0.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n;
-    (mean, var.max(1.0))
-}
-
 pub(crate) fn setup(beams: &BeamCounts, cfg: &GrfConfig, backend: Backend) -> Setup {
     let g = beams.geometry;
     let ell = cfg.ell_cells(g.resolution);
-    let (mean, var) = prior_moments(beams);
+    let (mean, var) = prior_moments(beams, N_MIN);
     let sf2 = cfg.sf2.unwrap_or(var);
     let mu0 = if cfg.fixed.mu0 { cfg.mu0 } else { mean };
     let margin = cfg.margin_cells(g.resolution);

@@ -118,7 +118,11 @@ impl Default for MrfConfig {
             fit: FitMode::Auto,
             reg_sigma: 0.0,
             rates: SensorRates::default(),
-            fixed: FixedParams::default(),
+            // λ is mrf-predict's rule, not fitted.
+            fixed: FixedParams {
+                lambda: true,
+                ..FixedParams::default()
+            },
             j: BERNOULLI_BETA,
             sigma2: 1.0,
             order: 2,
@@ -149,8 +153,9 @@ impl MrfConfig {
     }
 
     /// The defaults for `method` under the calibrated beam likelihood (B.3b), before any fit:
-    /// β = [`BERNOULLI_BETA`], λ = [`BERNOULLI_LAMBDA`] for `mrf-predict` and `1/σ²` for
-    /// `mrf-filter` (see [`crate::methods::static_map::laplace`]), no registration spread.
+    /// β = [`BERNOULLI_BETA`], λ = [`BERNOULLI_LAMBDA`] for `mrf-predict` (a rule, not fitted)
+    /// and `1/σ²` for `mrf-filter` (its starting value: the fit searches it; see
+    /// [`crate::methods::static_map::laplace`]), no registration spread.
     pub fn for_method(method: crate::methods::static_map::StaticMethod) -> Self {
         let filter = method == crate::methods::static_map::StaticMethod::MrfFilter;
         let d = MrfConfig::default();
@@ -160,6 +165,11 @@ impl MrfConfig {
                 1.0 / d.sigma2
             } else {
                 BERNOULLI_LAMBDA
+            },
+            // mrf-predict's λ is a rule; mrf-filter's (the strength of its local prior) is fitted.
+            fixed: FixedParams {
+                lambda: !filter,
+                ..FixedParams::default()
             },
             ..d
         }
