@@ -408,17 +408,31 @@ pub fn run_grf(path: &Path, resolution: f64, refine: u32, min_tiles: usize) -> R
         "backend", "time s", "obs. updates/s", "element upd/s", "GFLOP/s", "of peak"
     );
     let n = lm.points.len();
-    let row = |name: &str, s: f64| {
+    // `flops`: the solver's own count (the recursion's `r.flops`, or the Cholesky count below).
+    let row = |name: &str, s: f64, flops: f64| {
         println!(
             "{:<6} {:>10.3} {:>16.3e} {:>14.3e} {:>12.2} {:>9.1}%",
             name,
             s,
             r.observations as f64 / s,
             r.element_updates / s,
-            r.flops / s / 1e9,
-            100.0 * r.flops / s / peak
+            flops / s / 1e9,
+            100.0 * flops / s / peak
         );
     };
+    // Cholesky per local map of M training and Q test points: M³/3 (factor) + M² (solve for the
+    // residual) + M²·Q (solve for the cross-covariances) + 4M·Q (mean and variance), multiply and
+    // add counted separately as for the recursion. Element updates are the recursion's, so that
+    // column compares the two solvers on the same work.
+    let chol_flops: f64 = lm
+        .tiles
+        .iter()
+        .take(lm.params.n_tiles as usize)
+        .map(|t| {
+            let (m, q) = (t.n_train as f64, (t.n_points - t.n_train) as f64);
+            m * m * m / 3.0 + m * m + m * m * q + 4.0 * m * q
+        })
+        .sum();
     let (mut mean, mut var) = (vec![0.0f32; n], vec![0.0f32; n]);
     let cpu_s = median(3, || {
         kernels_ref::grf_update(
@@ -426,9 +440,8 @@ pub fn run_grf(path: &Path, resolution: f64, refine: u32, min_tiles: usize) -> R
         );
         Ok(())
     })?;
-    row("cpu", cpu_s);
-    // The same local maps by Cholesky (the CPU's default solver): the rates are in the
-    // recursion's flops, so "GFLOP/s" reads as recursion-equivalent throughput.
+    row("cpu", cpu_s, r.flops);
+    // The same local maps by Cholesky (the CPU's default solver).
     let (mut cm, mut cv) = (vec![0.0f32; n], vec![0.0f32; n]);
     let chol_s = median(3, || {
         crate::methods::static_map::grf_solve::grf_update_cholesky(
@@ -442,13 +455,14 @@ pub fn run_grf(path: &Path, resolution: f64, refine: u32, min_tiles: usize) -> R
         );
         Ok(())
     })?;
-    row("chol", chol_s);
+    row("chol", chol_s, chol_flops);
     let chol_diff = mean
         .iter()
         .zip(&cm)
         .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
     println!(
-        "Cholesky / recursion speed-up on the CPU: {:.2}× (max |mean difference| {chol_diff:.2e})",
+        "Cholesky / recursion speed-up on the CPU: {:.2}× (max |mean difference| {chol_diff:.2e}; \
+         Cholesky's own count {chol_flops:.3e} flops: M³/3 + M² + M²Q + 4MQ per local map)",
         cpu_s / chol_s
     );
     match Backend::resolve(crate::evidence::BackendChoice::Gpu) {
@@ -460,7 +474,7 @@ pub fn run_grf(path: &Path, resolution: f64, refine: u32, min_tiles: usize) -> R
                 )?;
                 Ok(())
             })?;
-            row("gpu", gpu_s);
+            row("gpu", gpu_s, r.flops);
             let diff = mean
                 .iter()
                 .zip(&gm)

@@ -190,8 +190,8 @@ fn static_config(input: PathBuf, method: StaticMethod, e: &EvidenceArgs) -> Resu
             noise: e.mrf.noise,
             tile: e.grf.grf_tile,
             margin_factor: e.grf.grf_margin,
+            solver: e.grf.grf_solver,
             refine: grf::refine_for(e.resolution, e.grf.query_resolution)?,
-            ..GrfConfig::default()
         },
         ogm: OgmParams {
             p_occ: e.p_occ,
@@ -372,6 +372,8 @@ fn simulate_static(a: SimStaticArgs) -> Result<()> {
         let g = scene.geometry;
         let (mx, my) = g.max_corner();
         let eps = g.resolution * 1e-3;
+        // Rounded to the µm so that the command reads cleanly (13.1999, not 13.199900000000001).
+        let um = |v: f64| (v * 1e6).round() / 1e6;
         eprintln!(
             "{} scans of {} beams ({} m range) → {}; map it on the truth's grid with\n  \
              fieldmap map static --input {} --resolution {} --bounds {},{},{},{} --max-range-free --out MAP",
@@ -384,10 +386,10 @@ fn simulate_static(a: SimStaticArgs) -> Result<()> {
             a.out.join("sim.log").display(),
             a.out.join("sim.log").display(),
             g.resolution,
-            g.origin_x + eps,
-            g.origin_y + eps,
-            mx - eps,
-            my - eps
+            um(g.origin_x + eps),
+            um(g.origin_y + eps),
+            um(mx - eps),
+            um(my - eps)
         );
     }
     Ok(())

@@ -12,6 +12,7 @@ use crate::methods::dynamic::hmm_mrf::PriorSpace;
 use crate::methods::static_map::StaticMethod;
 use crate::methods::static_map::beam_model::{EvidenceModel, SensorRates};
 use crate::methods::static_map::grf::GrfKernel;
+use crate::methods::static_map::grf_solve::GrfSolver;
 use crate::methods::static_map::mrf::{FitMode, FixedParams, MrfConfig, NoiseModel};
 use crate::solver::{SolveOptions, SolverKind};
 
@@ -175,9 +176,14 @@ pub struct GrfArgs {
     #[arg(long)]
     pub grf_tile: Option<u32>,
     /// GRF margin factor c: training points within c·ℓ of a local map's core (default: 3, and 5 for
-    /// ou; the error it leaves is measured in the README).
+    /// ou; 1.5 for the compact kernels under bernoulli evidence; the error it leaves is measured in
+    /// the README).
     #[arg(long)]
     pub grf_margin: Option<f64>,
+    /// How the CPU solves a local map: a dense Cholesky factorisation (faster) or the thesis's
+    /// recursive update (the reference; the GPU always runs the recursion).
+    #[arg(long, value_enum, default_value_t = GrfSolver::Cholesky)]
+    pub grf_solver: GrfSolver,
 }
 
 /// Parameters of the MRF methods (ALGORITHMS.md §C–§D, B.3b).
