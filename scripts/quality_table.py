@@ -34,14 +34,21 @@ for log in logs:
         maps = [(e["map"], e["metrics"]) for e in json.load(open(os.path.join(d, m, "eval.json")))["maps"]]
         t = float(open(os.path.join(d, m, "seconds.txt")).read().split()[-1])
         fit_s = fit_seconds(json.load(open(os.path.join(d, m, "report.json"))))
+        # A run stopped (SIGSTOP) for a while to let a benchmark have the machine: paused_s.txt
+        # has the pause's seconds, taken off both times, which are then approximate ("≈").
+        approx = ""
+        paused = os.path.join(d, m, "paused_s.txt")
+        if os.path.exists(paused):
+            p = float(open(paused).read())
+            t, fit_s, approx = t - p, fit_s - p if fit_s is not None else None, "≈"
         for j, (name, r) in enumerate(maps if k == 0 else maps[:1]):
             if j > 0 and name == maps[0][0]:
                 continue  # ogm's own row is its baseline
             rows.append(
                 f"| {log if k == 0 and j == 0 else ''} | {name} | {f(r['auc'], 4)} | "
                 f"{f(r['log_loss'], 4)} | {f(r['hits_above_half'], 3)} | "
-                f"{f(r['hits_marked_occupied'], 3)} | {f(t, 0) if j == 0 else ''} | "
-                f"{f(fit_s, 0) if j == 0 else ''} |"
+                f"{f(r['hits_marked_occupied'], 3)} | {approx + f(t, 0) if j == 0 else ''} | "
+                f"{approx + f(fit_s, 0) if j == 0 else ''} |"
             )
 # The bar for the default mrf-predict and grf: held-out AUC >= the blur's, log loss <= the
 # blur's, and the ROS export marking >= 0.8 x as many held-out hit endpoints occupied as ogm's.

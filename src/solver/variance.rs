@@ -377,14 +377,14 @@ pub fn variance_local_bounds(sys: &GridSystem, radius: usize) -> Result<(Vec<f64
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::solver::exact::tests::random_system;
     use faer::linalg::solvers::Solve;
     use kernels_ref::rng::SplitMix64;
 
     /// Dense `H` straight from the definition (pair loop).
-    fn dense(sys: &GridSystem) -> Vec<Vec<f64>> {
+    pub(crate) fn dense(sys: &GridSystem) -> Vec<Vec<f64>> {
         let (w, h) = (sys.width as usize, sys.height as usize);
         let n = w * h;
         let mut m = vec![vec![0.0; n]; n];
@@ -412,7 +412,7 @@ mod tests {
     }
 
     /// Gauss–Jordan inverse with partial pivoting.
-    fn gauss_jordan_inverse(mut a: Vec<Vec<f64>>) -> Vec<Vec<f64>> {
+    pub(crate) fn gauss_jordan_inverse(mut a: Vec<Vec<f64>>) -> Vec<Vec<f64>> {
         let n = a.len();
         let mut inv: Vec<Vec<f64>> = (0..n)
             .map(|i| (0..n).map(|j| if i == j { 1.0 } else { 0.0 }).collect())

@@ -477,6 +477,59 @@ mod tests {
         }
     }
 
+    /// Done-means of issue 13: the calibrated map's `variance` layer is the exact `diag(H⁻¹)` of
+    /// the Laplace precision at the mode, `H = diag(n σ(x)(1 − σ(x)) + λ) + 2β L` — checked against
+    /// a dense Gauss–Jordan inverse of `H` rebuilt from the mode (the diagonal from the counts and
+    /// the `logodds` layer, not from the code under test), on a 13 × 11 grid of random counts with
+    /// unobserved cells.
+    #[test]
+    fn calibrated_variance_is_the_exact_inverse_hessian_diagonal() {
+        use crate::methods::static_map::beam_model::sigma;
+        use crate::solver::variance::tests::{dense, gauss_jordan_inverse};
+        let beams = crate::methods::static_map::laplace::tests::random_counts(13, 11, 7);
+        let c = counts(
+            13,
+            11,
+            beams.hits.iter().map(|&h| h as u32).collect(),
+            beams.misses.iter().map(|&m| m.floor() as u32).collect(),
+        );
+        let cfg = MrfConfig {
+            fit: FitMode::Off,
+            newton_tol: 1e-10,
+            ..MrfConfig::for_method(crate::methods::static_map::StaticMethod::MrfPredict)
+        };
+        let (set, _) = calibrated_map(&c, &cfg, 0.42, Backend::Cpu, None).unwrap();
+        let x = set.get("logodds").unwrap();
+        let var = set.get("variance").unwrap();
+        let model = cfg.model();
+        let mut sys = precision_at(
+            &cfg.beam_counts(&c),
+            &model,
+            &x.iter().map(|&v| v as f64).collect::<Vec<_>>(),
+        );
+        for i in 0..sys.len() {
+            let n = (c.hits[i] + c.misses[i]) as f64;
+            let s = sigma(x[i] as f64);
+            let d = n * s * (1.0 - s) + cfg.lambda;
+            // x is stored in f32: the curvature from it differs from the solver's by ~1e-7.
+            assert!(
+                (sys.d[i] - d).abs() <= 1e-5 * d.max(1.0),
+                "cell {i}: {} vs {d}",
+                sys.d[i]
+            );
+            sys.d[i] = d;
+        }
+        assert!((sys.coupling - 2.0 * cfg.j).abs() < 1e-12);
+        let inv = gauss_jordan_inverse(dense(&sys));
+        let mut worst = 0.0f64;
+        for i in 0..sys.len() {
+            worst = worst.max((var[i] as f64 - inv[i][i]).abs() / inv[i][i]);
+        }
+        // f32 storage of the layer (and of x in the rebuilt diagonal): 1e-5 relative.
+        assert!(worst < 1e-5, "max relative error {worst:.2e}");
+        assert!(var.iter().all(|&v| v > 0.0));
+    }
+
     #[test]
     fn filter_has_unit_dc_gain_and_prediction_interpolates_holes() {
         // A uniform observation everywhere: the filter must leave it unchanged (Σg = 1, C.2).
