@@ -507,25 +507,24 @@ mod tests {
             &model,
             &x.iter().map(|&v| v as f64).collect::<Vec<_>>(),
         );
-        for i in 0..sys.len() {
+        for (i, (d_code, &xi)) in sys.d.iter_mut().zip(x).enumerate() {
             let n = (c.hits[i] + c.misses[i]) as f64;
-            let s = sigma(x[i] as f64);
+            let s = sigma(xi as f64);
             let d = n * s * (1.0 - s) + cfg.lambda;
-            // x is stored in f32: the curvature from it differs from the solver's by ~1e-7.
             assert!(
-                (sys.d[i] - d).abs() <= 1e-5 * d.max(1.0),
-                "cell {i}: {} vs {d}",
-                sys.d[i]
+                (*d_code - d).abs() <= 1e-9 * d.max(1.0),
+                "cell {i}: {d_code} vs {d}"
             );
-            sys.d[i] = d;
+            *d_code = d;
         }
         assert!((sys.coupling - 2.0 * cfg.j).abs() < 1e-12);
         let inv = gauss_jordan_inverse(dense(&sys));
-        let mut worst = 0.0f64;
-        for i in 0..sys.len() {
-            worst = worst.max((var[i] as f64 - inv[i][i]).abs() / inv[i][i]);
-        }
-        // f32 storage of the layer (and of x in the rebuilt diagonal): 1e-5 relative.
+        let worst = var
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| (v as f64 - inv[i][i]).abs() / inv[i][i])
+            .fold(0.0f64, f64::max);
+        // The layer is stored in f32 and the mode (from which H is rebuilt) too: 1e-5 relative.
         assert!(worst < 1e-5, "max relative error {worst:.2e}");
         assert!(var.iter().all(|&v| v > 0.0));
     }
