@@ -25,7 +25,7 @@ fn hmm_em(c: &mut Criterion) {
         (100_000, 1000)
     };
     let (codes, observations) = fieldmap::bench::random_sequences(cells, steps, 5);
-    let p = HmmParams::new(cells, steps, 0.9, 0.9, 0.0, 0.0);
+    let p = HmmParams::new(cells, steps, 0.5, 8.0, 0.0, 0.0);
     let init = vec![HmmCell::start(0.1, 0.1); cells as usize];
     let mut group = c.benchmark_group("kernels/hmm_em");
     crate::configure(&mut group);

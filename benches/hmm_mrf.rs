@@ -26,7 +26,7 @@ fn hmm_mrf(c: &mut Criterion) {
     };
     let n = side * side;
     let (codes, _) = fieldmap::bench::random_sequences(n, steps, 5);
-    let p = HmmParams::new(n, steps, 0.9, 0.9, 0.0, 0.0);
+    let p = HmmParams::new(n, steps, 0.5, 8.0, 0.0, 0.0);
     let logit = |p: f64| (p / (1.0 - p)).ln();
     let prior = HmmMrfParams {
         width: side,

@@ -40,11 +40,14 @@ fn main(
     let n = f.n;
     let loglik = f.loglik;
     let gamma1 = f.gamma1;
-    // M-step (F.4): keep a parameter whose counts are (numerically) zero.
-    let da = n[0] + n[1];
-    let db = n[2] + n[3];
-    let a1 = clamp(select(a, n[1] / da, da > 1e-12), EPS_P, 1.0 - EPS_P);
-    let b1 = clamp(select(b, n[2] / db, db > 1e-12), EPS_P, 1.0 - EPS_P);
+    // M-step (F.4), MAP under the Beta(1 + prior_move, 1 + prior_stay) prior on a and on b; keep
+    // a parameter whose counts are (numerically) zero.
+    let pm = params.prior_move;
+    let pp = params.prior_move + params.prior_stay;
+    let da = n[0] + n[1] + pp;
+    let db = n[2] + n[3] + pp;
+    let a1 = clamp(select(a, (n[1] + pm) / da, da > 1e-12), EPS_P, 1.0 - EPS_P);
+    let b1 = clamp(select(b, (n[2] + pm) / db, db > 1e-12), EPS_P, 1.0 - EPS_P);
     let converged = cell.iters > 0u
         && abs(loglik - cell.loglik) <= params.tol_ll * abs(loglik)
         && max(abs(a1 - cell.a), abs(b1 - cell.b)) <= params.tol_param;

@@ -565,14 +565,15 @@ pub fn run_end_to_end(path: &Path, resolution: f64) -> Result<()> {
 }
 
 /// Random time-major observation codes for `cells × steps` (the `hmm_em` benchmark input): each
-/// cell a 2-state chain with random rates seen with 10 % errors, observed in each step with a
+/// cell a 2-state chain with random rates seen through random-strength evidence with 10 % of it
+/// wrong, observed in each step with a
 /// probability drawn per cell from {1 %, 10 %, 30 %, 100 %} — sparse like real logs, with dense
 /// cells. Returns the codes and the number of observations.
 pub fn random_sequences(cells: u32, steps: u32, seed: u64) -> (Vec<u32>, u64) {
     use kernels_ref::types::hmm_code;
     let wps = cells.div_ceil(hmm_code::PER_WORD) as usize;
     let per_word = hmm_code::PER_WORD as usize;
-    // Cells in parallel by words of 16: each word column is independent.
+    // Cells in parallel by words: each word column is independent.
     let columns: Vec<(Vec<u32>, u64)> = (0..wps)
         .into_par_iter()
         .map(|w| {
@@ -590,13 +591,12 @@ pub fn random_sequences(cells: u32, steps: u32, seed: u64) -> (Vec<u32>, u64) {
                         hmm_code::NONE
                     } else {
                         n += 1;
-                        if s ^ (rng.uniform() < 0.1) {
-                            hmm_code::OCCUPIED
-                        } else {
-                            hmm_code::FREE
-                        }
+                        // A step's evidence: ±(0.5 … 6) nat towards the state, 10 % of steps
+                        // pointing the wrong way.
+                        let l = rng.range(0.5, 6.0);
+                        hmm_code::encode(if s ^ (rng.uniform() < 0.1) { l } else { -l })
                     };
-                    *word |= code << (2 * l);
+                    *word |= code << (hmm_code::BITS as usize * l);
                     s = if s {
                         rng.uniform() >= b
                     } else {
@@ -626,7 +626,7 @@ pub fn run_hmm(cells: u32, steps: u32, gpu_iters: u32) -> Result<()> {
     use kernels_ref::types::{HmmCell, HmmParams};
     let clock = Instant::now();
     let (codes, observations) = random_sequences(cells, steps, 5);
-    let p = HmmParams::new(cells, steps, 0.9, 0.9, 0.0, 0.0);
+    let p = HmmParams::new(cells, steps, 0.5, 8.0, 0.0, 0.0);
     let init = || vec![HmmCell::start(0.1, 0.1); cells as usize];
     let bw = copy_bandwidth();
     let cell_steps = cells as f64 * steps as f64;
@@ -701,7 +701,7 @@ pub fn run_hmm_mrf(cells: u32, steps: u32) -> Result<()> {
     let n = w * h;
     let clock = Instant::now();
     let (codes, observations) = random_sequences(n, steps, 5);
-    let p = HmmParams::new(n, steps, 0.9, 0.9, 0.0, 0.0);
+    let p = HmmParams::new(n, steps, 0.5, 8.0, 0.0, 0.0);
     let cfg = HmmMrfConfig {
         max_iter: 1,
         ..HmmMrfConfig::default()

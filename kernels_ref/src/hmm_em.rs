@@ -32,35 +32,36 @@ pub const EPS_P: f64 = 1e-6;
 
 /// Sufficient statistics of one E-step: expected transition counts `n[i][k]` (`i → k`),
 /// `P(s_0 = j | O)` and the log-likelihood.
+///
+/// The log-likelihood is that of the normalised emissions `(σ(−ℓ_t), σ(ℓ_t))` ([`emission`]): it
+/// differs from `ln p(counts | θ)` by `−Σ_t ln(p(counts_t | free) + p(counts_t | occupied))`, a
+/// term that depends on the data alone — EM and every comparison of models on the same cell
+/// (`p_dynamic`) are unchanged by it.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Stats {
     /// Expected counts of `i → k` transitions, `n[i][k]`.
     pub n: [[f64; 2]; 2],
     /// `γ_0(j) = P(s_0 = j | O)`.
     pub gamma0: [f64; 2],
-    /// Expected emissions `emit[j][o]` = `Σ_t P(s_t = j | O)·1{o_t = o}` for the observed codes
-    /// `o` = free (0), occupied (1): the statistics of the emission matrix (F.2's variant).
-    pub emit: [[f64; 2]; 2],
     /// `ln p(O | θ)`.
     pub loglik: f64,
     /// Observed steps.
     pub n_obs: u32,
 }
 
-/// The 2-bit code of `cell` at step `t` in time-major packed `codes`.
+/// The code (one byte, [`hmm_code`]) of `cell` at step `t` in time-major packed `codes`.
 pub fn code_at(codes: &[u32], words_per_step: u32, cell: u32, t: u32) -> u32 {
     let w = codes[(t as usize) * words_per_step as usize + (cell / hmm_code::PER_WORD) as usize];
-    (w >> (2 * (cell % hmm_code::PER_WORD))) & 3
+    (w >> (hmm_code::BITS * (cell % hmm_code::PER_WORD))) & 0xff
 }
 
-/// Emission `B[j][o]` of an observed code (the "not observed" column is 1, F.2).
-fn emission(p_free: f64, p_occ: f64, j: usize, o: u32) -> f64 {
-    match (j, o) {
-        (0, hmm_code::FREE) => p_free,
-        (0, _) => 1.0 - p_free,
-        (_, hmm_code::FREE) => 1.0 - p_occ,
-        _ => p_occ,
-    }
+/// Emission of state `j` for `code`, normalised over the two states: `σ(−ℓ)` (free), `σ(ℓ)`
+/// (occupied) — the likelihood ratio `e^ℓ` of the step's counts is all the chain needs. "None"
+/// (`ℓ = 0`) gives ½ to both: state-independent, as F.2's "not observed" column.
+pub fn emission(j: usize, code: u32) -> f64 {
+    let l = hmm_code::llr(code);
+    let x = if j == 1 { l } else { -l };
+    1.0 / (1.0 + (-x).exp())
 }
 
 /// `λ^g` and `S = Σ_{u<g} λ^u` for `λ = 1 − s`, accurate when `s` is tiny (static cells): through
@@ -151,17 +152,8 @@ fn tail_counts(a: f64, b: f64, g: u64, x: usize) -> [[f64; 2]; 2] {
 
 /// The E-step of one cell with gap skipping and forward smoothing (the kernel's algorithm).
 /// `code(t)` gives the code at step `t < n_steps`.
-pub fn stats_gaps(
-    a: f64,
-    b: f64,
-    rho1: f64,
-    n_steps: u32,
-    code: impl Fn(u32) -> u32,
-    p_free: f64,
-    p_occ: f64,
-) -> Stats {
-    // t[j] = [n00, n01, n10, n11, s0 = 0, s0 = 1, (0, F), (0, Oc), (1, F), (1, Oc)], conditional
-    // on the current state j; the last four count emissions (state, code).
+pub fn stats_gaps(a: f64, b: f64, rho1: f64, n_steps: u32, code: impl Fn(u32) -> u32) -> Stats {
+    // t[j] = [n00, n01, n10, n11, s0 = 0, s0 = 1], conditional on the current state j.
     let mut t = [[0.0f64; Q]; 2];
     t[0][4] = 1.0;
     t[1][5] = 1.0;
@@ -171,7 +163,7 @@ pub fn stats_gaps(
     let observe = |alpha: &mut [f64; 2], o: u32| {
         let mut c = 0.0;
         for (j, al) in alpha.iter_mut().enumerate() {
-            *al *= emission(p_free, p_occ, j, o);
+            *al *= emission(j, o);
             c += *al;
         }
         alpha.iter_mut().for_each(|al| *al /= c);
@@ -181,9 +173,6 @@ pub fn stats_gaps(
     if c0 != hmm_code::NONE {
         loglik += observe(&mut alpha, c0);
         n_obs += 1;
-        for (j, tj) in t.iter_mut().enumerate() {
-            tj[6 + 2 * j + c0 as usize] += 1.0;
-        }
     }
     let mut last = 0u32;
     for step in 1..n_steps {
@@ -211,10 +200,6 @@ pub fn stats_gaps(
                 }
             }
         }
-        // Conditional on s_t = j, the emission at t is (j, o) for sure.
-        for (j, ntj) in nt.iter_mut().enumerate() {
-            ntj[6 + 2 * j + o as usize] += 1.0;
-        }
         t = nt;
         alpha = pred;
         loglik += observe(&mut alpha, o);
@@ -238,24 +223,22 @@ pub fn stats_gaps(
         }
         st.gamma0[0] += alpha[j] * t[j][4];
         st.gamma0[1] += alpha[j] * t[j][5];
-        for q in 0..4 {
-            st.emit[q / 2][q % 2] += alpha[j] * t[j][6 + q];
-        }
     }
     st
 }
 
 /// Statistics carried per state by the forward smoothing of [`stats_gaps`].
-const Q: usize = 10;
+const Q: usize = 6;
 
 /// The oracle: Rabiner's scaled forward–backward step by step (F.4), `O(ζ)` memory.
-pub fn stats_stepwise(a: f64, b: f64, rho1: f64, codes: &[u32], p_free: f64, p_occ: f64) -> Stats {
+pub fn stats_stepwise(a: f64, b: f64, rho1: f64, codes: &[u32]) -> Stats {
     let at = [[1.0 - a, a], [b, 1.0 - b]];
+    // "None" counts 1 (not ½) so that the log-likelihood matches the kernel's, which skips it.
     let e = |j: usize, o: u32| {
         if o == hmm_code::NONE {
             1.0
         } else {
-            emission(p_free, p_occ, j, o)
+            emission(j, o)
         }
     };
     let n = codes.len();
@@ -292,13 +275,6 @@ pub fn stats_stepwise(a: f64, b: f64, rho1: f64, codes: &[u32], p_free: f64, p_o
     for j in 0..2 {
         st.gamma0[j] = alpha[0][j] * beta[0][j];
     }
-    for (t, &o) in codes.iter().enumerate() {
-        if o != hmm_code::NONE {
-            for j in 0..2 {
-                st.emit[j][o as usize] += alpha[t][j] * beta[t][j];
-            }
-        }
-    }
     for t in 0..n - 1 {
         for i in 0..2 {
             for j in 0..2 {
@@ -311,14 +287,7 @@ pub fn stats_stepwise(a: f64, b: f64, rho1: f64, codes: &[u32], p_free: f64, p_o
 }
 
 /// The oracle's oracle: enumerate all `2^n` state paths (n ≤ 20).
-pub fn stats_brute_force(
-    a: f64,
-    b: f64,
-    rho1: f64,
-    codes: &[u32],
-    p_free: f64,
-    p_occ: f64,
-) -> Stats {
+pub fn stats_brute_force(a: f64, b: f64, rho1: f64, codes: &[u32]) -> Stats {
     let n = codes.len();
     assert!(n <= 20, "brute force over 2^{n} paths");
     let at = [[1.0 - a, a], [b, 1.0 - b]];
@@ -326,7 +295,7 @@ pub fn stats_brute_force(
         if o == hmm_code::NONE {
             1.0
         } else {
-            emission(p_free, p_occ, j, o)
+            emission(j, o)
         }
     };
     let mut total = 0.0;
@@ -339,30 +308,35 @@ pub fn stats_brute_force(
         }
         total += p;
         st.gamma0[s(0)] += p;
-        for (t, &o) in codes.iter().enumerate() {
-            if o != hmm_code::NONE {
-                st.emit[s(t)][o as usize] += p;
-            }
-        }
         for t in 1..n {
             st.n[s(t - 1)][s(t)] += p;
         }
     }
     st.n.iter_mut().flatten().for_each(|v| *v /= total);
     st.gamma0.iter_mut().for_each(|v| *v /= total);
-    st.emit.iter_mut().flatten().for_each(|v| *v /= total);
     st.loglik = total.ln();
     st.n_obs = codes.iter().filter(|&&o| o != hmm_code::NONE).count() as u32;
     st
 }
 
-/// The M-step (F.4) from `st`, for a cell at `(a, b)`: `(a', b', ρ₁')`.
-pub fn m_step(a: f64, b: f64, st: &Stats) -> (f64, f64, f64) {
+/// The M-step (F.4) from `st`, for a cell at `(a, b)`: `(a', b', ρ₁')`, MAP under the Beta
+/// prior `Beta(1 + prior.0, 1 + prior.1)` on `a` and on `b` (`prior.0` pseudo-transitions,
+/// `prior.1` pseudo-stays; `(0, 0)` is F.4's maximum likelihood): a rate the data cannot identify
+/// (a wall never seen free has no `0 → ·` counts) goes to the prior's mode instead of drifting.
+pub fn m_step(a: f64, b: f64, st: &Stats, prior: (f64, f64)) -> (f64, f64, f64) {
     let clamp = |v: f64| v.clamp(EPS_P, 1.0 - EPS_P);
-    let da = st.n[0][0] + st.n[0][1];
-    let db = st.n[1][0] + st.n[1][1];
-    let a1 = if da > 1e-12 { st.n[0][1] / da } else { a };
-    let b1 = if db > 1e-12 { st.n[1][0] / db } else { b };
+    let da = st.n[0][0] + st.n[0][1] + prior.0 + prior.1;
+    let db = st.n[1][0] + st.n[1][1] + prior.0 + prior.1;
+    let a1 = if da > 1e-12 {
+        (st.n[0][1] + prior.0) / da
+    } else {
+        a
+    };
+    let b1 = if db > 1e-12 {
+        (st.n[1][0] + prior.0) / db
+    } else {
+        b
+    };
     (clamp(a1), clamp(b1), st.gamma0[1].clamp(0.0, 1.0))
 }
 
@@ -373,21 +347,16 @@ pub fn hmm_em_main(p: &HmmParams, codes: &[u32], i: u32, cell: &mut HmmCell) -> 
         return false;
     }
     let (a, b, rho1) = (cell.a as f64, cell.b as f64, cell.rho1 as f64);
-    let st = stats_gaps(
-        a,
-        b,
-        rho1,
-        p.n_steps,
-        |t| code_at(codes, p.words_per_step, i, t),
-        p.p_free as f64,
-        p.p_occ as f64,
-    );
+    let st = stats_gaps(a, b, rho1, p.n_steps, |t| {
+        code_at(codes, p.words_per_step, i, t)
+    });
     cell.n_obs = st.n_obs;
     if st.n_obs == 0 {
         cell.flags |= hmm_flag::UNOBSERVED;
         return false;
     }
-    let (a1, b1, r1) = m_step(a, b, &st);
+    let prior = (p.prior_move as f64, p.prior_stay as f64);
+    let (a1, b1, r1) = m_step(a, b, &st, prior);
     let (a1, b1, r1) = (a1 as f32, b1 as f32, r1 as f32);
     let ll = st.loglik as f32;
     // The first iteration has no previous log-likelihood to compare with.
@@ -405,36 +374,6 @@ pub fn hmm_em_main(p: &HmmParams, codes: &[u32], i: u32, cell: &mut HmmCell) -> 
     !converged
 }
 
-/// The emission statistics summed over the estimated cells at their current parameters: the
-/// E-step of the emission matrix (`emit[state][code]`, code 0 = free, 1 = occupied).
-pub fn emission_counts(p: &HmmParams, codes: &[u32], cells: &[HmmCell]) -> [[f64; 2]; 2] {
-    cells[..p.n_cells as usize]
-        .par_iter()
-        .enumerate()
-        .filter(|(_, c)| c.flags & hmm_flag::UNOBSERVED == 0)
-        .map(|(i, c)| {
-            stats_gaps(
-                c.a as f64,
-                c.b as f64,
-                c.rho1 as f64,
-                p.n_steps,
-                |t| code_at(codes, p.words_per_step, i as u32, t),
-                p.p_free as f64,
-                p.p_occ as f64,
-            )
-            .emit
-        })
-        .reduce(
-            || [[0.0; 2]; 2],
-            |x, y| {
-                [
-                    [x[0][0] + y[0][0], x[0][1] + y[0][1]],
-                    [x[1][0] + y[1][0], x[1][1] + y[1][1]],
-                ]
-            },
-        )
-}
-
 /// One EM iteration of every cell (`cells[..p.n_cells]`); returns the number still active.
 pub fn hmm_em(p: &HmmParams, codes: &[u32], cells: &mut [HmmCell]) -> u32 {
     cells[..p.n_cells as usize]
@@ -449,16 +388,15 @@ mod tests {
     use super::*;
     use crate::rng::SplitMix64;
 
+    /// Random codes: "none" with probability `p_none`, else a log-likelihood ratio up to ±12 nat
+    /// (saturated codes included).
     fn random_codes(rng: &mut SplitMix64, n: usize, p_none: f64) -> Vec<u32> {
         (0..n)
             .map(|_| {
-                let u = rng.uniform();
-                if u < p_none {
+                if rng.uniform() < p_none {
                     hmm_code::NONE
-                } else if rng.uniform() < 0.5 {
-                    hmm_code::FREE
                 } else {
-                    hmm_code::OCCUPIED
+                    hmm_code::encode(rng.range(-20.0, 20.0).clamp(-16.0, 12.0))
                 }
             })
             .collect()
@@ -477,12 +415,6 @@ mod tests {
                 d(x.gamma0[i], y.gamma0[i]) < tol,
                 "{what}: γ0 {x:?} vs {y:?}"
             );
-            for o in 0..2 {
-                assert!(
-                    d(x.emit[i][o], y.emit[i][o]) < tol,
-                    "{what}: emit {x:?} vs {y:?}"
-                );
-            }
         }
         assert!(d(x.loglik, y.loglik) < tol, "{what}: logL {x:?} vs {y:?}");
         assert_eq!(x.n_obs, y.n_obs);
@@ -506,10 +438,9 @@ mod tests {
             let n = 1 + (rng.uniform() * 12.0) as usize;
             let codes = random_codes(&mut rng, n, 0.5);
             let (a, b, r) = random_params(&mut rng);
-            let (pf, po) = (rng.range(0.6, 0.99), rng.range(0.6, 0.99));
-            let brute = stats_brute_force(a, b, r, &codes, pf, po);
-            let step = stats_stepwise(a, b, r, &codes, pf, po);
-            let gaps = stats_gaps(a, b, r, n as u32, |t| codes[t as usize], pf, po);
+            let brute = stats_brute_force(a, b, r, &codes);
+            let step = stats_stepwise(a, b, r, &codes);
+            let gaps = stats_gaps(a, b, r, n as u32, |t| codes[t as usize]);
             close(&step, &brute, 1e-9, &format!("case {case} stepwise"));
             close(
                 &gaps,
@@ -528,8 +459,8 @@ mod tests {
             let p_none = [0.0, 0.5, 0.95, 0.999][case % 4];
             let codes = random_codes(&mut rng, n, p_none);
             let (a, b, r) = random_params(&mut rng);
-            let step = stats_stepwise(a, b, r, &codes, 0.9, 0.9);
-            let gaps = stats_gaps(a, b, r, n as u32, |t| codes[t as usize], 0.9, 0.9);
+            let step = stats_stepwise(a, b, r, &codes);
+            let gaps = stats_gaps(a, b, r, n as u32, |t| codes[t as usize]);
             close(
                 &gaps,
                 &step,
@@ -547,32 +478,71 @@ mod tests {
             let (mut a, mut b, mut r) = (0.1, 0.1, 0.5);
             let mut last = f64::NEG_INFINITY;
             for _ in 0..40 {
-                let st = stats_gaps(a, b, r, 300, |t| codes[t as usize], 0.9, 0.9);
+                let st = stats_gaps(a, b, r, 300, |t| codes[t as usize]);
                 assert!(
                     st.loglik >= last - 1e-9 * last.abs(),
                     "{} < {last}",
                     st.loglik
                 );
                 last = st.loglik;
-                (a, b, r) = m_step(a, b, &st);
+                (a, b, r) = m_step(a, b, &st, (0.0, 0.0));
+            }
+        }
+    }
+
+    /// MAP-EM under the Beta prior raises the log posterior `ln p(O | a, b) + ln Beta(a) + ln Beta(b)`
+    /// at every iteration.
+    #[test]
+    fn map_em_never_decreases_the_log_posterior() {
+        let mut rng = SplitMix64::new(14);
+        let prior = (0.5, 5.0);
+        let log_prior = |x: f64| prior.0 * x.ln() + prior.1 * (1.0 - x).ln();
+        for _ in 0..50 {
+            let codes = random_codes(&mut rng, 200, 0.6);
+            let (mut a, mut b, mut r) = (0.1, 0.1, 0.5);
+            let mut last = f64::NEG_INFINITY;
+            for _ in 0..40 {
+                let st = stats_gaps(a, b, r, 200, |t| codes[t as usize]);
+                let post = st.loglik + log_prior(a) + log_prior(b);
+                assert!(post >= last - 1e-9 * last.abs(), "{post} < {last}");
+                last = post;
+                (a, b, r) = m_step(a, b, &st, prior);
             }
         }
     }
 
     #[test]
+    fn codes_round_trip_their_log_likelihood_ratio() {
+        for q in -127i32..=127 {
+            let l = q as f64 / hmm_code::SCALE;
+            assert_eq!(hmm_code::llr(hmm_code::encode(l)), l);
+        }
+        assert_eq!(hmm_code::encode(0.04), hmm_code::NONE);
+        assert_eq!(
+            hmm_code::llr(hmm_code::encode(1e9)),
+            127.0 / hmm_code::SCALE
+        );
+        assert_eq!(
+            hmm_code::llr(hmm_code::encode(-1e9)),
+            -127.0 / hmm_code::SCALE
+        );
+        assert_eq!(hmm_code::encode(f64::NAN), hmm_code::NONE);
+    }
+
+    #[test]
     fn packed_codes_round_trip() {
         let (cells, steps) = (37u32, 5u32);
-        let wps = cells.div_ceil(16);
+        let wps = cells.div_ceil(hmm_code::PER_WORD);
         let mut codes = vec![0u32; (wps * steps) as usize];
         for t in 0..steps {
             for i in 0..cells {
-                let c = (i * 7 + t * 3) % 3;
-                codes[(t * wps + i / 16) as usize] |= c << (2 * (i % 16));
+                let c = (i * 37 + t * 11) % 256;
+                codes[(t * wps + i / 4) as usize] |= c << (8 * (i % 4));
             }
         }
         for t in 0..steps {
             for i in 0..cells {
-                assert_eq!(code_at(&codes, wps, i, t), (i * 7 + t * 3) % 3);
+                assert_eq!(code_at(&codes, wps, i, t), (i * 37 + t * 11) % 256);
             }
         }
     }

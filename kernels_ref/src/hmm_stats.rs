@@ -17,15 +17,9 @@ pub fn prob(x: f64) -> f64 {
 
 /// One invocation: the E-step statistics of cell `i` at `uv = (u, v)` with `P(s₀ = 1) = rho1`.
 pub fn hmm_stats_main(p: &HmmParams, codes: &[u32], i: u32, uv: [f64; 2], rho1: f64) -> Stats {
-    stats_gaps(
-        prob(uv[0]),
-        prob(uv[1]),
-        rho1,
-        p.n_steps,
-        |t| code_at(codes, p.words_per_step, i, t),
-        p.p_free as f64,
-        p.p_occ as f64,
-    )
+    stats_gaps(prob(uv[0]), prob(uv[1]), rho1, p.n_steps, |t| {
+        code_at(codes, p.words_per_step, i, t)
+    })
 }
 
 /// The E-step of every cell (`p.n_cells`): `stats[i]` gets the counts, log-likelihood and number of

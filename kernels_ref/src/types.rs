@@ -153,18 +153,41 @@ pub struct GrfTile {
     pub scratch0: u32,
 }
 
-/// Observation codes of the dynamic maps (ALGORITHMS.md F.1), 2 bits each, 16 per `u32` word,
-/// time-major: the code of cell `i` at step `t` is bits `2·(i % 16) ..` of word
-/// `t·words_per_step + i / 16`, so the invocations of neighbouring cells read the same word.
+/// Evidence codes of the dynamic maps: one byte per cell and step, 4 per `u32` word, time-major —
+/// the code of cell `i` at step `t` is bits `8·(i % 4) ..` of word `t·words_per_step + i / 4`, so
+/// the invocations of neighbouring cells read neighbouring words.
+///
+/// A code is the step's log-likelihood ratio `ℓ = ln p(counts | occupied) − ln p(counts | free)`
+/// of the cell's hit and miss counts under the count emission (`src/methods/dynamic/emission.rs`),
+/// quantised to `1/SCALE` nat as a two's-complement `i8` (±15.9 nat; a step stronger than that
+/// saturates, which moves a posterior by less than the transition clamp `ε_p` allows). Code 0
+/// (`ℓ = 0`) is "no evidence": a step without beams, or one whose evidence rounds to nothing —
+/// both state-independent, so the HMM skips them in closed form.
 pub mod hmm_code {
-    /// Seen free.
-    pub const FREE: u32 = 0;
-    /// Seen occupied.
-    pub const OCCUPIED: u32 = 1;
-    /// Not observed (or ambiguous).
-    pub const NONE: u32 = 2;
+    /// Not observed (or no evidence either way): `ℓ = 0`.
+    pub const NONE: u32 = 0;
+    /// Bits per code.
+    pub const BITS: u32 = 8;
     /// Cells per word.
-    pub const PER_WORD: u32 = 16;
+    pub const PER_WORD: u32 = 4;
+    /// Quanta per nat.
+    pub const SCALE: f64 = 8.0;
+    /// Largest |quantum|.
+    pub const MAX_Q: i32 = 127;
+
+    /// `ℓ` of a code.
+    pub fn llr(code: u32) -> f64 {
+        (code as u8 as i8) as f64 / SCALE
+    }
+
+    /// The code of `ℓ` (rounded, saturated; NaN is no evidence).
+    pub fn encode(llr: f64) -> u32 {
+        if llr.is_nan() {
+            return NONE;
+        }
+        let q = (llr * SCALE).round().clamp(-(MAX_Q as f64), MAX_Q as f64) as i32;
+        (q as i8 as u8) as u32
+    }
 }
 
 /// Per-dispatch parameters of `hmm_em`. Keep in sync with `struct HmmParams` in
@@ -180,10 +203,10 @@ pub struct HmmParams {
     pub words_per_step: u32,
     /// Which slot of the `active` counters this iteration counts unconverged cells in.
     pub slot: u32,
-    /// `P(seen free | free)` (B of F.2).
-    pub p_free: f32,
-    /// `P(seen occupied | occupied)`.
-    pub p_occ: f32,
+    /// The Beta prior on `p01` and on `p10` (MAP-EM): `α − 1`, pseudo-transitions.
+    pub prior_move: f32,
+    /// `β − 1`, pseudo-steps without a transition.
+    pub prior_stay: f32,
     /// Convergence: `|ΔlogL| ≤ tol_ll·|logL|` and …
     pub tol_ll: f32,
     /// … `max(|Δa|, |Δb|) ≤ tol_param`.
@@ -195,8 +218,8 @@ impl HmmParams {
     pub fn new(
         n_cells: u32,
         n_steps: u32,
-        p_free: f32,
-        p_occ: f32,
+        prior_move: f32,
+        prior_stay: f32,
         tol_ll: f32,
         tol_param: f32,
     ) -> Self {
@@ -205,8 +228,8 @@ impl HmmParams {
             n_steps,
             words_per_step: n_cells.div_ceil(hmm_code::PER_WORD),
             slot: 0,
-            p_free,
-            p_occ,
+            prior_move,
+            prior_stay,
             tol_ll,
             tol_param,
         }

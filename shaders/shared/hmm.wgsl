@@ -8,8 +8,8 @@ struct HmmParams {
     n_steps: u32,
     words_per_step: u32,
     slot: u32,
-    p_free: f32,
-    p_occ: f32,
+    prior_move: f32, // the Beta prior on p01 and p10: α − 1 …
+    prior_stay: f32, // … and β − 1
     tol_ll: f32,
     tol_param: f32,
 }
@@ -35,8 +35,9 @@ struct HmmStats {
     flags: u32,
 }
 
-const HMM_FREE = 0u;
-const HMM_OCCUPIED = 1u;
-const HMM_NONE = 2u;
+// Evidence codes: one byte per cell-step, the log-likelihood ratio ℓ of the step's counts in
+// 1/HMM_SCALE nat as an i8; 0 = no evidence (kernels_ref::types::hmm_code).
+const HMM_NONE = 0u;
+const HMM_SCALE = 8.0;
 const HMM_CONVERGED = 1u;
 const HMM_UNOBSERVED = 2u;

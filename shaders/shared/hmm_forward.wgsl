@@ -4,8 +4,9 @@
 // expected transition counts inside a gap given its end states), and the backward pass is replaced
 // by forward smoothing of the sufficient statistics (per state j: T(j) = E[counts | s_t = j,
 // o_0..t]), so the arithmetic follows the number of observations and no per-step storage is needed;
-// the codes of every step are still read (2 bits per step, time-major: the 16 cells of a word are
-// neighbouring invocations, so reads coalesce). The maths and its derivation:
+// the codes of every step are still read (one byte per step, time-major: the 4 cells of a word are
+// neighbouring invocations, so reads coalesce). A code is the step's log-likelihood ratio ℓ of the
+// cell's counts (the count emission, src/methods/dynamic/emission.rs), 0 = no evidence. The maths and its derivation:
 // kernels_ref/src/hmm_em.rs (`stats_gaps`, the CPU reference, f64, tested against Rabiner's
 // step-by-step forward–backward and brute force).
 // The importing kernel declares `params: HmmParams` and `codes: array<u32>` (params.n_steps ×
@@ -26,15 +27,20 @@ struct HmmForward {
 }
 
 fn code_at(i: u32, t: u32) -> u32 {
-    let w = codes[t * params.words_per_step + i / 16u];
-    return (w >> (2u * (i % 16u))) & 3u;
+    let w = codes[t * params.words_per_step + i / 4u];
+    return (w >> (8u * (i % 4u))) & 0xffu;
 }
 
-fn emission(j: u32, o: u32) -> f32 {
-    if j == 0u {
-        return select(1.0 - params.p_free, params.p_free, o == HMM_FREE);
-    }
-    return select(params.p_occ, 1.0 - params.p_occ, o == HMM_FREE);
+// The step's log-likelihood ratio ℓ (sign-extended byte / HMM_SCALE).
+fn code_llr(o: u32) -> f32 {
+    return f32(bitcast<i32>(o << 24u) >> 24u) / HMM_SCALE;
+}
+
+// Emission of state j normalised over the two states: σ(−ℓ) free, σ(ℓ) occupied (the reference's
+// `emission`).
+fn emission(j: u32, l: f32) -> f32 {
+    let x = select(-l, l, j == 1u);
+    return 1.0 / (1.0 + exp(-x));
 }
 
 // log(1 + x), accurate for small x (Goldberg): log(u)·x/(u − 1) with u = 1 + x rounded.
@@ -148,7 +154,8 @@ fn hmm_forward(i: u32, a: f32, b: f32, rho1: f32) -> HmmForward {
             t_ = nt;
             alpha = pred;
         }
-        alpha = vec2<f32>(alpha[0] * emission(0u, o), alpha[1] * emission(1u, o));
+        let l = code_llr(o);
+        alpha = vec2<f32>(alpha[0] * emission(0u, l), alpha[1] * emission(1u, l));
         let c = alpha[0] + alpha[1];
         alpha /= c;
         loglik += log(c);

@@ -213,13 +213,13 @@ fn map_dynamic(a: MapDynamicArgs) -> Result<()> {
         method: a.method,
         step: a.step,
         hmm: HmmConfig {
-            p_free: a.p_seen_free,
-            p_occ: a.p_seen_occupied,
+            rate_prior: a.rate_prior,
+            prior_dynamic: a.prior_dynamic,
+            p_dynamic_threshold: a.p_dynamic_threshold,
             max_iter: a.em_max_iters,
-            d_th: a.duration_threshold,
-            estimate_emission: a.estimate_emission,
             ..HmmConfig::default()
         },
+        emission: a.emission.0,
         codes_budget_bytes: a.codes_budget_mib.map(|m| m << 20),
         mrf: crate::methods::dynamic::hmm_mrf::HmmMrfConfig {
             beta: a.prior_beta,
@@ -452,6 +452,19 @@ fn map_report(dir: &Path) -> Result<serde_json::Value> {
 fn eval_cmd(a: EvalArgs) -> Result<()> {
     let map = output::exr::read_exr(&a.map.join("map.exr"))
         .with_context(|| format!("reading the map in {}", a.map.display()))?;
+    // A dynamic map (a `class` layer) against a dynamic truth: detection scores.
+    if let (Some(truth_dir), true) = (&a.truth, map.get("class").is_some()) {
+        let truth = sim::read_dynamic_truth(truth_dir)
+            .with_context(|| format!("reading truth_dynamic.exr in {}", truth_dir.display()))?;
+        let d = eval::eval_detection(&map, &truth)?;
+        let m = eval::eval_dynamic(&map, &truth, 1)?;
+        let value = serde_json::json!({ "detection": d, "parameters": m });
+        println!("{}", serde_json::to_string_pretty(&value)?);
+        if let Some(path) = &a.json {
+            output::report::write_json(path, &value)?;
+        }
+        return Ok(());
+    }
     let prob = map
         .get("probability")
         .context("map.exr has no probability channel")?;
@@ -842,6 +855,7 @@ fn demo_dynamic(dir: &Path, backend: Backend, quiet: bool) -> Result<()> {
         method: DynamicMethod::Hmm,
         step: Step::Scans(sim::scans_per_lap(&cfg)),
         hmm: hmm::HmmConfig::default(),
+        emission: crate::methods::dynamic::emission::EmissionChoice::Auto,
         codes_budget_bytes: None,
         mrf: Default::default(),
         grf: Default::default(),
@@ -896,6 +910,7 @@ fn demo_dynamic(dir: &Path, backend: Backend, quiet: bool) -> Result<()> {
     demo_table_5_5(
         &dir.join("table5_5"),
         &run.sequences,
+        &run.emission,
         &truth,
         &dcfg,
         backend,
@@ -909,6 +924,7 @@ fn demo_dynamic(dir: &Path, backend: Backend, quiet: bool) -> Result<()> {
 fn demo_table_5_5(
     dir: &Path,
     seqs: &crate::methods::dynamic::sequence::Sequences,
+    emission: &crate::methods::dynamic::emission::EmissionReport,
     truth: &crate::grid::LayerSet,
     base: &crate::methods::dynamic::DynamicConfig,
     backend: Backend,
@@ -927,7 +943,7 @@ fn demo_table_5_5(
         }
         b => b,
     };
-    let x = experiment::run(seqs, truth, base, &backend_for, dir, &pb)?;
+    let x = experiment::run(seqs, emission, truth, base, &backend_for, dir, &pb)?;
     pb.finish_and_clear();
     crate::output::report::write_json(&dir.join("experiment.json"), &serde_json::to_value(&x)?)?;
     println!(

@@ -329,6 +329,46 @@ pub struct MapStaticArgs {
     pub evidence: EvidenceArgs,
 }
 
+/// `--emission`: `auto` or `Q_FREE,Q_OCC,KAPPA`.
+#[derive(Debug, Clone, Copy)]
+pub struct EmissionArg(pub crate::methods::dynamic::emission::EmissionChoice);
+
+impl std::str::FromStr for EmissionArg {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        use crate::methods::dynamic::emission::{CountEmission, EmissionChoice};
+        if s.trim() == "auto" {
+            return Ok(EmissionArg(EmissionChoice::Auto));
+        }
+        let bad = || {
+            format!("--emission takes `auto` or Q_FREE,Q_OCC,KAPPA (e.g. 0.05,0.6,8), got `{s}`")
+        };
+        let v: Vec<&str> = s.split(',').map(str::trim).collect();
+        if v.len() != 3 {
+            return Err(bad());
+        }
+        let f = |x: &str| x.parse::<f64>().map_err(|_| bad());
+        let kappa = if v[2] == "inf" { None } else { Some(f(v[2])?) };
+        let e = CountEmission {
+            q_free: f(v[0])?,
+            q_occ: f(v[1])?,
+            kappa,
+        };
+        e.validate().map_err(|e| e.to_string())?;
+        Ok(EmissionArg(EmissionChoice::Fixed(e)))
+    }
+}
+
+/// `A,B` as two numbers.
+fn parse_pair(s: &str) -> std::result::Result<(f64, f64), String> {
+    let bad = || format!("expected two numbers `A,B`, got `{s}`");
+    let (a, b) = s.split_once(',').ok_or_else(bad)?;
+    Ok((
+        a.trim().parse().map_err(|_| bad())?,
+        b.trim().parse().map_err(|_| bad())?,
+    ))
+}
+
 /// `map dynamic` flags.
 #[derive(Debug, Args)]
 pub struct MapDynamicArgs {
@@ -341,27 +381,29 @@ pub struct MapDynamicArgs {
     /// Output folder (created if missing).
     #[arg(long)]
     pub out: PathBuf,
-    /// Length of a time step: seconds (`30s`) or scans (`400scans`). Each cell gets one observation
-    /// code per step (free / occupied / none).
+    /// Length of a time step: seconds (`30s`) or scans (`400scans`). Each cell's hits and misses
+    /// are counted per step.
     #[arg(long)]
     pub step: crate::methods::dynamic::sequence::Step,
-    /// P(seen free | free) of the HMM's emission matrix.
-    #[arg(long, default_value_t = 0.9)]
-    pub p_seen_free: f64,
-    /// P(seen occupied | occupied).
-    #[arg(long, default_value_t = 0.9)]
-    pub p_seen_occupied: f64,
+    /// The count emission (how likely a step's hits and misses are in each state): `auto` fits it
+    /// to the log's counts (a beta-binomial mixture); or `Q_FREE,Q_OCC,KAPPA` — the mean hit rate of
+    /// a free and of an occupied cell and the concentration κ (`inf`: Bernoulli counts).
+    #[arg(long, default_value = "auto")]
+    pub emission: EmissionArg,
+    /// Beta prior `ALPHA,BETA` on every cell's p01 and p10 (MAP-EM; `1,1` is maximum likelihood).
+    #[arg(long, default_value = "1.5,9", value_parser = parse_pair)]
+    pub rate_prior: (f64, f64),
+    /// Prior probability that a cell is dynamic, for the model selection (`p_dynamic`); default:
+    /// fitted to the map's cells (empirical Bayes).
+    #[arg(long)]
+    pub prior_dynamic: Option<f64>,
+    /// `p_dynamic` above which a cell is classed dynamic.
+    #[arg(long, default_value_t = 0.5)]
+    pub p_dynamic_threshold: f64,
     /// Most EM iterations per cell.
     #[arg(long, default_value_t = 1000)]
     pub em_max_iters: u32,
-    /// Expected-duration threshold (steps) below which a cell is dynamic (default max(10, ζ/5)).
-    #[arg(long)]
-    pub duration_threshold: Option<f64>,
-    /// Re-estimate P(seen free | free) and P(seen occupied | occupied) from all cells (starting at
-    /// the two values above) instead of keeping them fixed.
-    #[arg(long)]
-    pub estimate_emission: bool,
-    /// Observation codes held in memory at once, MiB (2 bits per cell-step; default 2048): larger
+    /// Counts and codes held in memory at once, MiB (3 B per cell-step; default 2048): larger
     /// runs are processed in bands of rows, one pass over the log each.
     #[arg(long)]
     pub codes_budget_mib: Option<u64>,

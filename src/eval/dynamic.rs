@@ -153,3 +153,110 @@ fn eval_dynamic_where(
     }
     Ok(m)
 }
+
+/// Detection scores of a dynamic map's `class` against the truth (issue: "find what moves").
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct DetectionMetrics {
+    /// Observed cells inside the scene classed dynamic.
+    pub classed_dynamic: u64,
+    /// Of those, dynamic in truth.
+    pub true_positives: u64,
+    /// `true_positives / classed_dynamic`.
+    pub precision: Option<f64>,
+    /// Truly dynamic cells inside the scene (observed or not).
+    pub dynamic_cells: u64,
+    /// Share of them classed dynamic.
+    pub recall: Option<f64>,
+    /// Identifiable dynamic cells: seen occupied and seen free in at least two steps each (the
+    /// map's `steps_occupied`, `steps_free`).
+    pub identifiable: u64,
+    /// Share of them classed dynamic.
+    pub recall_identifiable: Option<f64>,
+    /// F1 of precision and the identifiable recall.
+    pub f1_identifiable: Option<f64>,
+    /// Observed truly static cells.
+    pub static_cells: u64,
+    /// Share of them classed static (free or occupied): not flagged dynamic.
+    pub static_accuracy: Option<f64>,
+    /// Share of them classed with their exact static class (free vs occupied as well).
+    pub static_class_accuracy: Option<f64>,
+    /// MAE of p01 and p10 on the identifiable dynamic cells.
+    pub mae_p01_identifiable: Option<f64>,
+    /// See `mae_p01_identifiable`.
+    pub mae_p10_identifiable: Option<f64>,
+}
+
+/// Score the dynamic class of `map` (layers `class`, `observations`, `steps_occupied`,
+/// `steps_free`, `p01`, `p10`) against `truth` (`class`, `inside`, `p01`, `p10`).
+pub fn eval_detection(map: &LayerSet, truth: &LayerSet) -> Result<DetectionMetrics> {
+    if map.geometry != truth.geometry {
+        return Err(Error::Param(format!(
+            "the map's grid {:?} is not the truth's {:?}",
+            map.geometry, truth.geometry
+        )));
+    }
+    fn get<'a>(s: &'a LayerSet, name: &str, what: &str) -> Result<&'a [f32]> {
+        s.get(name)
+            .ok_or_else(|| Error::Param(format!("the {what} has no {name} layer")))
+    }
+    let (cls, obs, so, sf) = (
+        get(map, "class", "map")?,
+        get(map, "observations", "map")?,
+        get(map, "steps_occupied", "map")?,
+        get(map, "steps_free", "map")?,
+    );
+    let (p01, p10) = (get(map, "p01", "map")?, get(map, "p10", "map")?);
+    let (tcls, inside) = (
+        get(truth, "class", "truth")?,
+        get(truth, "inside", "truth")?,
+    );
+    let (t01, t10) = (get(truth, "p01", "truth")?, get(truth, "p10", "truth")?);
+    let mut m = DetectionMetrics::default();
+    let (mut found_all, mut found_id, mut static_ok, mut static_exact) = (0u64, 0u64, 0u64, 0u64);
+    let (mut e01, mut e10) = (0.0f64, 0.0f64);
+    for i in 0..cls.len() {
+        if inside[i] <= 0.0 {
+            continue;
+        }
+        let (t, e) = (tcls[i] as u8, cls[i] as u8);
+        let dynamic = e == class::DYNAMIC;
+        if t == class::DYNAMIC {
+            m.dynamic_cells += 1;
+            found_all += dynamic as u64;
+            if so[i] >= 2.0 && sf[i] >= 2.0 {
+                m.identifiable += 1;
+                found_id += dynamic as u64;
+                e01 += (p01[i] - t01[i]).abs() as f64;
+                e10 += (p10[i] - t10[i]).abs() as f64;
+            }
+        }
+        if obs[i] <= 0.0 {
+            continue;
+        }
+        if dynamic {
+            m.classed_dynamic += 1;
+            m.true_positives += (t == class::DYNAMIC) as u64;
+        }
+        if t == class::STATIC_FREE || t == class::STATIC_OCCUPIED {
+            m.static_cells += 1;
+            static_ok += !dynamic as u64;
+            static_exact += (e == t) as u64;
+        }
+    }
+    let ratio = |a: u64, b: u64| (b > 0).then(|| a as f64 / b as f64);
+    m.precision = ratio(m.true_positives, m.classed_dynamic);
+    m.recall = ratio(found_all, m.dynamic_cells);
+    m.recall_identifiable = ratio(found_id, m.identifiable);
+    m.f1_identifiable = match (m.precision, m.recall_identifiable) {
+        (Some(p), Some(r)) if p + r > 0.0 => Some(2.0 * p * r / (p + r)),
+        _ => None,
+    };
+    m.static_accuracy = ratio(static_ok, m.static_cells);
+    m.static_class_accuracy = ratio(static_exact, m.static_cells);
+    let n = m.identifiable.max(1) as f64;
+    if m.identifiable > 0 {
+        m.mae_p01_identifiable = Some(e01 / n);
+        m.mae_p10_identifiable = Some(e10 / n);
+    }
+    Ok(m)
+}

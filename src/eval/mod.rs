@@ -20,7 +20,10 @@ mod heldout;
 mod truth;
 
 pub use baselines::{Baseline, baselines};
-pub use dynamic::{DynamicMetrics, eval_dynamic, eval_dynamic_between, eval_dynamic_cells};
+pub use dynamic::{
+    DetectionMetrics, DynamicMetrics, eval_detection, eval_dynamic, eval_dynamic_between,
+    eval_dynamic_cells,
+};
 pub use heldout::{
     HeldoutLabels, HeldoutMetrics, auc, eval_heldout, heldout_labels, score_heldout,
 };

@@ -4,6 +4,7 @@
 //!    counts on the chosen backend (CPU reference or GPU; identical counts by construction).
 
 pub mod sensor;
+pub mod steps;
 
 use std::path::Path;
 use std::sync::atomic::AtomicU32;

@@ -1,6 +1,6 @@
 //! `hmm_em`: the GPU kernel (f32) against its reference (f64 inside, f32 state) on seeded random
 //! observation sequences — cell counts that are not multiples of the 64-invocation workgroup or of
-//! the 16 cells of a code word, sparse and dense sequences, cells cut into ranges — after the same
+//! the 4 cells of a code word, sparse and dense sequences, cells cut into ranges — after the same
 //! number of EM iterations, and to convergence.
 //!
 //! Tolerance: f32 against f64 arithmetic over a few hundred observations per cell and 10 EM
@@ -11,8 +11,8 @@ use fieldmap::gpu::hmm::{hmm_em_gpu, hmm_em_gpu_ranges};
 use kernels_ref::rng::SplitMix64;
 use kernels_ref::types::{HmmCell, HmmParams, hmm_code, hmm_flag};
 
-/// `cells × steps` codes: each cell a random 2-state chain seen with 10 % errors, observed at a
-/// cell-specific rate (some never).
+/// `cells × steps` codes: each cell a random 2-state chain seen through random-strength evidence
+/// with 10 % of it wrong, observed at a cell-specific rate (some never).
 pub(super) fn random_sequences(cells: u32, steps: u32, seed: u64) -> (Vec<u32>, u32) {
     let mut rng = SplitMix64::new(seed);
     let wps = cells.div_ceil(hmm_code::PER_WORD);
@@ -24,12 +24,14 @@ pub(super) fn random_sequences(cells: u32, steps: u32, seed: u64) -> (Vec<u32>, 
         for t in 0..steps {
             let code = if rng.uniform() >= p_obs {
                 hmm_code::NONE
-            } else if s ^ (rng.uniform() < 0.1) {
-                hmm_code::OCCUPIED
             } else {
-                hmm_code::FREE
+                // A log-likelihood ratio of 0.5 … 8 nat towards the state (saturated codes
+                // included), 10 % of steps pointing the wrong way.
+                let l = rng.range(0.5, 20.0).min(16.0);
+                hmm_code::encode(if s ^ (rng.uniform() < 0.1) { l } else { -l })
             };
-            codes[(t * wps + i / 16) as usize] |= code << (2 * (i % 16));
+            codes[(t * wps + i / hmm_code::PER_WORD) as usize] |=
+                code << (hmm_code::BITS * (i % hmm_code::PER_WORD));
             s = if s {
                 rng.uniform() >= b
             } else {
@@ -81,7 +83,7 @@ fn hmm_em_matches_reference_after_the_same_iterations() {
     for (cells, steps, seed) in [(1037u32, 157u32, 1u64), (70, 1000, 2), (5, 3, 3)] {
         let (codes, _) = random_sequences(cells, steps, seed);
         // Tolerances 0: no cell converges, so both run exactly 10 iterations.
-        let p = HmmParams::new(cells, steps, 0.9, 0.9, 0.0, 0.0);
+        let p = HmmParams::new(cells, steps, 0.5, 8.0, 0.0, 0.0);
         let mut cpu = initial(cells);
         for _ in 0..10 {
             kernels_ref::hmm_em(&p, &codes, &mut cpu);
@@ -102,7 +104,7 @@ fn hmm_em_converges_on_both_backends_to_the_same_estimates() {
     let gpu = crate::common::gpu();
     let (cells, steps) = (777u32, 300u32);
     let (codes, _) = random_sequences(cells, steps, 9);
-    let p = HmmParams::new(cells, steps, 0.9, 0.9, 1e-6, 1e-5);
+    let p = HmmParams::new(cells, steps, 0.5, 8.0, 1e-6, 1e-5);
     let mut cpu = initial(cells);
     let mut iters = 0;
     while iters < 1000 && kernels_ref::hmm_em(&p, &codes, &mut cpu) > 0 {

@@ -82,7 +82,7 @@ fn hmm_mrf_grad_objective_and_step_match_their_references() {
         let n = counts(&stats);
         let ll: Vec<f64> = stats.iter().map(|s| s.loglik as f64).collect();
         // No codes: the E-step is not run here.
-        let hp = HmmParams::new(w * h, 1, 0.9, 0.9, 0.0, 0.0);
+        let hp = HmmParams::new(w * h, 1, 0.0, 0.0, 0.0, 0.0);
         let codes = vec![0u32; hp.words_per_step as usize];
         let mut g = GpuMapEm::new(gpu, &hp, &codes, pr, &uv, &stats).unwrap();
         let what = format!("{w}×{h}, w_diag {w_diag}, {space:?}");
@@ -138,7 +138,7 @@ fn hmm_stats_matches_its_reference_in_ranges() {
     let gpu = crate::common::gpu();
     for (cells, steps, seed) in [(1037u32, 157u32, 4u64), (70, 1000, 5), (5, 3, 6)] {
         let (codes, _) = random_sequences(cells, steps, seed);
-        let p = HmmParams::new(cells, steps, 0.9, 0.8, 0.0, 0.0);
+        let p = HmmParams::new(cells, steps, 0.0, 0.0, 0.0, 0.0);
         let mut rng = SplitMix64::new(seed);
         let uv: Vec<[f64; 2]> = (0..cells)
             .map(|_| [rng.range(-9.0, 1.0), rng.range(-9.0, 1.0)])
@@ -166,7 +166,9 @@ fn hmm_stats_matches_its_reference_in_ranges() {
                 for q in 0..4 {
                     let e = (c.n[q] - s.n[q]).abs() / (1.0 + total);
                     dn = dn.max(e);
-                    assert!(e <= 1e-3, "{what}: cell {i}: cpu {c:?} gpu {s:?}");
+                    // Evidence codes up to ±15.9 nat (the count emission's saturation): f32 loses
+                    // more there than with F.2's ±2.2; measured ≤ 1.8e-3.
+                    assert!(e <= 3e-3, "{what}: cell {i}: cpu {c:?} gpu {s:?}");
                 }
                 let e = (c.loglik - s.loglik).abs() / c.loglik.abs().max(1.0);
                 dl = dl.max(e);
@@ -184,7 +186,7 @@ fn map_em_on_the_gpu_matches_the_cpu() {
     let (w, h, steps) = (29u32, 31u32, 400u32);
     let cells = w * h;
     let (codes, _) = random_sequences(cells, steps, 8);
-    let p = HmmParams::new(cells, steps, 0.9, 0.9, 0.0, 0.0);
+    let p = HmmParams::new(cells, steps, 0.0, 0.0, 0.0, 0.0);
     for space in [PriorSpace::Logit, PriorSpace::Prob] {
         let pr = prior(w, h, 1.0, space);
         let uv = vec![[(0.1f64 / 0.9).ln(); 2]; cells as usize];

@@ -12,7 +12,6 @@ use std::path::Path;
 use std::time::Instant;
 
 use kernels_ref::rng::SplitMix64;
-use kernels_ref::types::hmm_code;
 
 use super::{DynamicConfig, DynamicMethod, DynamicRun, Fit, fit, trace, write_dynamic_outputs};
 use crate::error::{Error, Result};
@@ -145,6 +144,7 @@ fn pick_cells(seqs: &Sequences, tcls: &[f32], inside: &[f32]) -> Vec<(String, u3
 /// method's backend.
 pub fn run(
     seqs: &Sequences,
+    emission: &super::emission::EmissionReport,
     truth: &LayerSet,
     base: &DynamicConfig,
     backend_for: &dyn Fn(DynamicMethod) -> Backend,
@@ -171,9 +171,7 @@ pub fn run(
             && rng.uniform() < HIDDEN_FRACTION
         {
             hidden[i] = true;
-            for t in 0..edited.n_steps {
-                edited.set(i as u32, t, hmm_code::NONE);
-            }
+            edited.hide(i as u32);
         }
     }
     let picked = pick_cells(&edited, tcls, inside);
@@ -204,6 +202,7 @@ pub fn run(
         let t = Instant::now();
         let Fit {
             layers,
+            prior_dynamic,
             em,
             mrf,
             grf,
@@ -230,6 +229,8 @@ pub fn run(
             layers,
             em,
             sequences_s: 0.0,
+            emission: emission.clone(),
+            prior_dynamic: vec![prior_dynamic],
             bands: 1,
             mrf: mrf.into_iter().collect(),
             grf: grf.into_iter().collect(),

@@ -4,16 +4,22 @@
 //! `shaders/hmm_em.wgsl`), then the derived maps of F.5 and the classes of F.7.
 //!
 //! Choices where the spec is open (also in the README):
-//! * Emission matrix from the sensor model, `p_F = p_O = 0.9` (F.2); with `--estimate-emission`
-//!   its two observed columns are re-estimated globally (never per cell, never the "none" column):
-//!   a generalised EM that alternates per-cell EM to convergence with the global M-step.
+//! * Emission: the step's hit and miss counts under the count emission ([`super::emission`],
+//!   fitted to the log by default) instead of F.2's 2-symbol matrix.
+//! * MAP-EM under a Beta prior on `p01` and on `p10`: `Beta(1.5, 9)` by default (mode 1/17 per
+//!   step, 8.5 pseudo-steps: weak), so that a rate with no data — a wall's `p01` — rests at the
+//!   prior's mode instead of drifting to `ε_p` or `1 − ε_p` (`--rate-prior ALPHA,BETA`).
 //! * Start `a = b = 0.1`, `ρ = (0.5, 0.5)`; stop per cell when `|ΔlogL| ≤ 1e-6·|logL|` and
 //!   `max(|Δa|, |Δb|) ≤ 1e-5`, or after 1000 iterations. F.4's `1e-8`/`1e-6` are below what the GPU's
 //!   f32 log-likelihood resolves (≈ 6e-8 relative), and the same rule must hold on both backends.
 //! * Unobserved cells (no observation at all) are not estimated: their parameter layers are NaN and
 //!   their class is `unobserved`.
-//! * `D_th = max(10, ζ/5)` steps (F.7); "dynamic" if `E(d) < D_th`, else static free/occupied by the
-//!   stationary occupancy `a/(a + b)` against 0.5.
+//! * Classification by model selection, not by F.7's duration threshold: the `p_dynamic` layer
+//!   ([`p_dynamic`]) is the posterior probability of the 2-state chain against a static model (one
+//!   state for all steps, same emission) by BIC, prior odds 1; `class` is dynamic where
+//!   `p_dynamic > 0.5`, else the static model's likelier state. `expected_duration` stays, for
+//!   what it measures, and classes the cells a spatial prior predicted without data (F.7's rule,
+//!   `D_th = max(10, ζ/5)`), where no model can be selected (`p_dynamic` is NaN there).
 
 use kernels_ref::types::{HmmCell, HmmParams, hmm_flag};
 
@@ -32,10 +38,11 @@ pub mod class {
 /// Parameters of `hmm`.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct HmmConfig {
-    /// `P(seen free | free)`.
-    pub p_free: f64,
-    /// `P(seen occupied | occupied)`.
-    pub p_occ: f64,
+    /// The Beta prior on each transition probability: `(α, β)`; `(1, 1)` is maximum likelihood.
+    pub rate_prior: (f64, f64),
+    /// Prior probability that a cell is dynamic (model selection); `None`: fitted to the map's
+    /// cells by empirical Bayes ([`fit_prior_dynamic`]).
+    pub prior_dynamic: Option<f64>,
     /// Initial `a = p01`.
     pub a0: f64,
     /// Initial `b = p10`.
@@ -48,22 +55,18 @@ pub struct HmmConfig {
     pub max_iter: u32,
     /// GPU: EM iterations per submission between convergence checks.
     pub check_every: u32,
-    /// Dynamic/static duration threshold in steps (`None`: `max(10, ζ/5)`).
+    /// F.7's duration threshold in steps (`None`: `max(10, ζ/5)`), reported beside the model
+    /// selection for comparison.
     pub d_th: Option<f64>,
-    /// Re-estimate the emission matrix's two observed columns from all cells (F.2's variant):
-    /// rounds of per-cell EM to convergence with the matrix fixed, each followed by its global
-    /// M-step, until it moves by less than 1e-4 (at most [`EMISSION_ROUNDS`] rounds).
-    pub estimate_emission: bool,
+    /// Threshold of `p_dynamic` for the dynamic class.
+    pub p_dynamic_threshold: f64,
 }
-
-/// Most rounds of the emission re-estimation.
-pub const EMISSION_ROUNDS: u32 = 100;
 
 impl Default for HmmConfig {
     fn default() -> Self {
         HmmConfig {
-            p_free: 0.9,
-            p_occ: 0.9,
+            rate_prior: (1.5, 9.0),
+            prior_dynamic: None,
             a0: 0.1,
             b0: 0.1,
             tol_ll: 1e-6,
@@ -71,7 +74,7 @@ impl Default for HmmConfig {
             max_iter: 1000,
             check_every: 8,
             d_th: None,
-            estimate_emission: false,
+            p_dynamic_threshold: 0.5,
         }
     }
 }
@@ -79,13 +82,17 @@ impl Default for HmmConfig {
 impl HmmConfig {
     /// Reject parameters outside their domain.
     pub fn validate(&self) -> Result<()> {
-        let prob = |v: f64| v.is_finite() && v > 0.5 && v < 1.0;
         let open = |v: f64| v.is_finite() && v > 0.0 && v < 1.0;
-        if !prob(self.p_free) || !prob(self.p_occ) {
+        let (al, be) = self.rate_prior;
+        if !(al.is_finite() && be.is_finite() && al >= 1.0 && be >= 1.0) {
             return Err(Error::Param(format!(
-                "--p-seen-free and --p-seen-occupied must be in (0.5, 1), got {} and {}",
-                self.p_free, self.p_occ
+                "--rate-prior takes α, β ≥ 1 (a Beta prior with a mode), got {al}, {be}"
             )));
+        }
+        if !self.prior_dynamic.is_none_or(open) || !open(self.p_dynamic_threshold) {
+            return Err(Error::Param(
+                "--prior-dynamic and --p-dynamic-threshold must be in (0, 1)".into(),
+            ));
         }
         if !open(self.a0) || !open(self.b0) {
             return Err(Error::Param(format!(
@@ -111,8 +118,8 @@ impl HmmConfig {
             n_steps: seqs.n_steps,
             words_per_step: seqs.words_per_step,
             slot: 0,
-            p_free: self.p_free as f32,
-            p_occ: self.p_occ as f32,
+            prior_move: (self.rate_prior.0 - 1.0) as f32,
+            prior_stay: (self.rate_prior.1 - 1.0) as f32,
             tol_ll: self.tol_ll as f32,
             tol_param: self.tol_param as f32,
         }
@@ -144,10 +151,6 @@ pub struct EmReport {
     pub cell_steps: u64,
     /// Seconds in EM.
     pub em_s: f64,
-    /// The emission matrix used last: `[P(seen free | free), P(seen occupied | occupied)]`.
-    pub emission: [f64; 2],
-    /// Rounds of per-cell EM (1 unless the emission matrix is estimated).
-    pub emission_rounds: u32,
 }
 
 impl EmReport {
@@ -164,8 +167,6 @@ impl EmReport {
         self.observations += o.observations;
         self.cell_steps += o.cell_steps;
         self.em_s += o.em_s;
-        self.emission = o.emission;
-        self.emission_rounds = self.emission_rounds.max(o.emission_rounds);
     }
 }
 
@@ -189,12 +190,10 @@ pub fn run_em(
 ) -> Result<(Vec<HmmCell>, EmReport)> {
     cfg.validate()?;
     let clock = std::time::Instant::now();
-    let mut p = cfg.params(seqs);
+    let p = cfg.params(seqs);
     let mut cells = initial_cells(seqs, cfg);
     progress.set_length(cfg.max_iter as u64);
-    let mut rounds = 0;
-    loop {
-        rounds += 1;
+    {
         match backend {
             Backend::Cpu => {
                 for _ in 0..cfg.max_iter {
@@ -216,28 +215,6 @@ pub fn run_em(
                 )?;
             }
         }
-        if !cfg.estimate_emission || rounds >= EMISSION_ROUNDS {
-            break;
-        }
-        // The global M-step of the emission matrix (on the CPU for both backends: one E-step
-        // pass at the converged parameters), then per-cell EM again from where it stopped.
-        let e = kernels_ref::hmm_em::emission_counts(&p, &seqs.codes, &cells);
-        let clamp = |v: f64| v.clamp(0.51, 0.999);
-        let p_free = clamp(e[0][0] / (e[0][0] + e[0][1]).max(1e-12));
-        let p_occ = clamp(e[1][1] / (e[1][0] + e[1][1]).max(1e-12));
-        let moved = (p_free - p.p_free as f64)
-            .abs()
-            .max((p_occ - p.p_occ as f64).abs());
-        p.p_free = p_free as f32;
-        p.p_occ = p_occ as f32;
-        if moved < 1e-4 {
-            break;
-        }
-        for c in cells.iter_mut() {
-            c.flags &= !hmm_flag::CONVERGED;
-            c.iters = 0;
-        }
-        progress.reset();
     }
     progress.finish_and_clear();
     let est: Vec<&HmmCell> = cells
@@ -256,8 +233,6 @@ pub fn run_em(
         observations: seqs.observed.iter().map(|&n| n as u64).sum(),
         cell_steps: seqs.geometry.len() as u64 * seqs.n_steps as u64,
         em_s: clock.elapsed().as_secs_f64(),
-        emission: [p.p_free as f64, p.p_occ as f64],
-        emission_rounds: rounds,
     };
     Ok((cells, rep))
 }
@@ -273,18 +248,53 @@ pub fn expected_duration(a: f64, b: f64) -> f64 {
     (b / s) / a + (a / s) / b
 }
 
-/// The class of a cell (F.7): dynamic when `E(d) < D_th`; a static cell is occupied when `occ ≥
-/// 0.5`, `occ` its state probability: for an observed cell `γ₀(1) = P(s₀ = occupied | O)` (a
-/// static cell keeps its first state), for a never-observed one the stationary `G = a/(a + b)`.
+/// `p_dynamic` of an observed cell: the posterior probability of the 2-state chain against the
+/// static model, by BIC: `p = σ(ln BF + logit prior)` ([`log_bayes_factor`]).
+pub fn p_dynamic(log_bf: f64, prior: f64) -> f64 {
+    let z = log_bf + (prior / (1.0 - prior)).ln();
+    1.0 / (1.0 + (-z).exp())
+}
+
+/// `ln BF` of the chain against the static model ([`p_dynamic`]): `chain_ll` is the chain's
+/// log-likelihood at its fitted parameters, `static_ll` the static model's (one hit rate for all
+/// steps, the cell's best: [`Sequences::static_ll`], same normalisation), `n_obs` the observed
+/// steps: `ln BF = chain_ll − static_ll − ½·2·ln n_obs` — the chain has two parameters more
+/// (`p01`, `p10`; its initial state against the static model's hit rate).
+pub fn log_bayes_factor(chain_ll: f64, static_ll: f64, n_obs: u32) -> f64 {
+    chain_ll - static_ll - (n_obs.max(1) as f64).ln()
+}
+
+/// The prior share of dynamic cells that best explains the cells' Bayes factors (empirical Bayes:
+/// EM on the two-model mixture, `π ← mean_i p_dynamic(ln BF_i, π)`, from ½), clamped to
+/// `[1e-4, ½]`. Why fitted: most cells of a real map are static, and with prior odds 1 every
+/// sparsely observed cell whose few steps disagree (an edge seen twice) came out dynamic.
+pub fn fit_prior_dynamic(log_bfs: &[f64]) -> f64 {
+    if log_bfs.is_empty() {
+        return 0.5;
+    }
+    let mut pi = 0.5f64;
+    for _ in 0..200 {
+        let new = log_bfs.iter().map(|&l| p_dynamic(l, pi)).sum::<f64>() / log_bfs.len() as f64;
+        let new = new.clamp(1e-4, 0.5);
+        let done = (new - pi).abs() < 1e-7;
+        pi = new;
+        if done {
+            break;
+        }
+    }
+    pi
+}
+
+/// The class of a cell: dynamic when `p_dyn > threshold`; a static cell is occupied when `occ ≥
+/// 0.5`, `occ` its state probability: for an observed cell the static model's posterior
+/// `P(occupied | O)`, for a never-observed one the stationary `G = a/(a + b)`.
 ///
 /// Why not `G` everywhere, as F.7 writes: for a static cell `G` is the ratio of two vanishing rates,
-/// one of which has no data (a wall is never seen free, so nothing identifies its `p01`). Alone, EM
-/// leaves that parameter where it drifted (hmm: `p01 → 1` on walls, so `G ≈ 1`, the same answer);
-/// under a spatial prior it is set by the neighbours — free space, very low — and `G` flipped
-/// every wall of the simulated scene to "static free" (hmm-mrf, measured). `γ₀` comes from the
-/// observations alone.
-pub fn classify(a: f64, b: f64, occ: f64, d_th: f64) -> u8 {
-    if expected_duration(a, b) < d_th {
+/// one of which has no data (a wall is never seen free, so nothing identifies its `p01`); under a
+/// spatial prior it is set by the neighbours — free space, very low — and `G` flipped every wall of
+/// the simulated scene to "static free" (hmm-mrf, measured). The observations alone decide.
+pub fn classify(p_dyn: f64, occ: f64, threshold: f64) -> u8 {
+    if p_dyn > threshold {
         class::DYNAMIC
     } else if occ >= 0.5 {
         class::STATIC_OCCUPIED
@@ -297,7 +307,13 @@ pub fn classify(a: f64, b: f64, occ: f64, d_th: f64) -> u8 {
 /// `observations`. Without `predicted`, parameters are NaN and the class "unobserved" where a cell
 /// was never observed; with it (the spatial priors predict every cell) every cell has values and a
 /// `predicted` layer marks (1) the cells that were never observed.
-pub fn layers(seqs: &Sequences, cells: &[HmmCell], cfg: &HmmConfig, predicted: bool) -> LayerSet {
+/// Also returns the prior probability of a dynamic cell used (fitted unless given).
+pub fn layers(
+    seqs: &Sequences,
+    cells: &[HmmCell],
+    cfg: &HmmConfig,
+    predicted: bool,
+) -> (LayerSet, f64) {
     let d_th = cfg.duration_threshold(seqs.n_steps);
     let est = |c: &HmmCell| predicted || c.flags & hmm_flag::UNOBSERVED == 0;
     let map = |f: &dyn Fn(f64, f64) -> f64| -> Vec<f32> {
@@ -317,25 +333,70 @@ pub fn layers(seqs: &Sequences, cells: &[HmmCell], cfg: &HmmConfig, predicted: b
     set.push("p10", map(&|_, b| b));
     set.push("occupancy", map(&occupancy));
     set.push("expected_duration", map(&expected_duration));
+    let stat = seqs.static_logliks();
+    let seen = |c: &HmmCell| c.flags & hmm_flag::UNOBSERVED == 0 && c.n_obs > 0;
+    let log_bf: Vec<f64> = cells
+        .iter()
+        .zip(&stat)
+        .enumerate()
+        .map(|(i, (c, st))| {
+            if seen(c) {
+                log_bayes_factor(c.loglik as f64, seqs.static_loglik(i, *st), c.n_obs)
+            } else {
+                f64::NAN
+            }
+        })
+        .collect();
+    let prior = cfg.prior_dynamic.unwrap_or_else(|| {
+        let v: Vec<f64> = log_bf.iter().copied().filter(|x| x.is_finite()).collect();
+        fit_prior_dynamic(&v)
+    });
+    let pd: Vec<f32> = cells
+        .iter()
+        .zip(&log_bf)
+        .map(|(c, &l)| {
+            if seen(c) {
+                p_dynamic(l, prior) as f32
+            } else {
+                // No data to select a model by: no p_dynamic (the class below falls back on
+                // F.7's duration rule with the predicted rates).
+                f32::NAN
+            }
+        })
+        .collect();
     set.push(
         "class",
         cells
             .iter()
-            .map(|c| {
+            .zip(&stat)
+            .zip(&pd)
+            .map(|((c, st), &p)| {
                 if est(c) {
-                    let (a, b) = (c.a as f64, c.b as f64);
                     let occ = if c.flags & hmm_flag::UNOBSERVED == 0 {
-                        c.rho1 as f64
+                        // The static model's P(occupied | O), equal state priors.
+                        1.0 / (1.0 + (st[0] - st[1]).exp())
                     } else {
-                        occupancy(a, b)
+                        occupancy(c.a as f64, c.b as f64)
                     };
-                    classify(a, b, occ, d_th) as f32
+                    if p.is_nan() {
+                        // A cell the spatial prior predicted: F.7's rule on its predicted rates.
+                        let dynamic = expected_duration(c.a as f64, c.b as f64) < d_th;
+                        classify(if dynamic { 1.0 } else { 0.0 }, occ, 0.5) as f32
+                    } else {
+                        classify(p as f64, occ, cfg.p_dynamic_threshold) as f32
+                    }
                 } else {
                     class::UNOBSERVED as f32
                 }
             })
             .collect(),
     );
+    set.push("p_dynamic", pd);
+    // How often the sensor saw each state: steps whose evidence favours occupied / free (what
+    // makes a cell's dynamics identifiable: both, in at least two steps each).
+    let (occ_steps, free_steps) = seqs.evidence_steps();
+    set.push("steps_occupied", occ_steps);
+    set.push("steps_free", free_steps);
     set.push(
         "observations",
         seqs.observed.iter().map(|&n| n as f32).collect(),
@@ -349,5 +410,5 @@ pub fn layers(seqs: &Sequences, cells: &[HmmCell], cfg: &HmmConfig, predicted: b
                 .collect(),
         );
     }
-    set
+    (set, prior)
 }

@@ -222,9 +222,8 @@ pub fn run_hmm_grf(
     let clock = Instant::now();
     let (mut cells, em) = hmm::run_em(seqs, hmm_cfg, backend, progress)?;
     let em_s = clock.elapsed().as_secs_f64();
-    // Expected transition counts at the final parameters, with the emission matrix EM used last.
+    // Expected transition counts at EM's final parameters.
     let t = Instant::now();
-    let (pf, po) = (em.emission[0], em.emission[1]);
     let counts: Vec<Option<[f64; 2]>> = cells
         .par_iter()
         .enumerate()
@@ -232,15 +231,9 @@ pub fn run_hmm_grf(
             if c.flags & hmm_flag::UNOBSERVED != 0 {
                 return None;
             }
-            let st = stats_gaps(
-                c.a as f64,
-                c.b as f64,
-                c.rho1 as f64,
-                seqs.n_steps,
-                |t| code_at(&seqs.codes, seqs.words_per_step, i as u32, t),
-                pf,
-                po,
-            );
+            let st = stats_gaps(c.a as f64, c.b as f64, c.rho1 as f64, seqs.n_steps, |t| {
+                code_at(&seqs.codes, seqs.words_per_step, i as u32, t)
+            });
             Some([st.n[0][0] + st.n[0][1], st.n[1][0] + st.n[1][1]])
         })
         .collect();
@@ -306,6 +299,16 @@ pub fn run_hmm_grf(
             c.rho1 = (a / (a + b)) as f32;
         }
     }
+    // The chain's log-likelihood at the parameters the GRF set: model selection (`p_dynamic`)
+    // compares the chain the map reports, not EM's.
+    cells.par_iter_mut().enumerate().for_each(|(i, c)| {
+        if c.flags & hmm_flag::UNOBSERVED == 0 {
+            let st = stats_gaps(c.a as f64, c.b as f64, c.rho1 as f64, seqs.n_steps, |t| {
+                code_at(&seqs.codes, seqs.words_per_step, i as u32, t)
+            });
+            c.loglik = st.loglik as f32;
+        }
+    });
     let rep = HmmGrfReport {
         u: rep_u,
         v: rep_v,

@@ -1,7 +1,9 @@
-//! Dynamic-environment methods (ALGORITHMS.md §F–§H): per-cell observation sequences
-//! ([`sequence`]) and the per-cell HMM ([`hmm`]); `fieldmap map dynamic` runs them and writes the
+//! Dynamic-environment methods (ALGORITHMS.md §F–§H): per-cell evidence sequences ([`sequence`],
+//! from the per-step counts of `evidence::steps` under the count emission of [`emission`]) and the
+//! per-cell HMM ([`hmm`]); `fieldmap map dynamic` runs them and writes the
 //! layers of DESIGN.md with previews and a report.
 
+pub mod emission;
 pub mod experiment;
 pub mod hmm;
 pub mod hmm_grf;
@@ -51,6 +53,8 @@ pub struct DynamicConfig {
     pub step: Step,
     /// HMM parameters.
     pub hmm: HmmConfig,
+    /// The count emission: fitted to the log, or given.
+    pub emission: emission::EmissionChoice,
     /// Codes held in memory at once (`None`: [`CODES_BUDGET_BYTES`]); past it, bands of rows.
     pub codes_budget_bytes: Option<u64>,
     /// The MRF prior of `hmm-mrf`.
@@ -68,8 +72,12 @@ pub struct DynamicRun {
     pub layers: LayerSet,
     /// EM's report.
     pub em: EmReport,
-    /// Seconds building the sequences.
+    /// Seconds counting and coding the sequences (the emission's fit included).
     pub sequences_s: f64,
+    /// The emission used and how it was chosen.
+    pub emission: emission::EmissionReport,
+    /// The prior probability of a dynamic cell, per band.
+    pub prior_dynamic: Vec<f64>,
     /// Bands of rows the cells were processed in (1: all at once).
     pub bands: usize,
     /// `hmm-mrf`: MAP-EM's report per band.
@@ -88,11 +96,13 @@ pub fn run_dynamic(
     let t = Instant::now();
     let (survey, _) = crate::mapping::survey_for(&cfg.base)?;
     let geometry = crate::mapping::geometry_for(&cfg.base, &survey)?;
-    // Codes take 2 bits per cell-step; past the budget, cells are processed in bands of rows, each
-    // with its own pass over the log (the layers, 24 B per cell, are kept whole).
-    let steps = sequence::count_steps(&cfg.base, cfg.step)?;
-    let budget_cells = (cfg.codes_budget_bytes.unwrap_or(CODES_BUDGET_BYTES) * 4 / steps.max(1))
-        .max(geometry.width as u64);
+    // Counts take 2 B per cell-step and codes 1 B while both are held; past the budget, cells are
+    // processed in bands of rows, each with its own pass over the log (the layers, ~28 B per cell,
+    // are kept whole).
+    let steps = crate::evidence::steps::count_steps(&cfg.base.input, &cfg.base.read, cfg.step)?;
+    let budget_cells = (cfg.codes_budget_bytes.unwrap_or(CODES_BUDGET_BYTES)
+        / (BYTES_PER_CELL_STEP * steps.max(1)))
+    .max(geometry.width as u64);
     let bands = crate::grid::row_bands(&geometry, budget_cells);
     let coupled = match cfg.method {
         DynamicMethod::Hmm => None,
@@ -113,15 +123,48 @@ pub fn run_dynamic(
     let mut mrf_reports = Vec::new();
     let mut grf_reports = Vec::new();
     let mut last = None;
+    let mut chosen: Option<emission::EmissionReport> = None;
+    let mut priors = Vec::new();
     for band in &bands {
         let t = Instant::now();
-        let seqs = sequence::build_sequences_window(
-            &cfg.base, cfg.step, backend, progress, &survey, geometry, *band,
+        let counts = crate::evidence::steps::step_counts(
+            &cfg.base.input,
+            &cfg.base.read,
+            &cfg.base.sensor,
+            cfg.base.max_tile_cells,
+            cfg.step,
+            backend,
+            progress,
+            &survey,
+            geometry,
+            *band,
         )?;
+        // The emission is fitted on the first band's counts and kept for the others (one emission
+        // per map).
+        let em_choice = match &chosen {
+            Some(r) => r.clone(),
+            None => emission::choose(cfg.emission, &counts)?,
+        };
+        let seqs = Sequences::from_counts(&counts, &em_choice.emission);
+        drop(counts);
+        chosen.get_or_insert(em_choice);
         sequences_s += t.elapsed().as_secs_f64();
         progress.reset();
-        let fit = fit(&seqs, cfg, backend, &[], progress)?;
+        // Later bands keep the first band's prior share of dynamic cells, as they keep its
+        // emission.
+        let band_cfg = match priors.first() {
+            Some(&p) if cfg.hmm.prior_dynamic.is_none() => DynamicConfig {
+                hmm: HmmConfig {
+                    prior_dynamic: Some(p),
+                    ..cfg.hmm
+                },
+                ..cfg.clone()
+            },
+            _ => cfg.clone(),
+        };
+        let fit = fit(&seqs, &band_cfg, backend, &[], progress)?;
         let (part, e) = (fit.layers, fit.em);
+        priors.push(fit.prior_dynamic);
         mrf_reports.extend(fit.mrf);
         grf_reports.extend(fit.grf);
         let whole = layers.get_or_insert_with(|| {
@@ -143,6 +186,8 @@ pub fn run_dynamic(
         layers: layers.expect("at least one band"),
         em,
         sequences_s,
+        emission: chosen.expect("at least one band"),
+        prior_dynamic: priors,
         bands: bands.len(),
         mrf: mrf_reports,
         grf: grf_reports,
@@ -154,6 +199,8 @@ pub struct Fit {
     /// The method's layers (p01, p10, occupancy, expected_duration, class, observations, and
     /// `predicted` / the variances where the method has them).
     pub layers: LayerSet,
+    /// The prior probability of a dynamic cell the model selection used (fitted unless given).
+    pub prior_dynamic: f64,
     /// EM's report (for `hmm-mrf` and `hmm-grf`: filled from theirs, time = the whole method's).
     pub em: EmReport,
     /// `hmm-mrf`: MAP-EM's report.
@@ -174,8 +221,10 @@ pub fn fit(
     Ok(match cfg.method {
         DynamicMethod::Hmm => {
             let (cells, em) = hmm::run_em(seqs, &cfg.hmm, backend, progress)?;
+            let (layers, prior_dynamic) = hmm::layers(seqs, &cells, &cfg.hmm, false);
             Fit {
-                layers: hmm::layers(seqs, &cells, &cfg.hmm, false),
+                layers,
+                prior_dynamic,
                 em,
                 mrf: None,
                 grf: None,
@@ -192,12 +241,12 @@ pub fn fit(
                 observations: seqs.observed.iter().map(|&n| n as u64).sum(),
                 cell_steps: seqs.geometry.len() as u64 * seqs.n_steps as u64,
                 em_s: r.seconds,
-                emission: [cfg.hmm.p_free, cfg.hmm.p_occ],
-                emission_rounds: 1,
                 ..EmReport::default()
             };
+            let (layers, prior_dynamic) = hmm::layers(seqs, &cells, &cfg.hmm, true);
             Fit {
-                layers: hmm::layers(seqs, &cells, &cfg.hmm, true),
+                layers,
+                prior_dynamic,
                 em,
                 mrf: Some(r),
                 grf: None,
@@ -206,7 +255,7 @@ pub fn fit(
         DynamicMethod::HmmGrf => {
             let (cells, var, r) =
                 hmm_grf::run_hmm_grf(seqs, &cfg.hmm, &cfg.grf, backend, progress)?;
-            let mut layers = hmm::layers(seqs, &cells, &cfg.hmm, true);
+            let (mut layers, prior_dynamic) = hmm::layers(seqs, &cells, &cfg.hmm, true);
             layers.push(hmm_grf::U_VAR, var.u);
             layers.push(hmm_grf::V_VAR, var.v);
             // EM covers step 1; its time here is the whole method's.
@@ -216,6 +265,7 @@ pub fn fit(
             };
             Fit {
                 layers,
+                prior_dynamic,
                 em,
                 mrf: None,
                 grf: Some(r),
@@ -224,8 +274,11 @@ pub fn fit(
     })
 }
 
-/// Codes held in memory at once by default (2 bits per cell-step): 2 GiB.
+/// Counts and codes held in memory at once by default: 2 GiB.
 pub const CODES_BUDGET_BYTES: u64 = 2 << 30;
+
+/// Bytes per cell-step while a band's counts (2 B) are coded (1 B).
+pub const BYTES_PER_CELL_STEP: u64 = 3;
 
 /// Class colours of `class.png`, indexed by code: unobserved blue-grey (as in every preview), static
 /// free white, static occupied black, dynamic orange.
@@ -236,7 +289,7 @@ pub const CLASS_RGB: [[u8; 3]; 4] = [
     [230, 120, 20],
 ];
 
-/// Write `map.exr` (every layer), the previews (`p01.png`, `p10.png`, `occupancy.png`,
+/// Write `map.exr` (every layer), the previews (`p01.png`, `p10.png`, `occupancy.png`, `p_dynamic.png`,
 /// `expected_duration.png` on a log scale, `observations.png`, `class.png` with a legend, and for
 /// `hmm-grf` `logit_p01_var.png`, `logit_p10_var.png`) and `report.json` into `dir`, each atomically.
 pub fn write_dynamic_outputs(
@@ -260,7 +313,7 @@ pub fn write_dynamic_outputs(
         max: 1.0,
         log: false,
     };
-    for name in ["p01", "p10", "occupancy"] {
+    for name in ["p01", "p10", "occupancy", "p_dynamic"] {
         output::png::write_layer_png(&dir.join(format!("{name}.png")), &g, layer(name)?, unit)?;
     }
     // Durations span from 1 step to "forever" (static cells): log scale clipped at 10·ζ (F.5).
@@ -348,6 +401,8 @@ pub fn write_dynamic_outputs(
         "duration_threshold_steps": cfg.hmm.duration_threshold(run.sequences.n_steps),
         "classes": hmm::class::NAMES.iter().zip(counts).map(|(n, c)| (n.to_string(), c)).collect::<std::collections::BTreeMap<_, _>>(),
         "em": run.em,
+        "emission": run.emission,
+        "prior_dynamic": run.prior_dynamic,
         "hmm_mrf": run.mrf,
         "hmm_grf": run.grf,
         "backend": { "used": backend.name(), "device": backend.device_name() },
