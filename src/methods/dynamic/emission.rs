@@ -471,7 +471,13 @@ mod tests {
         let e = CountEmission::default();
         let l = |m: f64| e.llr(0.0, m);
         assert!(l(10.0) < 0.0 && l(200.0) < l(10.0));
-        assert!(l(200.0) - l(100.0) > -1.0, "{} {}", l(100.0), l(200.0));
+        // For m → ∞, ln p(0, m | q, κ) ≈ −qκ ln m + const: doubling m moves ℓ by
+        // −(q_occ − q_free)·κ·ln 2 ≈ −3.05 nat, whatever m.
+        let slope = -(e.q_occ - e.q_free) * e.kappa.unwrap() * 2f64.ln();
+        // (measured: −2.946 at m = 100, the O(1/m) terms fading as m grows).
+        let err = |m: f64| (l(2.0 * m) - l(m) - slope).abs();
+        assert!(err(100.0) < 0.15, "{} vs {slope}", l(200.0) - l(100.0));
+        assert!(err(1000.0) < err(100.0) / 5.0);
         let b = CountEmission { kappa: None, ..e };
         assert!(b.llr(0.0, 200.0) - b.llr(0.0, 100.0) < -50.0);
     }

@@ -106,7 +106,9 @@ impl HmmConfig {
             ));
         }
         if self.d_th.is_some_and(|d| !(d.is_finite() && d > 0.0)) {
-            return Err(Error::Param("--duration-threshold must be positive".into()));
+            return Err(Error::Param(
+                "the duration threshold must be positive".into(),
+            ));
         }
         Ok(())
     }
