@@ -508,3 +508,31 @@ fn hmm_grf_on_the_gpu_matches_the_cpu() {
     let n = c.len();
     assert!(far_a * 50 <= n && far_b * 50 <= n && far_v * 50 <= n);
 }
+
+/// The README's table "What `hmm` finds": five random layouts × slow and fast rates, two people
+/// walking, 60 laps each. Bars from the issue: dynamic precision ≥ 0.8 (one-cell tolerance at
+/// object faces, see `DetectionMetrics::border_cells`), recall on identifiable dynamic cells
+/// ≥ 0.9, accuracy on static cells ≥ 0.98.
+#[test]
+fn hmm_finds_what_moves_on_ten_random_scenes() {
+    use fieldmap::methods::dynamic::detection;
+    let dir = tempfile::tempdir().unwrap();
+    let rows = detection::detection_table(
+        Backend::Cpu,
+        dir.path(),
+        &indicatif::ProgressBar::hidden(),
+    )
+    .unwrap();
+    println!("{}", detection::detection_markdown(&rows));
+    assert_eq!(rows.len(), 10);
+    for r in &rows {
+        let d = &r.detection;
+        let what = format!("seed {} {:?}: {d:?}", r.seed, r.rates);
+        assert!(d.identifiable >= 10, "{what}: too few identifiable cells to judge");
+        assert!(d.precision.unwrap() >= 0.8, "precision, {what}");
+        assert!(d.recall_identifiable.unwrap() >= 0.9, "identifiable recall, {what}");
+        assert!(d.static_accuracy.unwrap() >= 0.98, "static accuracy, {what}");
+        assert!(d.transient_cells > 0, "{what}: the people were seen");
+        assert!(d.mae_p01_identifiable.unwrap() < 0.15 && d.mae_p10_identifiable.unwrap() < 0.15, "{what}");
+    }
+}

@@ -401,23 +401,42 @@ fn simulate_dynamic(a: SimDynamicArgs) -> Result<()> {
             seed: a.seed,
             beams: a.beams,
             laps: a.laps,
+            layout: a.layout,
             ..sim::SimConfig::default()
         },
+        rates: a.rates,
+        laps_per_step: a.laps_per_step,
+        people: a.people,
+        object_sides: a.object_sides,
     };
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let (scene, scans) = sim::simulate_dynamic(&cfg)?;
     sim::write_carmen_robotlaser(&a.out.join("sim.log"), &scans, cfg.sim.seed)?;
     sim::write_dynamic_truth(&a.out, &scene, &cfg)?;
     if !a.quiet {
+        let g = scene.base.geometry;
+        let (mx, my) = g.max_corner();
+        let eps = g.resolution * 1e-3;
+        let um = |v: f64| (v * 1e6).round() / 1e6;
         eprintln!(
-            "{} scans of {} beams, {} laps of {} scans ({} s: use --step {}scans) → {}",
+            "{} scans of {} beams, {} steps of {} scans ({:.1} s), {} objects, {} people → {}\n  \
+             map it on the truth's grid with\n  fieldmap map dynamic --input {} --step {}scans \
+             --resolution {} --bounds {},{},{},{} --max-range-free --out MAP",
             scans.len(),
             cfg.sim.beams,
-            cfg.sim.laps,
-            sim::scans_per_lap(&cfg),
-            sim::lap_seconds(&cfg),
-            sim::scans_per_lap(&cfg),
-            a.out.join("sim.log").display()
+            cfg.steps(),
+            sim::scans_per_step(&cfg),
+            sim::scans_per_step(&cfg) as f64 * sim::SCAN_PERIOD,
+            scene.objects.len(),
+            scene.walkers.len(),
+            a.out.join("sim.log").display(),
+            a.out.join("sim.log").display(),
+            sim::scans_per_step(&cfg),
+            g.resolution,
+            um(g.origin_x + eps),
+            um(g.origin_y + eps),
+            um(mx - eps),
+            um(my - eps)
         );
     }
     Ok(())
@@ -753,7 +772,27 @@ fn demo(a: DemoArgs) -> Result<()> {
     );
     demo_seeds(&a.out.join("seeds"), backend, a.full)?;
     demo_dynamic(&a.out.join("dynamic"), backend, a.quiet)?;
+    demo_detection(&a.out.join("detection"), backend, a.quiet)?;
     println!("demo total {:.2} s", t_all.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// Dynamic detection on five random layouts × slow and fast rates with people walking (the test
+/// `hmm_finds_what_moves_on_ten_random_scenes`): writes `detection/table.md`, each case's scene
+/// and map; prints the table.
+fn demo_detection(dir: &Path, backend: Backend, quiet: bool) -> Result<()> {
+    use crate::methods::dynamic::detection;
+    let pb = progress(quiet, "detection");
+    let rows = detection::detection_table(backend, dir, &pb)?;
+    pb.finish_and_clear();
+    let md = detection::detection_markdown(&rows);
+    output::atomic::write_atomic_bytes(&dir.join("table.md"), md.as_bytes())?;
+    println!(
+        "dynamic detection (hmm) on random layouts, {} laps, {} people walking; precision with a \
+         one-cell tolerance at object faces (strict: counted wrong):\n{md}",
+        detection::DETECTION_LAPS,
+        detection::DETECTION_PEOPLE
+    );
     Ok(())
 }
 

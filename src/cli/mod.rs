@@ -82,8 +82,9 @@ pub enum MapCommand {
 pub enum SimulateCommand {
     /// The static scene (ALGORITHMS.md J.1): CARMEN log + ground truth.
     Static(SimStaticArgs),
-    /// The dynamic scene: the static one plus a door, boxes and furniture that appear and disappear
-    /// by known 2-state Markov chains (one step per lap); CARMEN log + per-cell truth.
+    /// The dynamic scene: the thesis scene plus a door, boxes and furniture, or a random layout
+    /// with boxes, that appear and disappear by known 2-state Markov chains (a step is one or more
+    /// laps), and people walking; CARMEN log + per-cell truth.
     Dynamic(SimDynamicArgs),
     /// A line-following 3pi robot on a track (ALGORITHMS.md J.3): serial frames (run.fmlog),
     /// true poses, the track and the truth grid of its walls.
@@ -437,12 +438,42 @@ pub struct SimDynamicArgs {
     /// Beams per scan over the field of view.
     #[arg(long, default_value_t = 19)]
     pub beams: usize,
-    /// Laps of the trajectory = time steps of the objects' Markov chains.
+    /// Laps of the trajectory.
     #[arg(long, default_value_t = 100)]
     pub laps: usize,
+    /// Laps per time step of the objects' Markov chains (objects keep their state this long).
+    #[arg(long, default_value_t = 1)]
+    pub laps_per_step: usize,
+    /// The scene: the thesis scene with its four objects, or a layout drawn from the seed with
+    /// 6–10 boxes beside the path.
+    #[arg(long, value_enum, default_value_t = crate::sim::Layout::Thesis)]
+    pub layout: crate::sim::Layout,
+    /// The objects' rates per step: mixed (thesis: per object; random: 0.05–0.3 drawn), slow
+    /// (p01 = p10 = 0.05) or fast (0.3).
+    #[arg(long, value_enum, default_value_t = crate::sim::Rates::Mixed)]
+    pub rates: crate::sim::Rates,
+    /// Side range of a random layout's boxes in cells, `MIN,MAX` (1–8).
+    #[arg(long, default_value = "1,3", value_parser = parse_sides)]
+    pub object_sides: (u32, u32),
+    /// People walking tracks through the scene (transient: static free in the truth).
+    #[arg(long, default_value_t = 0)]
+    pub people: usize,
     /// No summary.
     #[arg(long, short)]
     pub quiet: bool,
+}
+
+/// `MIN,MAX` as two whole numbers.
+fn parse_sides(s: &str) -> std::result::Result<(u32, u32), String> {
+    let (a, b) = s
+        .split_once(',')
+        .ok_or_else(|| format!("expected MIN,MAX, got {s:?}"))?;
+    let n = |v: &str| {
+        v.trim()
+            .parse::<u32>()
+            .map_err(|e| format!("{v:?} in {s:?}: {e}"))
+    };
+    Ok((n(a)?, n(b)?))
 }
 
 /// `simulate robot` flags.

@@ -157,12 +157,27 @@ fn eval_dynamic_where(
 /// Detection scores of a dynamic map's `class` against the truth (issue: "find what moves").
 #[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct DetectionMetrics {
-    /// Observed cells inside the scene classed dynamic.
+    /// Observed cells inside the scene classed dynamic, border cells not counted.
     pub classed_dynamic: u64,
     /// Of those, dynamic in truth.
     pub true_positives: u64,
-    /// `true_positives / classed_dynamic`.
+    /// `true_positives / classed_dynamic`: a border cell classed dynamic is neither right nor
+    /// wrong (see `border_cells`).
     pub precision: Option<f64>,
+    /// `true_positives / (classed_dynamic + border_classed_dynamic)`: border cells counted wrong.
+    pub precision_strict: Option<f64>,
+    /// Observed static cells next to (8-neighbourhood) a dynamic cell. An object's face lies on a
+    /// cell boundary, and with range noise about half the beams that hit it end in the free cell in
+    /// front: that cell's evidence really does change with the object, so the truth, exact at the
+    /// cell, cannot say whether it is dynamic. These cells are left out of the precision and the
+    /// static accuracy (a one-cell tolerance) and counted here.
+    pub border_cells: u64,
+    /// Of those, classed dynamic.
+    pub border_classed_dynamic: u64,
+    /// Observed cells a walking person crossed (truth layer `transient`; static free in truth).
+    pub transient_cells: u64,
+    /// Share of them not classed dynamic (they are in `static_accuracy` as well).
+    pub transient_static_accuracy: Option<f64>,
     /// Truly dynamic cells inside the scene (observed or not).
     pub dynamic_cells: u64,
     /// Share of them classed dynamic.
@@ -174,7 +189,7 @@ pub struct DetectionMetrics {
     pub recall_identifiable: Option<f64>,
     /// F1 of precision and the identifiable recall.
     pub f1_identifiable: Option<f64>,
-    /// Observed truly static cells.
+    /// Observed truly static cells, border cells not counted.
     pub static_cells: u64,
     /// Share of them classed static (free or occupied): not flagged dynamic.
     pub static_accuracy: Option<f64>,
@@ -211,7 +226,27 @@ pub fn eval_detection(map: &LayerSet, truth: &LayerSet) -> Result<DetectionMetri
         get(truth, "inside", "truth")?,
     );
     let (t01, t10) = (get(truth, "p01", "truth")?, get(truth, "p10", "truth")?);
+    let transient = truth.get("transient");
+    let g = truth.geometry;
+    // Static cells with a dynamic cell among their 8 neighbours.
+    let border: Vec<bool> = (0..tcls.len())
+        .map(|i| {
+            let (c, k) = ((i % g.width as usize) as i64, (i / g.width as usize) as i64);
+            tcls[i] as u8 != class::DYNAMIC
+                && (-1..=1).any(|dk| {
+                    (-1..=1).any(|dc| {
+                        let (cc, kk) = (c + dc, k + dk);
+                        cc >= 0
+                            && kk >= 0
+                            && cc < g.width as i64
+                            && kk < g.height as i64
+                            && tcls[(kk * g.width as i64 + cc) as usize] as u8 == class::DYNAMIC
+                    })
+                })
+        })
+        .collect();
     let mut m = DetectionMetrics::default();
+    let mut transient_ok = 0u64;
     let (mut found_all, mut found_id, mut static_ok, mut static_exact) = (0u64, 0u64, 0u64, 0u64);
     let (mut e01, mut e10) = (0.0f64, 0.0f64);
     for i in 0..cls.len() {
@@ -233,9 +268,18 @@ pub fn eval_detection(map: &LayerSet, truth: &LayerSet) -> Result<DetectionMetri
         if obs[i] <= 0.0 {
             continue;
         }
+        if border[i] {
+            m.border_cells += 1;
+            m.border_classed_dynamic += dynamic as u64;
+            continue;
+        }
         if dynamic {
             m.classed_dynamic += 1;
             m.true_positives += (t == class::DYNAMIC) as u64;
+        }
+        if transient.is_some_and(|l| l[i] > 0.0) {
+            m.transient_cells += 1;
+            transient_ok += !dynamic as u64;
         }
         if t == class::STATIC_FREE || t == class::STATIC_OCCUPIED {
             m.static_cells += 1;
@@ -245,6 +289,11 @@ pub fn eval_detection(map: &LayerSet, truth: &LayerSet) -> Result<DetectionMetri
     }
     let ratio = |a: u64, b: u64| (b > 0).then(|| a as f64 / b as f64);
     m.precision = ratio(m.true_positives, m.classed_dynamic);
+    m.precision_strict = ratio(
+        m.true_positives,
+        m.classed_dynamic + m.border_classed_dynamic,
+    );
+    m.transient_static_accuracy = ratio(transient_ok, m.transient_cells);
     m.recall = ratio(found_all, m.dynamic_cells);
     m.recall_identifiable = ratio(found_id, m.identifiable);
     m.f1_identifiable = match (m.precision, m.recall_identifiable) {

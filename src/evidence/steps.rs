@@ -120,7 +120,10 @@ const BEAM_BATCH: usize = 1 << 16;
 
 /// Count the beams of `input` per step of `step` in the rows `window` of `geometry` (beams are
 /// traversed on the whole grid and counted in the window). `progress` advances per scan.
-#[allow(clippy::too_many_arguments)]
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the static count pass takes the same inputs; a struct would only be built to be unpacked here"
+)]
 pub fn step_counts(
     input: &std::path::Path,
     read: &ReadOptions,

@@ -10,12 +10,22 @@
 //!
 //! # Time step
 //!
-//! One step of the chains is **one lap** of the trajectory: [`scans_per_lap`] scans (384 at the
-//! default 0.1 m pose step), i.e. [`lap_seconds`] = 38.4 s at [`SCAN_PERIOD`] = 0.1 s. Objects keep
-//! their state during a lap, so every cell is seen in a consistent state within one step. Lap 0's
-//! states are drawn from each chain's stationary distribution, `P(occupied) = p01 / (p01 + p10)`,
-//! and one transition is applied at each lap boundary. The number of laps (steps) is
-//! `DynamicConfig::sim.laps` (default 100); there is no second lap count.
+//! One step of the chains is `laps_per_step` laps of the trajectory (default one lap:
+//! [`scans_per_lap`] = 384 scans at the default 0.1 m pose step on the thesis scene, i.e.
+//! [`lap_seconds`] = 38.4 s at [`SCAN_PERIOD`] = 0.1 s; [`scans_per_step`] is what to map with).
+//! Objects keep their state during a step, so every cell is seen in a consistent state within one
+//! step. Step 0's states are drawn from each chain's stationary distribution,
+//! `P(occupied) = p01 / (p01 + p10)`, and one transition is applied at each step boundary.
+//!
+//! # Variety
+//!
+//! `sim.layout` picks the thesis scene (the objects below) or a layout drawn from the seed
+//! ([`random_scene`]) with 6–10 boxes of 1–3 cells a side placed beside its path
+//! ([`random_objects`](super::movers::random_objects)); `rates` fixes every object's rates (slow
+//! 0.05, fast 0.3) or keeps them mixed; `people` walk straight tracks to and fro through free space
+//! at 1 m/s ([`Walker`]): they are in the scans but not in the map's truth, whose cells they cross
+//! stay static free (the `transient` truth layer marks them), because a person passing is not a
+//! change of the map.
 //!
 //! # The objects ([`dynamic_objects`])
 //!
@@ -47,9 +57,12 @@ use std::path::Path;
 
 use kernels_ref::rng::SplitMix64;
 
+use super::movers::{Rates, Walker, random_objects, random_walkers};
 use super::{
-    MAX_READINGS, SCAN_PERIOD, SimConfig, StaticScene, static_scene, static_trajectory, write_truth,
+    Layout, MAX_READINGS, SCAN_PERIOD, SimConfig, StaticScene, UNVISITED_ROOM, random_scene,
+    static_scene, static_trajectory, trajectory_along, write_truth,
 };
+use crate::scan::Pose2;
 use crate::error::{Error, Location, Result};
 use crate::grid::{GridGeometry, LayerSet};
 use crate::output::{read_exr, write_exr, write_json};
@@ -194,14 +207,39 @@ pub fn dynamic_objects() -> Vec<DynamicObject> {
 
 /// Parameters of the dynamic simulation.
 ///
-/// `sim` is the static simulator's configuration (sensor, beam model, pose step, seed);
-/// `sim.laps` is the number of laps, which is the number of Markov steps (at least 2, so that there
-/// is at least one transition). The default is [`SimConfig::default`] with 100 laps.
+/// `sim` is the static simulator's configuration (sensor, beam model, pose step, seed, layout);
+/// `sim.laps` is the number of laps. One Markov step of the objects is `laps_per_step` laps, so
+/// there are `laps / laps_per_step` steps (at least 2, so that there is at least one transition).
+/// The default is [`SimConfig::default`] (the thesis scene) with 100 laps, one lap a step, the
+/// hand-set rates and nobody walking.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct DynamicConfig {
-    /// Sensor, trajectory and beam model; `sim.laps` is the number of steps.
+    /// Sensor, trajectory, layout and beam model; `sim.laps` is the number of laps.
     pub sim: SimConfig,
+    /// The objects' rates.
+    #[serde(default)]
+    pub rates: Rates,
+    /// Laps per Markov step: objects keep their state this many laps.
+    #[serde(default = "one")]
+    pub laps_per_step: usize,
+    /// People walking tracks through the scene: transient obstacles, static free in the truth.
+    #[serde(default)]
+    pub people: usize,
+    /// Side range in cells of a random layout's boxes (the thesis scene's objects are fixed).
+    #[serde(default = "default_sides")]
+    pub object_sides: (u32, u32),
 }
+
+fn one() -> usize {
+    1
+}
+
+fn default_sides() -> (u32, u32) {
+    (1, 3)
+}
+
+/// Most people a simulation may have.
+pub const MAX_PEOPLE: usize = 32;
 
 impl Default for DynamicConfig {
     fn default() -> Self {
@@ -210,14 +248,23 @@ impl Default for DynamicConfig {
                 laps: 100,
                 ..SimConfig::default()
             },
+            rates: Rates::Mixed,
+            laps_per_step: 1,
+            people: 0,
+            object_sides: default_sides(),
         }
     }
 }
 
 impl DynamicConfig {
-    /// Number of laps (= Markov steps).
+    /// Number of laps.
     pub fn laps(&self) -> usize {
         self.sim.laps
+    }
+
+    /// Number of Markov steps, `laps / laps_per_step` (a last partial step counts).
+    pub fn steps(&self) -> usize {
+        self.sim.laps.div_ceil(self.laps_per_step.max(1))
     }
 
     /// Seed of the object-state stream: `sim.seed ^ STATE_SEED_XOR`.
@@ -228,26 +275,100 @@ impl DynamicConfig {
     /// Check every parameter; [`Error::Param`] names the first bad one.
     pub fn validate(&self) -> Result<()> {
         self.sim.validate()?;
-        if self.sim.laps < 2 {
+        if self.laps_per_step == 0 {
+            return Err(Error::Param("laps per step must be at least 1".into()));
+        }
+        if self.steps() < 2 {
             return Err(Error::Param(format!(
-                "a dynamic simulation needs at least 2 laps (one lap is one Markov step, and the \
-                 rates need a transition), got {}",
-                self.sim.laps
+                "a dynamic simulation needs at least 2 steps (the rates need a transition): {} \
+                 laps at {} laps a step make {}",
+                self.sim.laps,
+                self.laps_per_step,
+                self.steps()
+            )));
+        }
+        if self.people > MAX_PEOPLE {
+            return Err(Error::Param(format!(
+                "at most {MAX_PEOPLE} people, got {}",
+                self.people
+            )));
+        }
+        let (lo, hi) = self.object_sides;
+        if !(1..=8).contains(&lo) || !(lo..=8).contains(&hi) {
+            return Err(Error::Param(format!(
+                "object sides must satisfy 1 ≤ min ≤ max ≤ 8 cells, got {lo},{hi}"
             )));
         }
         Ok(())
     }
 }
 
-/// Scans per lap (= per Markov step) at `cfg`'s pose step: 384 at the default 0.1 m. 0 if the pose
-/// step is invalid (which [`simulate_dynamic`] reports as an error).
-pub fn scans_per_lap(cfg: &DynamicConfig) -> u64 {
-    // The trajectory itself is the one definition of a lap's pose count; one lap is cheap to build.
-    static_trajectory(cfg.sim.pose_step, 1, u64::MAX).map_or(0, |p| p.len() as u64)
+/// The scene of `cfg` before anything moves: the static truth, one lap of poses, the sensor range
+/// and the rooms never entered.
+struct Layout0 {
+    base: StaticScene,
+    lap: Vec<Pose2>,
+    z_max: f64,
+    unvisited: Vec<[f64; 4]>,
 }
 
-/// Duration of one lap (= one Markov step) in seconds: `scans_per_lap · SCAN_PERIOD`, 38.4 s at the
-/// defaults.
+fn layout_of(cfg: &DynamicConfig) -> Result<Layout0> {
+    let sim = &cfg.sim;
+    Ok(match sim.layout {
+        Layout::Thesis => Layout0 {
+            base: static_scene(),
+            lap: static_trajectory(sim.pose_step, 1, u64::MAX)?,
+            z_max: sim.z_max,
+            unvisited: vec![UNVISITED_ROOM],
+        },
+        Layout::Random => {
+            let l = random_scene(sim.seed)?;
+            Layout0 {
+                lap: trajectory_along(&l.waypoints, sim.pose_step, 1, u64::MAX)?,
+                base: l.scene,
+                z_max: l.z_max,
+                unvisited: l.unvisited_rooms,
+            }
+        }
+    })
+}
+
+/// The objects of `cfg`'s scene: [`dynamic_objects`] on the thesis scene (their rates replaced by
+/// a fixed [`Rates`] setting), [`random_objects`] on a random layout.
+fn objects_of(cfg: &DynamicConfig, l: &Layout0) -> Vec<DynamicObject> {
+    match cfg.sim.layout {
+        Layout::Thesis => {
+            let mut objs = dynamic_objects();
+            if let Some((p01, p10)) = cfg.rates.fixed() {
+                for o in &mut objs {
+                    (o.p01, o.p10) = (p01, p10);
+                }
+            }
+            objs
+        }
+        Layout::Random => random_objects(
+            &l.base,
+            &l.lap,
+            &l.unvisited,
+            cfg.object_sides,
+            cfg.rates,
+            cfg.sim.seed,
+        ),
+    }
+}
+
+/// Scans per lap at `cfg`'s pose step and layout: 384 for the thesis scene at the default 0.1 m.
+/// 0 if the configuration is invalid (which [`simulate_dynamic`] reports as an error).
+pub fn scans_per_lap(cfg: &DynamicConfig) -> u64 {
+    layout_of(cfg).map_or(0, |l| l.lap.len() as u64)
+}
+
+/// Scans per Markov step: `scans_per_lap · laps_per_step` (the `--step Nscans` to map with).
+pub fn scans_per_step(cfg: &DynamicConfig) -> u64 {
+    scans_per_lap(cfg) * cfg.laps_per_step as u64
+}
+
+/// Duration of one lap in seconds: `scans_per_lap · SCAN_PERIOD`, 38.4 s for the thesis scene.
 pub fn lap_seconds(cfg: &DynamicConfig) -> f64 {
     scans_per_lap(cfg) as f64 * SCAN_PERIOD
 }
@@ -259,15 +380,20 @@ pub struct DynamicScene {
     pub base: StaticScene,
     /// The dynamic objects.
     pub objects: Vec<DynamicObject>,
-    /// `states[lap][object]`: is the object present in that lap?
+    /// `states[step][object]`: is the object present in that step?
     pub states: Vec<Vec<bool>>,
+    /// The people walking through the scene.
+    pub walkers: Vec<Walker>,
+    /// Cells a person covered in at least one scan ([`simulate_dynamic`] fills it; all `false`
+    /// without people). Static free in the truth: a person passing is not a change of the map.
+    pub transient: Vec<bool>,
 }
 
 impl DynamicScene {
-    /// The true occupancy in `lap`: the static occupancy OR-ed with the objects present then.
-    /// `None` past the last lap.
-    pub fn occupancy(&self, lap: usize) -> Option<Vec<bool>> {
-        let states = self.states.get(lap)?;
+    /// The true occupancy of the map in `step`: the static occupancy OR-ed with the objects present
+    /// then (people not included). `None` past the last step.
+    pub fn occupancy(&self, step: usize) -> Option<Vec<bool>> {
+        let states = self.states.get(step)?;
         let g = &self.base.geometry;
         let mut occ = self.base.occupied.clone();
         for (o, _) in self.objects.iter().zip(states).filter(|(_, s)| **s) {
@@ -280,7 +406,7 @@ impl DynamicScene {
         Some(occ)
     }
 
-    /// The state history of object `j` over the laps.
+    /// The state history of object `j` over the steps.
     pub fn history(&self, j: usize) -> Vec<bool> {
         self.states
             .iter()
@@ -322,46 +448,79 @@ pub fn simulate_object_states(
     Ok(states)
 }
 
-/// Simulate the dynamic scene: the object histories and one scan per trajectory pose, each lap
-/// ray-cast against that lap's occupancy ([`DynamicScene::occupancy`]).
+/// Simulate the dynamic scene: the object histories and one scan per trajectory pose, each ray-cast
+/// against its step's occupancy ([`DynamicScene::occupancy`]) plus the people where they are at
+/// the scan's time.
 ///
 /// Scans are laid out as in [`simulate_static`](super::simulate_static) — timestamps
-/// `j · SCAN_PERIOD`, `source_line` `j + 1`, the same beam model and rounding — so lap `t` is scans
-/// `t · scans_per_lap .. (t + 1) · scans_per_lap`. The beam noise uses the stream seeded with
-/// `sim.seed` and the object states the one seeded with [`DynamicConfig::state_seed`]: the same
-/// configuration gives bit-identical scans and histories.
+/// `j · SCAN_PERIOD`, `source_line` `j + 1`, the same beam model and rounding — so step `t` is
+/// scans `t · scans_per_step .. (t + 1) · scans_per_step`. On a random layout the scene, its sensor
+/// range and its objects come from the seed. Independent streams, each derived from `sim.seed`:
+/// beam noise, object states ([`DynamicConfig::state_seed`]), object placement and people's tracks;
+/// the same configuration gives bit-identical scans and histories.
 ///
 /// Errors: [`Error::Param`] for a configuration [`DynamicConfig::validate`] rejects, or one that
 /// would produce more than [`MAX_READINGS`] readings.
 pub fn simulate_dynamic(cfg: &DynamicConfig) -> Result<(DynamicScene, Vec<Scan>)> {
     cfg.validate()?;
-    let sim = &cfg.sim;
-    let base = static_scene();
+    let layout = layout_of(cfg)?;
+    let sim = SimConfig {
+        z_max: layout.z_max,
+        ..cfg.sim.clone()
+    };
+    let per_lap = layout.lap.len();
     let max_poses = MAX_READINGS / sim.beams as u64;
-    // Checks the total against MAX_READINGS; one lap's poses are then repeated lap by lap.
-    let poses = static_trajectory(sim.pose_step, sim.laps, max_poses)?;
-    let per_lap = poses.len() / sim.laps;
-    let objects = dynamic_objects();
-    let states = simulate_object_states(&objects, sim.laps, cfg.state_seed())?;
-    let scene = DynamicScene {
-        base,
+    if (per_lap as u64).saturating_mul(sim.laps as u64) > max_poses {
+        return Err(Error::Param(format!(
+            "{} laps of {per_lap} poses make more than {max_poses} scans of {} beams; use fewer laps \
+             or a longer pose step",
+            sim.laps, sim.beams
+        )));
+    }
+    let objects = objects_of(cfg, &layout);
+    let walkers = random_walkers(
+        &layout.base,
+        &objects,
+        &layout.unvisited,
+        cfg.people,
+        sim.seed,
+    );
+    let states = simulate_object_states(&objects, cfg.steps(), cfg.state_seed())?;
+    let n = layout.base.geometry.len();
+    let mut scene = DynamicScene {
+        base: layout.base,
         objects,
         states,
+        walkers,
+        transient: vec![false; n],
     };
+    let g = scene.base.geometry;
+    let per_step = per_lap * cfg.laps_per_step;
     let mut rng = SplitMix64::new(sim.seed);
-    let mut scans = Vec::with_capacity(poses.len());
-    let mut occupied = Vec::new();
-    for (j, pose) in poses.into_iter().enumerate() {
-        if j % per_lap == 0 {
-            occupied = scene.occupancy(j / per_lap).ok_or_else(|| {
-                Error::Param(format!(
-                    "internal: no object states for lap {}",
-                    j / per_lap
-                ))
+    let mut scans = Vec::with_capacity(per_lap * sim.laps);
+    let (mut step_occ, mut occ) = (Vec::new(), Vec::new());
+    let mut marked: Vec<usize> = Vec::new();
+    for j in 0..per_lap * sim.laps {
+        if j % per_step == 0 {
+            step_occ = scene.occupancy(j / per_step).ok_or_else(|| {
+                Error::Param(format!("internal: no object states for step {}", j / per_step))
             })?;
+            occ.clone_from(&step_occ);
         }
-        let scan = super::scan_at(sim, &mut rng, j, pose, &scene.base.geometry, &occupied);
-        scans.push(scan);
+        let pose = layout.lap[j % per_lap];
+        let t = j as f64 * SCAN_PERIOD;
+        for w in &scene.walkers {
+            for (c, k) in w.cells(&scene.base, t, pose.x, pose.y) {
+                let i = g.index(c, k);
+                occ[i] = true;
+                scene.transient[i] = true;
+                marked.push(i);
+            }
+        }
+        scans.push(super::scan_at(&sim, &mut rng, j, pose, &g, &occ));
+        for i in marked.drain(..) {
+            occ[i] = step_occ[i];
+        }
     }
     Ok((scene, scans))
 }
@@ -456,6 +615,9 @@ pub struct DynamicTruth {
     pub class: Vec<u8>,
     /// Per-object truth, in the order of [`DynamicScene::objects`].
     pub objects: Vec<ObjectTruth>,
+    /// Cells a walking person covered at some time ([`DynamicScene::transient`]); their class is
+    /// `STATIC_FREE`.
+    pub transient: Vec<bool>,
 }
 
 /// The per-cell and per-object truth of `scene`. Object cells take precedence over the static
@@ -506,6 +668,11 @@ pub fn dynamic_truth(scene: &DynamicScene) -> DynamicTruth {
         p10,
         class,
         objects,
+        transient: if scene.transient.len() == n {
+            scene.transient.clone()
+        } else {
+            vec![false; n]
+        },
     }
 }
 
@@ -518,10 +685,16 @@ struct TruthJson<'a> {
     scans_per_step: u64,
     scan_period_seconds: f64,
     laps: usize,
+    laps_per_step: usize,
+    steps: usize,
+    layout: Layout,
+    rates: Rates,
     seed: u64,
     state_seed: u64,
     classes: ClassCodes,
     objects: &'a [ObjectTruth],
+    people: &'a [Walker],
+    transient_cells: usize,
 }
 
 #[derive(serde::Serialize)]
@@ -536,7 +709,8 @@ struct ClassCodes {
 ///
 /// * the static truth `truth.{pgm,yaml,exr}` of `scene.base` ([`write_truth`]: walls and static
 ///   boxes; objects are absent there);
-/// * `truth_dynamic.exr` with layers `p01`, `p10`, `class` (the [`class`] code as f32) and `inside`;
+/// * `truth_dynamic.exr` with layers `p01`, `p10`, `class` (the [`class`] code as f32), `inside`
+///   and `transient` (1 where a person walked);
 /// * `truth_dynamic.json`: the step (`step_seconds`, `scans_per_step`), laps, seeds, class codes and
 ///   per object its name, kind, cells, bounds, nominal and empirical rates and its state history as
 ///   a string of `0`/`1` per lap.
@@ -544,14 +718,14 @@ struct ClassCodes {
 /// Every file is written atomically. Errors: [`Error::Param`] if `scene`'s histories do not have
 /// `cfg.sim.laps` laps; [`Error::Io`] naming the file.
 pub fn write_dynamic_truth(dir: &Path, scene: &DynamicScene, cfg: &DynamicConfig) -> Result<()> {
-    if scene.states.len() != cfg.sim.laps
+    if scene.states.len() != cfg.steps()
         || scene.states.iter().any(|s| s.len() != scene.objects.len())
     {
         return Err(Error::Param(format!(
-            "the scene has {} laps of states for {} objects, the configuration {} laps",
+            "the scene has {} steps of states for {} objects, the configuration {} steps",
             scene.states.len(),
             scene.objects.len(),
-            cfg.sim.laps
+            cfg.steps()
         )));
     }
     write_truth(dir, &scene.base)?;
@@ -570,13 +744,21 @@ pub fn write_dynamic_truth(dir: &Path, scene: &DynamicScene, cfg: &DynamicConfig
             .map(|&v| if v { 1.0 } else { 0.0 })
             .collect(),
     );
+    set.push(
+        "transient",
+        truth.transient.iter().map(|&v| if v { 1.0 } else { 0.0 }).collect(),
+    );
     write_exr(&dir.join(format!("{DYNAMIC_STEM}.exr")), &set)?;
     let json = TruthJson {
-        step: "one lap of the trajectory",
-        step_seconds: lap_seconds(cfg),
-        scans_per_step: scans_per_lap(cfg),
+        step: "laps_per_step laps of the trajectory",
+        step_seconds: scans_per_step(cfg) as f64 * SCAN_PERIOD,
+        scans_per_step: scans_per_step(cfg),
         scan_period_seconds: SCAN_PERIOD,
         laps: cfg.sim.laps,
+        laps_per_step: cfg.laps_per_step,
+        steps: cfg.steps(),
+        layout: cfg.sim.layout,
+        rates: cfg.rates,
         seed: cfg.sim.seed,
         state_seed: cfg.state_seed(),
         classes: ClassCodes {
@@ -586,12 +768,14 @@ pub fn write_dynamic_truth(dir: &Path, scene: &DynamicScene, cfg: &DynamicConfig
             dynamic: class::DYNAMIC,
         },
         objects: &truth.objects,
+        people: &scene.walkers,
+        transient_cells: truth.transient.iter().filter(|&&t| t).count(),
     };
     write_json(&dir.join(format!("{DYNAMIC_STEM}.json")), &json)
 }
 
 /// Read `dir/truth_dynamic.exr` back: a layer set with (at least) layers `p01`, `p10`, `class` and
-/// `inside`.
+/// `inside` (`transient` in truths written since people walk; older ones have none).
 ///
 /// Errors: those of [`read_exr`], and [`Error::Parse`] naming the file if a layer is
 /// missing.
@@ -624,6 +808,7 @@ mod tests {
                 laps,
                 ..SimConfig::default()
             },
+            ..DynamicConfig::default()
         }
     }
 
@@ -858,6 +1043,7 @@ mod tests {
                 sigma_hit: 0.0,
                 ..SimConfig::default()
             },
+            ..DynamicConfig::default()
         };
         let (scene, scans) = simulate_dynamic(&cfg).unwrap();
         let per_lap = scans_per_lap(&cfg) as usize;
@@ -908,6 +1094,71 @@ mod tests {
             (miss - 1.5).abs() < 1e-9,
             "the hall's north wall at 1.5 m: {miss}"
         );
+    }
+
+    #[test]
+    fn random_layouts_with_people_and_long_steps() {
+        // Noise-free beams again: each scan must be the ray cast against its step's occupancy plus
+        // the people where they are then, and objects hold their state for both laps of a step.
+        let cfg = DynamicConfig {
+            sim: SimConfig {
+                seed: 3,
+                layout: Layout::Random,
+                beams: 9,
+                laps: 6,
+                w_hit: 1.0,
+                w_short: 0.0,
+                w_max: 0.0,
+                w_rand: 0.0,
+                sigma_hit: 0.0,
+                ..SimConfig::default()
+            },
+            rates: Rates::Fast,
+            laps_per_step: 2,
+            people: 2,
+            ..DynamicConfig::default()
+        };
+        let (scene, scans) = simulate_dynamic(&cfg).unwrap();
+        assert_eq!(cfg.steps(), 3);
+        assert_eq!(scene.states.len(), 3, "one state row per step");
+        assert!(scene.objects.len() >= 4, "{} objects", scene.objects.len());
+        assert!(scene.objects.iter().all(|o| (o.p01, o.p10) == (0.3, 0.3)));
+        assert_eq!(scene.walkers.len(), 2);
+        let layout = random_scene(3).unwrap();
+        assert_eq!(scene.base, layout.scene, "the seed's layout");
+        let per_step = scans_per_step(&cfg) as usize;
+        assert_eq!(per_step, 2 * scans_per_lap(&cfg) as usize);
+        assert_eq!(scans.len(), 3 * per_step);
+        let g = scene.base.geometry;
+        let z_max = layout.z_max;
+        let mut transient = vec![false; g.len()];
+        let mut blocked_by_people = 0;
+        for (j, s) in scans.iter().enumerate() {
+            let mut occ = scene.occupancy(j / per_step).unwrap();
+            let without = occ.clone();
+            let p = s.sensor_pose;
+            for w in &scene.walkers {
+                for (c, k) in w.cells(&scene.base, s.timestamp, p.x, p.y) {
+                    occ[g.index(c, k)] = true;
+                    transient[g.index(c, k)] = true;
+                }
+            }
+            for (i, &z) in s.ranges.iter().enumerate() {
+                let z_star = ray_cast(&g, &occ, p.x, p.y, s.beam_angle(i), z_max);
+                assert_eq!(z, millimetres(z_star, z_max as f32), "scan {}", s.source_line);
+                let z_map = ray_cast(&g, &without, p.x, p.y, s.beam_angle(i), z_max);
+                blocked_by_people += (z_star < z_map - 1e-9) as usize;
+            }
+        }
+        assert!(blocked_by_people > 0, "people are seen");
+        assert_eq!(transient, scene.transient, "the transient cells are those people covered");
+        let t = dynamic_truth(&scene);
+        for (i, &tr) in t.transient.iter().enumerate() {
+            if tr {
+                assert!(!scene.base.occupied[i]);
+                assert_ne!(t.class[i], class::STATIC_OCCUPIED);
+            }
+        }
     }
 
     #[test]
@@ -1028,6 +1279,35 @@ mod tests {
                         w_hit: 0.5,
                         ..small(3, 1).sim
                     },
+                    ..DynamicConfig::default()
+                },
+            ),
+            (
+                "zero laps per step",
+                DynamicConfig {
+                    laps_per_step: 0,
+                    ..small(4, 1)
+                },
+            ),
+            (
+                "one step of two laps",
+                DynamicConfig {
+                    laps_per_step: 2,
+                    ..small(2, 1)
+                },
+            ),
+            (
+                "too many people",
+                DynamicConfig {
+                    people: MAX_PEOPLE + 1,
+                    ..small(3, 1)
+                },
+            ),
+            (
+                "objects of no cells",
+                DynamicConfig {
+                    object_sides: (0, 2),
+                    ..small(3, 1)
                 },
             ),
         ] {

@@ -70,14 +70,19 @@
 mod dynamic;
 mod io;
 mod layout;
+mod movers;
 mod raycast;
 mod scene;
 
 pub use dynamic::{
     CellRange, DynamicConfig, DynamicObject, DynamicScene, DynamicTruth, EmpiricalRates,
-    ObjectTruth, STATE_SEED_XOR, class, dynamic_objects, dynamic_truth, lap_seconds,
-    read_dynamic_truth, scans_per_lap, simulate_dynamic, simulate_object_states,
+    MAX_PEOPLE, ObjectTruth, STATE_SEED_XOR, class, dynamic_objects, dynamic_truth, lap_seconds,
+    read_dynamic_truth, scans_per_lap, scans_per_step, simulate_dynamic, simulate_object_states,
     write_dynamic_truth,
+};
+pub use movers::{
+    OBJECT_SEED_XOR, Rates, WALKER_RADIUS, WALKER_SEED_XOR, WALKER_SPEED, Walker, random_objects,
+    random_walkers,
 };
 pub use io::{read_truth, write_carmen_robotlaser, write_truth};
 pub use layout::{LAYOUT_SEED_XOR, RandomScene, random_scene};
@@ -126,9 +131,9 @@ pub struct SimConfig {
     /// Seed of the random generator; the same seed gives the same scans (and, for
     /// [`Layout::Random`], the same scene).
     pub seed: u64,
-    /// The scene (default [`Layout::Thesis`]). Only [`simulate_static`] reads it: the dynamic
-    /// simulator always uses the thesis scene, whose objects it places by hand. Absent from older
-    /// serialised configurations, which meant the thesis scene.
+    /// The scene (default [`Layout::Thesis`]). The dynamic simulator places its objects by hand on
+    /// the thesis scene and draws them on a random layout. Absent from older serialised
+    /// configurations, which meant the thesis scene.
     #[serde(default)]
     pub layout: Layout,
     /// Beams per scan (default 19). With one beam it points straight ahead.

@@ -274,6 +274,37 @@ impl PairTables {
             .map(|l| idx.iter().map(|&d| l[d as usize]).sum::<f64>())
             .fold(f64::NEG_INFINITY, f64::max)
     }
+
+    /// The profile log-likelihood of one cell's steps under a 2-state chain with the cell's own
+    /// hit rate in each state, along the state path `states` (one per entry of `idx`, `true` =
+    /// occupied): each state's steps at their best level ([`Self::static_ll`] of that subset) plus
+    /// the path's transitions at their maximum-likelihood rates (consecutive observed steps
+    /// adjacent). With one state throughout it equals [`Self::static_ll`].
+    pub fn segmented_ll(&self, idx: &[u32], states: &[bool]) -> f64 {
+        let pick = |want: bool| -> Vec<u32> {
+            idx.iter()
+                .zip(states)
+                .filter(|(_, s)| **s == want)
+                .map(|(&d, _)| d)
+                .collect()
+        };
+        let part = |v: Vec<u32>| if v.is_empty() { 0.0 } else { self.static_ll(&v) };
+        // Transitions: from free `n[0]` times, switching `k[0]`; from occupied `n[1]`, `k[1]`.
+        let (mut n, mut k) = ([0u32; 2], [0u32; 2]);
+        for w in states.windows(2) {
+            let from = w[0] as usize;
+            n[from] += 1;
+            k[from] += (w[0] != w[1]) as u32;
+        }
+        let xlnx = |a: f64, b: f64| if a > 0.0 { a * (a / b).ln() } else { 0.0 };
+        let trans: f64 = (0..2)
+            .map(|j| {
+                let (n, k) = (n[j] as f64, k[j] as f64);
+                xlnx(k, n) + xlnx(n - k, n)
+            })
+            .sum();
+        part(pick(false)) + part(pick(true)) + trans
+    }
 }
 
 /// The observed steps of up to `max_cells` cells (evenly strided over the grid) as pair indices.

@@ -257,13 +257,13 @@ pub fn p_dynamic(log_bf: f64, prior: f64) -> f64 {
     1.0 / (1.0 + (-z).exp())
 }
 
-/// `ln BF` of the chain against the static model ([`p_dynamic`]): `chain_ll` is the chain's
-/// log-likelihood at its fitted parameters, `static_ll` the static model's (one hit rate for all
-/// steps, the cell's best: [`Sequences::static_ll`], same normalisation), `n_obs` the observed
-/// steps: `ln BF = chain_ll − static_ll − ½·2·ln n_obs` — the chain has two parameters more
-/// (`p01`, `p10`; its initial state against the static model's hit rate).
-pub fn log_bayes_factor(chain_ll: f64, static_ll: f64, n_obs: u32) -> f64 {
-    chain_ll - static_ll - (n_obs.max(1) as f64).ln()
+/// `ln BF` of the chain against the static model ([`p_dynamic`]), by BIC: `chain_ll` is the
+/// chain's log-likelihood at its fitted parameters ([`Sequences::chain_loglik`]), `static_ll` the
+/// static model's (one hit rate for all steps, the cell's best: [`Sequences::static_ll`], same
+/// normalisation), `extra` the parameters the chain has more, `n_obs` the observed steps:
+/// `ln BF = chain_ll − static_ll − (extra/2)·ln n_obs`.
+pub fn log_bayes_factor(chain_ll: f64, static_ll: f64, extra: u32, n_obs: u32) -> f64 {
+    chain_ll - static_ll - 0.5 * extra as f64 * (n_obs.max(1) as f64).ln()
 }
 
 /// The prior share of dynamic cells that best explains the cells' Bayes factors (empirical Bayes:
@@ -343,7 +343,8 @@ pub fn layers(
         .enumerate()
         .map(|(i, (c, st))| {
             if seen(c) {
-                log_bayes_factor(c.loglik as f64, seqs.static_loglik(i, *st), c.n_obs)
+                let (chain, extra) = seqs.chain_loglik(i, c.loglik as f64);
+                log_bayes_factor(chain, seqs.static_loglik(i, *st), extra, c.n_obs)
             } else {
                 f64::NAN
             }

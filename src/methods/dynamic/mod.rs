@@ -3,6 +3,7 @@
 //! per-cell HMM ([`hmm`]); `fieldmap map dynamic` runs them and writes the
 //! layers of DESIGN.md with previews and a report.
 
+pub mod detection;
 pub mod emission;
 pub mod experiment;
 pub mod hmm;

@@ -38,6 +38,11 @@ pub struct Sequences {
     /// step's `ln p(counts | level) − ln(p(counts | free) + p(counts | occupied))`). Empty for
     /// sequences made from codes alone: then the static model is the two states' (`static_ll2`).
     pub static_ll: Vec<f32>,
+    /// Per cell: the 2-state chain's profile log-likelihood with the cell's own hit rate in each
+    /// state ([`super::emission::PairTables::segmented_ll`] along the Viterbi path of
+    /// [`viterbi_path`]), same normalisation: what model selection compares with `static_ll`, so
+    /// that both models may fit the cell's own rates. Empty like `static_ll`.
+    pub chain_ll: Vec<f32>,
     /// Per step: scans in it.
     pub scans_per_step: Vec<u32>,
     /// Scans whose timestamp went backwards (counted into the current step).
@@ -57,6 +62,7 @@ impl Sequences {
             codes: vec![0; (n_steps * wps) as usize],
             observed: vec![0; geometry.len()],
             static_ll: Vec::new(),
+            chain_ll: Vec::new(),
             scans_per_step: vec![0; n_steps as usize],
             scans_out_of_order: 0,
             beams: 0,
@@ -112,17 +118,18 @@ impl Sequences {
             });
         let hist = super::emission::histogram(counts);
         let tables = super::emission::PairTables::new(&hist, w, emission.kappa);
-        let norm: Vec<f64> = tables
+        // Per distinct pair: the two states' normaliser and the log-likelihood ratio.
+        let (norm, llr): (Vec<f64>, Vec<f64>) = tables
             .pairs
             .iter()
             .map(|&p| {
                 let (h, m) = unpack(p);
                 let (h, m) = (h as f64 * w, m as f64 * w);
                 let (a, b) = (emission.ln_p_state(0, h, m), emission.ln_p_state(1, h, m));
-                a.max(b) + (-(a - b).abs()).exp().ln_1p()
+                (a.max(b) + (-(a - b).abs()).exp().ln_1p(), b - a)
             })
-            .collect();
-        let (observed, static_ll): (Vec<u32>, Vec<f32>) = (0..n)
+            .unzip();
+        let cells: Vec<(u32, f32, f32)> = (0..n)
             .into_par_iter()
             .map(|i| {
                 let idx: Vec<u32> = (0..counts.n_steps as usize)
@@ -134,14 +141,26 @@ impl Sequences {
                     })
                     .collect();
                 if idx.is_empty() {
-                    return (0, 0.0);
+                    return (0, 0.0, 0.0);
                 }
                 let z: f64 = idx.iter().map(|&d| norm[d as usize]).sum();
-                (idx.len() as u32, (tables.static_ll(&idx) - z) as f32)
+                let lr: Vec<f64> = idx.iter().map(|&d| llr[d as usize]).collect();
+                let path = viterbi_path(&lr, SEGMENT_SWITCH);
+                let occupied = path.iter().filter(|&&s| s).count();
+                let stat = tables.static_ll(&idx);
+                // A path that shows a state in fewer than MIN_STATE_STEPS steps is no evidence of
+                // a cell that changes: the chain then reduces to the static model.
+                let chain = if occupied.min(path.len() - occupied) >= MIN_STATE_STEPS {
+                    tables.segmented_ll(&idx, &path)
+                } else {
+                    stat
+                };
+                (idx.len() as u32, (stat - z) as f32, (chain - z) as f32)
             })
-            .unzip();
-        seqs.observed = observed;
-        seqs.static_ll = static_ll;
+            .collect();
+        seqs.observed = cells.iter().map(|c| c.0).collect();
+        seqs.static_ll = cells.iter().map(|c| c.1).collect();
+        seqs.chain_ll = cells.iter().map(|c| c.2).collect();
         seqs
     }
 
@@ -152,6 +171,20 @@ impl Sequences {
         }
         if let Some(s) = self.static_ll.get_mut(cell as usize) {
             *s = 0.0;
+        }
+        if let Some(s) = self.chain_ll.get_mut(cell as usize) {
+            *s = 0.0;
+        }
+    }
+
+    /// The chain's log-likelihood of `cell` for model selection and the parameters it has more
+    /// than the static model: [`Self::chain_ll`] (per-cell rates: `q_free`, `q_occ`, `p01`, `p10`
+    /// against one rate, 3 more), or without it `em_ll`, EM's fit under the shared emission (`p01`,
+    /// `p10` against the static state, 2 more).
+    pub fn chain_loglik(&self, cell: usize, em_ll: f64) -> (f64, u32) {
+        match self.chain_ll.get(cell) {
+            Some(&c) => (c as f64, 3),
+            None => (em_ll, 2),
         }
     }
 
@@ -204,6 +237,59 @@ impl Sequences {
             })
             .collect()
     }
+}
+
+/// Least steps the state path must spend in each state for the chain to compete with the static
+/// model. Why 2: a passer-by crossing a cell leaves one step of hits in an otherwise free cell, a
+/// stray reflection one step of hits; a cell seen in each state in two steps or more is what the
+/// evaluation calls identifiable, and a single occupied step says no more than "something passed".
+pub const MIN_STATE_STEPS: usize = 2;
+
+/// Switch probability per step of the path model selection segments along ([`viterbi_path`]):
+/// the rate prior's scale (Beta(1.5, 9) has mean 0.14). It only places the path: the rates scored
+/// are the path's own.
+pub const SEGMENT_SWITCH: f64 = 0.1;
+
+/// The most likely state path (`true` = occupied) of a cell's observed steps with per-step
+/// log-likelihood ratios `llr` (`ln p(obs | occupied) − ln p(obs | free)`) under a symmetric
+/// chain switching with probability `switch` (consecutive observed steps taken as adjacent), equal
+/// initial odds. Ties go to free.
+pub fn viterbi_path(llr: &[f64], switch: f64) -> Vec<bool> {
+    let (stay, go) = ((1.0 - switch).ln(), switch.ln());
+    // Scores in the normalisation ln p(obs | free) = 0.
+    let mut score = [0.0f64, 0.0];
+    let mut back: Vec<[bool; 2]> = Vec::with_capacity(llr.len());
+    for (t, &l) in llr.iter().enumerate() {
+        let e = [0.0, l];
+        if t == 0 {
+            score = e;
+            back.push([false, true]);
+            continue;
+        }
+        let mut next = [0.0; 2];
+        let mut from = [false; 2];
+        for j in 0..2 {
+            let (same, other) = (score[j] + stay, score[1 - j] + go);
+            // `from[j]`: the previous state (true = occupied).
+            if same >= other {
+                next[j] = same + e[j];
+                from[j] = j == 1;
+            } else {
+                next[j] = other + e[j];
+                from[j] = j == 0;
+            }
+        }
+        score = next;
+        back.push(from);
+    }
+    let mut path = vec![false; llr.len()];
+    if let Some(last) = path.last_mut() {
+        *last = score[1] > score[0];
+    }
+    for t in (1..llr.len()).rev() {
+        path[t - 1] = back[t][path[t] as usize];
+    }
+    path
 }
 
 /// `ln 10`: a step that favours a state by a likelihood ratio above 10 saw it.
