@@ -680,7 +680,7 @@ pub fn run_hmm(cells: u32, steps: u32, gpu_iters: u32) -> Result<()> {
         Err(e) => println!("gpu: not measured ({e})"),
     }
     println!(
-        "bytes per iteration: {:.0} MB = 2 bits per cell-step + 64 B per cell; {:.1} B per observation",
+        "bytes per iteration: {:.0} MB = 1 B per cell-step (the step's coded log-likelihood ratio) + 64 B per cell; {:.1} B per observation",
         bytes / 1e6,
         bytes / observations as f64
     );

@@ -59,10 +59,28 @@ pub fn code_at(codes: &[u32], words_per_step: u32, cell: u32, t: u32) -> u32 {
 /// (occupied) — the likelihood ratio `e^ℓ` of the step's counts is all the chain needs. "None"
 /// (`ℓ = 0`) gives ½ to both: state-independent, as F.2's "not observed" column.
 pub fn emission(j: usize, code: u32) -> f64 {
-    let l = hmm_code::llr(code);
-    let x = if j == 1 { l } else { -l };
-    1.0 / (1.0 + (-x).exp())
+    EMISSIONS[(code & 0xff) as usize][j]
 }
+
+/// `[σ(−ℓ), σ(ℓ)]` of a step's log-likelihood ratio from one `exp`: with `z = e^{−|ℓ|}`,
+/// `σ(|ℓ|) = 1/(1 + z)` and `σ(−|ℓ|) = z/(1 + z)`, both to full relative precision (the shader's
+/// formula too).
+pub fn emissions_of(l: f64) -> [f64; 2] {
+    let z = (-l.abs()).exp();
+    let big = 1.0 / (1.0 + z);
+    let small = z * big;
+    if l >= 0.0 { [small, big] } else { [big, small] }
+}
+
+/// [`emissions_of`] every code, once: the E-step reads a table instead of computing
+/// transcendentals per observation (codes take 256 values).
+static EMISSIONS: std::sync::LazyLock<[[f64; 2]; 256]> = std::sync::LazyLock::new(|| {
+    let mut t = [[0.5; 2]; 256];
+    for (c, e) in t.iter_mut().enumerate() {
+        *e = emissions_of(hmm_code::llr(c as u32));
+    }
+    t
+});
 
 /// `λ^g` and `S = Σ_{u<g} λ^u` for `λ = 1 − s`, accurate when `s` is tiny (static cells): through
 /// `log1p`/`expm1`, as the shader does with its series.

@@ -36,11 +36,13 @@ fn code_llr(o: u32) -> f32 {
     return f32(bitcast<i32>(o << 24u) >> 24u) / HMM_SCALE;
 }
 
-// Emission of state j normalised over the two states: σ(−ℓ) free, σ(ℓ) occupied (the reference's
-// `emission`).
-fn emission(j: u32, l: f32) -> f32 {
-    let x = select(-l, l, j == 1u);
-    return 1.0 / (1.0 + exp(-x));
+// Emissions of both states normalised over the two: (σ(−ℓ) free, σ(ℓ) occupied), from one exp
+// (the reference's `emissions_of`): z = e^{−|ℓ|}, σ(|ℓ|) = 1/(1 + z), σ(−|ℓ|) = z/(1 + z).
+fn emissions(l: f32) -> vec2<f32> {
+    let z = exp(-abs(l));
+    let big = 1.0 / (1.0 + z);
+    let small = z * big;
+    return select(vec2<f32>(big, small), vec2<f32>(small, big), l >= 0.0);
 }
 
 // log(1 + x), accurate for small x (Goldberg): log(u)·x/(u − 1) with u = 1 + x rounded.
@@ -154,8 +156,7 @@ fn hmm_forward(i: u32, a: f32, b: f32, rho1: f32) -> HmmForward {
             t_ = nt;
             alpha = pred;
         }
-        let l = code_llr(o);
-        alpha = vec2<f32>(alpha[0] * emission(0u, l), alpha[1] * emission(1u, l));
+        alpha *= emissions(code_llr(o));
         let c = alpha[0] + alpha[1];
         alpha /= c;
         loglik += log(c);

@@ -991,12 +991,13 @@ fn demo_table_5_5(
         x.hidden_cells
     );
     println!(
-        "{:<14} {:>22} {:>22} {:>14} {:>28} {:>8}",
+        "{:<14} {:>22} {:>22} {:>14} {:>28} {:>18} {:>8}",
         "method",
         "observed ≥20 fr/occ acc",
         "sparse 1–19 fr/occ acc",
         "unobs. acc",
         "hidden dyn p01/p10 %dyn",
+        "obs. prec (strict)",
         "time s"
     );
     let f = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.3}"));
@@ -1011,7 +1012,7 @@ fn demo_table_5_5(
         let dyn_share = r.hidden.recall[crate::methods::dynamic::hmm::class::DYNAMIC as usize]
             .map_or("–".into(), |v| format!("{:.0}%", 100.0 * v));
         println!(
-            "{:<14} {:>22} {:>22} {:>14} {:>28} {:>8.2}",
+            "{:<14} {:>22} {:>22} {:>14} {:>28} {:>18} {:>8.2}",
             r.label,
             format!(
                 "{}/{} {}",
@@ -1031,6 +1032,11 @@ fn demo_table_5_5(
                 f(r.hidden.mae_p01_dynamic),
                 f(r.hidden.mae_p10_dynamic),
                 dyn_share
+            ),
+            format!(
+                "{} ({})",
+                f(r.detection.precision),
+                f(r.detection.precision_strict)
             ),
             r.seconds
         );

@@ -50,6 +50,9 @@ pub struct Row {
     pub unobserved: DynamicMetrics,
     /// The hidden truth-dynamic cells (`recall[DYNAMIC]`: the fraction predicted dynamic).
     pub hidden: DynamicMetrics,
+    /// Detection scores on the observed cells (hidden cells have no observations, so they are not
+    /// in the precision): what the spatial priors must not lower.
+    pub detection: crate::eval::DetectionMetrics,
 }
 
 /// One traced cell (Tables 5.1–5.3, Figs. 5.7–5.12).
@@ -223,6 +226,7 @@ pub fn run(
             sparse: eval_dynamic_between(&layers, truth, 1, WELL_OBSERVED)?,
             unobserved: eval_dynamic_cells(&layers, truth, &natural)?,
             hidden: eval_dynamic_cells(&layers, truth, &hidden)?,
+            detection: crate::eval::eval_detection(&layers, truth)?,
         };
         let run = DynamicRun {
             sequences: edited.clone(),

@@ -335,3 +335,125 @@ pub fn build_counts(
         window,
     )
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::evidence::steps::pack;
+    use kernels_ref::rng::SplitMix64;
+
+    /// Counts of `cells` cells over `steps` steps, drawn small so no code clamps.
+    fn random_counts(rng: &mut SplitMix64, cells: u32, steps: u32) -> StepCounts {
+        let geometry = GridGeometry::new(0.0, 0.0, 0.1, cells, 1).unwrap();
+        let pairs = (0..cells * steps)
+            .map(|_| {
+                if rng.uniform() < 0.2 {
+                    return 0; // not observed in this step
+                }
+                let n = 1 + (rng.uniform() * 5.0) as u32;
+                let h = (rng.uniform() * (n + 1) as f64) as u32;
+                pack(h.min(n), n - h.min(n))
+            })
+            .collect();
+        StepCounts {
+            geometry,
+            n_steps: steps,
+            pairs,
+            weight: 1.0,
+            scans_per_step: vec![1; steps as usize],
+            scans_out_of_order: 0,
+            beams: 0,
+        }
+    }
+
+    /// The chain's log-likelihood of the coded counts equals the brute-force sum over every state
+    /// path of the beta-binomial likelihoods of the raw counts (in the chain's normalisation, each
+    /// step divided by `p(o | free) + p(o | occupied)`), within the codes' rounding: ℓ to 1/8 nat,
+    /// so at most 1/16 nat per observed step.
+    #[test]
+    fn count_emission_chain_equals_brute_force_on_raw_counts() {
+        let mut rng = SplitMix64::new(5);
+        let em = CountEmission {
+            q_free: 0.03,
+            q_occ: 0.7,
+            kappa: Some(12.0),
+        };
+        for case in 0..40 {
+            let steps = 2 + (rng.uniform() * 9.0) as u32;
+            let counts = random_counts(&mut rng, 3, steps);
+            let seqs = Sequences::from_counts(&counts, &em);
+            let (a, b, rho1) = (rng.range(0.02, 0.6), rng.range(0.02, 0.6), rng.range(0.1, 0.9));
+            for cell in 0..3u32 {
+                let n = counts.geometry.len();
+                let obs: Vec<(f64, f64)> = (0..steps as usize)
+                    .map(|t| {
+                        let (h, m) = unpack(counts.pairs[t * n + cell as usize]);
+                        (h as f64, m as f64)
+                    })
+                    .collect();
+                // Brute force over the 2^steps paths, unobserved steps contributing 1.
+                let at = [[1.0 - a, a], [b, 1.0 - b]];
+                let mut total = 0.0f64;
+                for path in 0..1u32 << steps {
+                    let s = |t: usize| ((path >> t) & 1) as usize;
+                    let mut p = if s(0) == 1 { rho1 } else { 1.0 - rho1 };
+                    for (t, &(h, m)) in obs.iter().enumerate() {
+                        if t > 0 {
+                            p *= at[s(t - 1)][s(t)];
+                        }
+                        if h + m > 0.0 {
+                            let (l0, l1) = (em.ln_p_state(0, h, m), em.ln_p_state(1, h, m));
+                            let l = if s(t) == 1 { l1 } else { l0 };
+                            p *= (l - (l0.exp() + l1.exp()).ln()).exp();
+                        }
+                    }
+                    total += p;
+                }
+                let observed = obs.iter().filter(|o| o.0 + o.1 > 0.0).count();
+                let st = kernels_ref::hmm_em::stats_gaps(a, b, rho1, steps, |t| seqs.code(cell, t));
+                let tol = observed as f64 / 16.0 + 1e-9;
+                assert!(
+                    (st.loglik - total.ln()).abs() <= tol,
+                    "case {case} cell {cell}: coded {} vs brute force {} (tol {tol})",
+                    st.loglik,
+                    total.ln()
+                );
+            }
+        }
+    }
+
+    /// The Viterbi path is the best of all paths, found by enumeration.
+    #[test]
+    fn viterbi_path_is_the_best_path() {
+        let mut rng = SplitMix64::new(8);
+        let (stay, go) = ((1.0 - SEGMENT_SWITCH).ln(), SEGMENT_SWITCH.ln());
+        for _ in 0..200 {
+            let n = 1 + (rng.uniform() * 10.0) as usize;
+            let llr: Vec<f64> = (0..n).map(|_| rng.range(-6.0, 6.0)).collect();
+            let score = |p: &[bool]| -> f64 {
+                let e: f64 = p.iter().zip(&llr).map(|(&s, &l)| if s { l } else { 0.0 }).sum();
+                let t: f64 = p.windows(2).map(|w| if w[0] == w[1] { stay } else { go }).sum();
+                e + t
+            };
+            let best = (0..1u32 << n)
+                .map(|m| score(&(0..n).map(|t| (m >> t) & 1 == 1).collect::<Vec<_>>()))
+                .fold(f64::NEG_INFINITY, f64::max);
+            let v = viterbi_path(&llr, SEGMENT_SWITCH);
+            assert!((score(&v) - best).abs() < 1e-9, "{llr:?}: {v:?}");
+        }
+    }
+
+    /// One state throughout: the segmented chain is the static model; a clean switch between a
+    /// free and an occupied run beats it.
+    #[test]
+    fn segmented_chain_reduces_to_the_static_model() {
+        let w = 1.0;
+        let hist: Vec<(u16, u64)> = vec![(pack(0, 20), 5), (pack(18, 2), 5), (pack(5, 15), 1)];
+        let tables = super::super::emission::PairTables::new(&hist, w, None);
+        let idx: Vec<u32> = vec![0, 0, 0, 0, 1, 1, 1, 1];
+        let all_free = vec![false; 8];
+        assert!((tables.segmented_ll(&idx, &all_free) - tables.static_ll(&idx)).abs() < 1e-12);
+        let path: Vec<bool> = (0..8).map(|t| t >= 4).collect();
+        assert!(tables.segmented_ll(&idx, &path) > tables.static_ll(&idx) + 20.0);
+    }
+}
