@@ -534,3 +534,92 @@ fn cli_map_dynamic_hmm_grf_writes_the_variance_layers_and_its_report() {
         text(&o)
     );
 }
+
+/// `simulate dynamic --layout random ...` prints the command that maps it; running that command and
+/// `eval --truth` gives detection scores, and a bad flag value is a clear error.
+#[test]
+fn cli_simulate_dynamic_random_scene_maps_with_the_printed_command_and_scores() {
+    let dir = tempfile::tempdir().unwrap();
+    let sim = dir.path().join("sim");
+    let o = fieldmap(
+        &[
+            "simulate",
+            "dynamic",
+            "--out",
+            sim.to_str().unwrap(),
+            "--layout",
+            "random",
+            "--seed",
+            "9",
+            "--rates",
+            "fast",
+            "--people",
+            "1",
+            "--laps",
+            "8",
+            "--laps-per-step",
+            "2",
+        ],
+        &[],
+    );
+    assert!(o.status.success(), "simulate dynamic: {}", text(&o));
+    let said = text(&o);
+    assert!(said.contains("4 steps of"), "{said}");
+    let cmd = said
+        .lines()
+        .find_map(|l| l.trim().strip_prefix("fieldmap "))
+        .unwrap_or_else(|| panic!("no command in {said}"));
+    let out = dir.path().join("map");
+    let mut args: Vec<String> = cmd
+        .split_whitespace()
+        .map(|a| a.replace("MAP", out.to_str().unwrap()))
+        .collect();
+    args.extend(["--backend".into(), "cpu".into(), "-q".into()]);
+    let args: Vec<&str> = args.iter().map(|s| s.as_str()).collect();
+    let o = fieldmap(&args, &[]);
+    assert!(o.status.success(), "{cmd}: {}", text(&o));
+    let json = dir.path().join("eval.json");
+    let o = fieldmap(
+        &[
+            "eval",
+            "--map",
+            out.to_str().unwrap(),
+            "--truth",
+            sim.to_str().unwrap(),
+            "--json",
+            json.to_str().unwrap(),
+        ],
+        &[],
+    );
+    assert!(o.status.success(), "eval: {}", text(&o));
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let d = &v["detection"];
+    assert!(d["dynamic_cells"].as_u64().unwrap() > 0, "{d}");
+    assert!(d["static_accuracy"].as_f64().unwrap() > 0.95, "{d}");
+    assert!(
+        d["transient_cells"].as_u64().unwrap() > 0,
+        "the person was seen: {d}"
+    );
+    let t: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(sim.join("truth_dynamic.json")).unwrap())
+            .unwrap();
+    assert_eq!(t["steps"], 4);
+    assert_eq!(t["people"].as_array().unwrap().len(), 1);
+    let o = fieldmap(
+        &[
+            "simulate",
+            "dynamic",
+            "--out",
+            dir.path().join("bad").to_str().unwrap(),
+            "--object-sides",
+            "3,x",
+        ],
+        &[],
+    );
+    assert!(
+        !o.status.success() && text(&o).contains("--object-sides"),
+        "{}",
+        text(&o)
+    );
+}

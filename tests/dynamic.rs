@@ -517,22 +517,31 @@ fn hmm_grf_on_the_gpu_matches_the_cpu() {
 fn hmm_finds_what_moves_on_ten_random_scenes() {
     use fieldmap::methods::dynamic::detection;
     let dir = tempfile::tempdir().unwrap();
-    let rows = detection::detection_table(
-        Backend::Cpu,
-        dir.path(),
-        &indicatif::ProgressBar::hidden(),
-    )
-    .unwrap();
+    let rows =
+        detection::detection_table(Backend::Cpu, dir.path(), &indicatif::ProgressBar::hidden())
+            .unwrap();
     println!("{}", detection::detection_markdown(&rows));
     assert_eq!(rows.len(), 10);
     for r in &rows {
         let d = &r.detection;
         let what = format!("seed {} {:?}: {d:?}", r.seed, r.rates);
-        assert!(d.identifiable >= 10, "{what}: too few identifiable cells to judge");
+        assert!(
+            d.identifiable >= 10,
+            "{what}: too few identifiable cells to judge"
+        );
         assert!(d.precision.unwrap() >= 0.8, "precision, {what}");
-        assert!(d.recall_identifiable.unwrap() >= 0.9, "identifiable recall, {what}");
-        assert!(d.static_accuracy.unwrap() >= 0.98, "static accuracy, {what}");
+        assert!(
+            d.recall_identifiable.unwrap() >= 0.9,
+            "identifiable recall, {what}"
+        );
+        assert!(
+            d.static_accuracy.unwrap() >= 0.98,
+            "static accuracy, {what}"
+        );
         assert!(d.transient_cells > 0, "{what}: the people were seen");
-        assert!(d.mae_p01_identifiable.unwrap() < 0.15 && d.mae_p10_identifiable.unwrap() < 0.15, "{what}");
+        assert!(
+            d.mae_p01_identifiable.unwrap() < 0.15 && d.mae_p10_identifiable.unwrap() < 0.15,
+            "{what}"
+        );
     }
 }

@@ -62,10 +62,10 @@ use super::{
     Layout, MAX_READINGS, SCAN_PERIOD, SimConfig, StaticScene, UNVISITED_ROOM, random_scene,
     static_scene, static_trajectory, trajectory_along, write_truth,
 };
-use crate::scan::Pose2;
 use crate::error::{Error, Location, Result};
 use crate::grid::{GridGeometry, LayerSet};
 use crate::output::{read_exr, write_exr, write_json};
+use crate::scan::Pose2;
 use crate::scan::Scan;
 
 /// Cell classes of the dynamic truth, shared with the HMM method's `class` output layer.
@@ -503,7 +503,10 @@ pub fn simulate_dynamic(cfg: &DynamicConfig) -> Result<(DynamicScene, Vec<Scan>)
     for j in 0..per_lap * sim.laps {
         if j % per_step == 0 {
             step_occ = scene.occupancy(j / per_step).ok_or_else(|| {
-                Error::Param(format!("internal: no object states for step {}", j / per_step))
+                Error::Param(format!(
+                    "internal: no object states for step {}",
+                    j / per_step
+                ))
             })?;
             occ.clone_from(&step_occ);
         }
@@ -746,7 +749,11 @@ pub fn write_dynamic_truth(dir: &Path, scene: &DynamicScene, cfg: &DynamicConfig
     );
     set.push(
         "transient",
-        truth.transient.iter().map(|&v| if v { 1.0 } else { 0.0 }).collect(),
+        truth
+            .transient
+            .iter()
+            .map(|&v| if v { 1.0 } else { 0.0 })
+            .collect(),
     );
     write_exr(&dir.join(format!("{DYNAMIC_STEM}.exr")), &set)?;
     let json = TruthJson {
@@ -1145,13 +1152,21 @@ mod tests {
             }
             for (i, &z) in s.ranges.iter().enumerate() {
                 let z_star = ray_cast(&g, &occ, p.x, p.y, s.beam_angle(i), z_max);
-                assert_eq!(z, millimetres(z_star, z_max as f32), "scan {}", s.source_line);
+                assert_eq!(
+                    z,
+                    millimetres(z_star, z_max as f32),
+                    "scan {}",
+                    s.source_line
+                );
                 let z_map = ray_cast(&g, &without, p.x, p.y, s.beam_angle(i), z_max);
                 blocked_by_people += (z_star < z_map - 1e-9) as usize;
             }
         }
         assert!(blocked_by_people > 0, "people are seen");
-        assert_eq!(transient, scene.transient, "the transient cells are those people covered");
+        assert_eq!(
+            transient, scene.transient,
+            "the transient cells are those people covered"
+        );
         let t = dynamic_truth(&scene);
         for (i, &tr) in t.transient.iter().enumerate() {
             if tr {

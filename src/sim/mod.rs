@@ -80,12 +80,12 @@ pub use dynamic::{
     read_dynamic_truth, scans_per_lap, scans_per_step, simulate_dynamic, simulate_object_states,
     write_dynamic_truth,
 };
+pub use io::{read_truth, write_carmen_robotlaser, write_truth};
+pub use layout::{LAYOUT_SEED_XOR, RandomScene, random_scene};
 pub use movers::{
     OBJECT_SEED_XOR, Rates, WALKER_RADIUS, WALKER_SEED_XOR, WALKER_SPEED, Walker, random_objects,
     random_walkers,
 };
-pub use io::{read_truth, write_carmen_robotlaser, write_truth};
-pub use layout::{LAYOUT_SEED_XOR, RandomScene, random_scene};
 pub use raycast::ray_cast;
 pub use scene::{
     MIN_CLEARANCE, StaticScene, UNVISITED_ROOM, lap_length, static_scene, static_trajectory,

@@ -100,7 +100,10 @@ pub fn random_objects(
                 pose.x - side * d * pose.theta.sin(),
                 pose.y + side * d * pose.theta.cos(),
             );
-            let (w, h) = (int(&mut rng, sides.0, sides.1), int(&mut rng, sides.0, sides.1));
+            let (w, h) = (
+                int(&mut rng, sides.0, sides.1),
+                int(&mut rng, sides.0, sides.1),
+            );
             let c0 = ((cx - g.origin_x) / g.resolution - w as f64 / 2.0).round();
             let k0 = ((cy - g.origin_y) / g.resolution - h as f64 / 2.0).round();
             if c0 < OBJECT_GAP as f64 || k0 < OBJECT_GAP as f64 {
@@ -334,13 +337,23 @@ mod tests {
         let period = 2.0 * len / WALKER_SPEED;
         for t in [0.0, 0.3, 1.7, 5.0] {
             let (a, b) = (w.position(t), w.position(t + period));
-            assert!((a.0 - b.0).abs() < 1e-9 && (a.1 - b.1).abs() < 1e-9, "periodic");
+            assert!(
+                (a.0 - b.0).abs() < 1e-9 && (a.1 - b.1).abs() < 1e-9,
+                "periodic"
+            );
             let cells = w.cells(&layout.scene, t, -100.0, -100.0);
             assert!((8..=16).contains(&cells.len()), "{} cells", cells.len());
             let g = layout.scene.geometry;
-            assert!(cells.iter().all(|&(c, k)| !layout.scene.occupied[g.index(c, k)]));
+            assert!(
+                cells
+                    .iter()
+                    .all(|&(c, k)| !layout.scene.occupied[g.index(c, k)])
+            );
         }
         let (x, y) = w.position(1.0);
-        assert!(w.cells(&layout.scene, 1.0, x + 0.1, y).is_empty(), "steps aside");
+        assert!(
+            w.cells(&layout.scene, 1.0, x + 0.1, y).is_empty(),
+            "steps aside"
+        );
     }
 }

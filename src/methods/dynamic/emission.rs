@@ -288,7 +288,13 @@ impl PairTables {
                 .map(|(&d, _)| d)
                 .collect()
         };
-        let part = |v: Vec<u32>| if v.is_empty() { 0.0 } else { self.static_ll(&v) };
+        let part = |v: Vec<u32>| {
+            if v.is_empty() {
+                0.0
+            } else {
+                self.static_ll(&v)
+            }
+        };
         // Transitions: from free `n[0]` times, switching `k[0]`; from occupied `n[1]`, `k[1]`.
         let (mut n, mut k) = ([0u32; 2], [0u32; 2]);
         for w in states.windows(2) {

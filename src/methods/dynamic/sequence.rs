@@ -382,7 +382,11 @@ mod tests {
             let steps = 2 + (rng.uniform() * 9.0) as u32;
             let counts = random_counts(&mut rng, 3, steps);
             let seqs = Sequences::from_counts(&counts, &em);
-            let (a, b, rho1) = (rng.range(0.02, 0.6), rng.range(0.02, 0.6), rng.range(0.1, 0.9));
+            let (a, b, rho1) = (
+                rng.range(0.02, 0.6),
+                rng.range(0.02, 0.6),
+                rng.range(0.1, 0.9),
+            );
             for cell in 0..3u32 {
                 let n = counts.geometry.len();
                 let obs: Vec<(f64, f64)> = (0..steps as usize)
@@ -431,8 +435,15 @@ mod tests {
             let n = 1 + (rng.uniform() * 10.0) as usize;
             let llr: Vec<f64> = (0..n).map(|_| rng.range(-6.0, 6.0)).collect();
             let score = |p: &[bool]| -> f64 {
-                let e: f64 = p.iter().zip(&llr).map(|(&s, &l)| if s { l } else { 0.0 }).sum();
-                let t: f64 = p.windows(2).map(|w| if w[0] == w[1] { stay } else { go }).sum();
+                let e: f64 = p
+                    .iter()
+                    .zip(&llr)
+                    .map(|(&s, &l)| if s { l } else { 0.0 })
+                    .sum();
+                let t: f64 = p
+                    .windows(2)
+                    .map(|w| if w[0] == w[1] { stay } else { go })
+                    .sum();
                 e + t
             };
             let best = (0..1u32 << n)
