@@ -40,7 +40,10 @@ for log in logs:
         paused = os.path.join(d, m, "paused_s.txt")
         if os.path.exists(paused):
             p = float(open(paused).read())
-            t, fit_s, approx = t - p, fit_s - p if fit_s is not None else None, "≈"
+            t, approx = t - p, "≈"
+            # A pause longer than the fit's own clock cannot have been inside it: the fit is kept.
+            if fit_s is not None and fit_s > p:
+                fit_s -= p
         for j, (name, r) in enumerate(maps if k == 0 else maps[:1]):
             if j > 0 and name == maps[0][0]:
                 continue  # ogm's own row is its baseline
