@@ -10,6 +10,15 @@ use crate::error::{Error, Result};
 /// not absurd for a tiled run; anything larger is an input mistake (e.g. a resolution in mm).
 pub const MAX_CELLS: u64 = 1 << 34;
 
+/// Memory the system can still give (bytes): `MemAvailable` of `/proc/meminfo`, `None` where that
+/// cannot be read (not Linux). For refusing runs that could not finish before they allocate.
+pub fn available_memory() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
 /// The shape and placement of a grid shared by all layers of a map.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct GridGeometry {

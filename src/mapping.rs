@@ -184,6 +184,18 @@ pub fn survey_for(cfg: &StaticConfig) -> Result<(Survey, f64)> {
         sensor: &cfg.sensor,
     };
     let survey = evidence::survey(&source)?;
+    if cfg.bounds.is_none() && !survey.outlier_poses.is_empty() {
+        let o = &survey.outlier_poses;
+        let shown: Vec<String> = o.iter().take(5).map(|l| l.to_string()).collect();
+        eprintln!(
+            "warning: {}: {} scan(s) with a pose far outside all the others (line/record {}{}) \
+             left out of the default bounds; pass --bounds to choose them",
+            cfg.input.display(),
+            o.len(),
+            shown.join(", "),
+            if o.len() > 5 { ", …" } else { "" }
+        );
+    }
     Ok((survey, t.elapsed().as_secs_f64()))
 }
 

@@ -623,3 +623,72 @@ fn cli_simulate_dynamic_random_scene_maps_with_the_printed_command_and_scores() 
         text(&o)
     );
 }
+
+/// Bad inputs the fuzzing pass of issue 15 found: a timestamp of 1e308 (the step index overflowed:
+/// a panic), `convert X X` (it replaced the log it read).
+#[test]
+fn cli_refuses_a_far_timestamp_and_converting_a_log_onto_itself() {
+    let dir = tempfile::tempdir().unwrap();
+    let line = |ts: &str| {
+        let ranges = vec!["1.5"; 180].join(" ");
+        format!("FLASER 180 {ranges} 0 0 0 0 0 0 {ts} host {ts}\n")
+    };
+    let log = dir.path().join("far.log");
+    std::fs::write(&log, format!("{}{}", line("0.5"), line("1e308"))).unwrap();
+    let o = fieldmap(
+        &[
+            "map",
+            "dynamic",
+            "--input",
+            log.to_str().unwrap(),
+            "--step",
+            "2s",
+            "--out",
+            dir.path().join("m").to_str().unwrap(),
+            "--backend",
+            "cpu",
+            "-q",
+        ],
+        &[],
+    );
+    let t = text(&o);
+    assert!(!o.status.success() && !t.contains("panicked"), "{t}");
+    assert!(
+        t.contains("far.log: line 2") && t.contains("time step"),
+        "{t}"
+    );
+    // A grid far larger than memory is refused before anything is allocated, with what it needs.
+    let ok = dir.path().join("ok.log");
+    std::fs::write(&ok, format!("{}{}", line("0.5"), line("1.5"))).unwrap();
+    let o = fieldmap(
+        &[
+            "map",
+            "dynamic",
+            "--input",
+            ok.to_str().unwrap(),
+            "--step",
+            "1s",
+            "--resolution",
+            "0.0001",
+            "--out",
+            dir.path().join("m2").to_str().unwrap(),
+            "-q",
+        ],
+        &[],
+    );
+    let t = text(&o);
+    assert!(!o.status.success() && !t.contains("panicked"), "{t}");
+    assert!(t.contains("GiB") && t.contains("--resolution"), "{t}");
+    assert!(!dir.path().join("m2").join("map.exr").exists());
+    let before = std::fs::read(&log).unwrap();
+    let o = fieldmap(
+        &["convert", log.to_str().unwrap(), log.to_str().unwrap()],
+        &[],
+    );
+    let t = text(&o);
+    assert!(
+        !o.status.success() && t.contains("both the input and the output"),
+        "{t}"
+    );
+    assert_eq!(std::fs::read(&log).unwrap(), before, "the log is untouched");
+}

@@ -350,8 +350,13 @@ pub struct Survey {
     pub scans_with_pose_cov: u64,
     /// The no-return rule in force.
     pub no_return: NoReturn,
-    /// `[min_x, min_y, max_x, max_y]` of sensor positions and hit points (before the margin).
+    /// `[min_x, min_y, max_x, max_y]` of sensor positions and hit points (before the margin),
+    /// outlier poses left out.
     pub bounds: [f64; 4],
+    /// Source lines (records of a `.fmlog`) of the scans whose pose lies far outside all the others'
+    /// and was left out of `bounds` ([`sensor::OUTLIER_POSE_MARGIN`]); their beams are still
+    /// traversed, on the part of the grid they cross.
+    pub outlier_poses: Vec<u64>,
     /// Reader statistics of this pass.
     pub stats: ReadStats,
 }
@@ -379,13 +384,14 @@ pub fn survey(source: &LogSource<'_>) -> Result<Survey> {
             "the log holds no range scans (FLASER, RLASER or ROBOTLASER1)",
         ));
     }
-    let (no_return, bounds) = det.finish(sensor);
+    let (no_return, bounds, outlier_poses) = det.finish(sensor);
     Ok(Survey {
         scans,
         readings,
         scans_with_pose_cov: with_cov,
         no_return,
         bounds,
+        outlier_poses,
         stats,
     })
 }

@@ -84,7 +84,14 @@ pub struct Detector {
     candidates: Vec<f64>,
     boxes: Vec<BBox>,
     usable: f64,
+    /// Per scan: its sensor position, source line and farthest return (for dropping outliers).
+    poses: Vec<(f64, f64, u64, f32)>,
 }
+
+/// How far (metres) beyond the span of the central 98 % of poses, plus that span again, a pose must
+/// lie to be dropped from the default bounds as an outlier (a corrupt pose at 1e5 m would otherwise
+/// make the grid cover it, and a run allocate gigabytes for nothing).
+pub const OUTLIER_POSE_MARGIN: f64 = 100.0;
 
 #[derive(Debug, Clone, Copy)]
 struct BBox([f64; 4]);
@@ -127,6 +134,7 @@ impl Detector {
             boxes: vec![BBox::EMPTY; candidates.len() + 1],
             candidates,
             usable: sensor.usable_range.unwrap_or(f64::INFINITY),
+            poses: Vec::new(),
         }
     }
 
@@ -153,6 +161,7 @@ impl Detector {
             let last = self.boxes.len() - 1;
             self.boxes[last].add(x, y);
         }
+        self.poses.push((p.x, p.y, scan.source_line, max));
         if !scan.ranges.is_empty() {
             *self
                 .max_hist
@@ -161,8 +170,51 @@ impl Detector {
         }
     }
 
-    /// The no-return rule and the bounds `[min_x, min_y, max_x, max_y]` of poses and hit points under it.
-    pub fn finish(self, sensor: &SensorConfig) -> (NoReturn, [f64; 4]) {
+    /// The source lines of outlier poses: beyond [`OUTLIER_POSE_MARGIN`] plus the span of the
+    /// central 98 % of poses on either axis (none for a log of fewer than 100 scans: too few to
+    /// tell an outlier from a trajectory), and the bounds of the other scans, their poses grown by
+    /// their farthest reading (looser than the hit points' box, which cannot be recomputed).
+    fn outliers(&self) -> Option<(Vec<u64>, BBox)> {
+        let n = self.poses.len();
+        if n < 100 {
+            return None;
+        }
+        let fence = |axis: usize| -> (f64, f64) {
+            let mut v: Vec<f64> = self
+                .poses
+                .iter()
+                .map(|p| if axis == 0 { p.0 } else { p.1 })
+                .filter(|v| v.is_finite())
+                .collect();
+            v.sort_by(f64::total_cmp);
+            let (lo, hi) = (v[v.len() / 100], v[v.len() - 1 - v.len() / 100]);
+            let m = hi - lo + OUTLIER_POSE_MARGIN;
+            (lo - m, hi + m)
+        };
+        let (fx, fy) = (fence(0), fence(1));
+        let inside =
+            |p: &(f64, f64, u64, f32)| (fx.0..=fx.1).contains(&p.0) && (fy.0..=fy.1).contains(&p.1);
+        let out: Vec<u64> = self
+            .poses
+            .iter()
+            .filter(|p| !inside(p))
+            .map(|p| p.2)
+            .collect();
+        if out.is_empty() {
+            return None;
+        }
+        let mut b = BBox::EMPTY;
+        for p in self.poses.iter().filter(|p| inside(p)) {
+            let r = if p.3.is_finite() { p.3 as f64 } else { 0.0 }.min(self.usable);
+            b.add(p.0 - r, p.1 - r);
+            b.add(p.0 + r, p.1 + r);
+        }
+        Some((out, b))
+    }
+
+    /// The no-return rule, the bounds `[min_x, min_y, max_x, max_y]` of poses and hit points under
+    /// it and the source lines of the outlier poses left out of them (see [`Self::outliers`]).
+    pub fn finish(self, sensor: &SensorConfig) -> (NoReturn, [f64; 4], Vec<u64>) {
         let (rule, j) = if let Some(m) = sensor.max_range {
             (
                 NoReturn {
@@ -213,7 +265,19 @@ impl Detector {
             None => self.boxes[self.boxes.len() - 1],
         };
         let b = self.pose_box.union(hits);
-        (rule, b.0)
+        match self.outliers() {
+            Some((out, inliers)) => {
+                // The exact box, clipped to the inliers' reach.
+                let c = BBox([
+                    b.0[0].max(inliers.0[0]),
+                    b.0[1].max(inliers.0[1]),
+                    b.0[2].min(inliers.0[2]),
+                    b.0[3].min(inliers.0[3]),
+                ]);
+                (rule, c.0, out)
+            }
+            None => (rule, b.0, Vec::new()),
+        }
     }
 }
 
@@ -243,7 +307,7 @@ mod tests {
             d.add(&scan(vec![1.0, 2.0 + i as f32 * 0.01, 81.83]));
         }
         d.add(&scan(vec![1.0, 70.0, 2.0])); // one genuine long return
-        let (rule, b) = d.finish(&cfg);
+        let (rule, b, _) = d.finish(&cfg);
         assert_eq!(rule.threshold, Some(81.80), "{}", rule.source);
         assert!(
             b[2] < 75.0 && b[2] > 60.0 && b[3] <= 2.3,
@@ -257,7 +321,35 @@ mod tests {
         let mut d = Detector::new(&cfg);
         d.add(&scan(vec![1.0, 4.2, 3.0]));
         d.add(&scan(vec![1.0, 5.0, 3.0]));
-        let (rule, _) = d.finish(&cfg);
+        let (rule, _, _) = d.finish(&cfg);
         assert_eq!(rule.threshold, None, "{}", rule.source);
+    }
+
+    /// A trajectory of 300 poses along 30 m with one corrupt pose at 1e5 m: the default bounds
+    /// leave it out (and say which scan it was); without the outlier nothing is dropped.
+    #[test]
+    fn an_outlier_pose_is_left_out_of_the_bounds() {
+        let cfg = SensorConfig::default();
+        let mut d = Detector::new(&cfg);
+        let mut clean = Detector::new(&cfg);
+        for i in 0..300u64 {
+            let mut s = scan(vec![2.0, 2.0, 2.0]);
+            s.source_line = i + 1;
+            s.sensor_pose = Pose2::new(i as f64 * 0.1, 0.0, 0.0);
+            clean.add(&s);
+            if i == 150 {
+                s.sensor_pose.x = 1e5;
+            }
+            d.add(&s);
+        }
+        let (_, b, out) = d.finish(&cfg);
+        assert_eq!(out, vec![151], "the outlier's line");
+        assert!(
+            b[2] < 40.0 && b[0] > -5.0,
+            "bounds {b:?} without the outlier"
+        );
+        let (_, bc, none) = clean.finish(&cfg);
+        assert!(none.is_empty());
+        assert!((bc[2] - 31.9).abs() < 0.2, "{bc:?}");
     }
 }

@@ -184,6 +184,7 @@ pub fn step_counts(
                 out.scans_out_of_order += 1;
                 current.unwrap_or(0)
             });
+        let s = within_max_steps(input, &scan, s, step)?;
         index += 1;
         progress.inc(1);
         let s = match current {
@@ -242,6 +243,38 @@ pub fn step_counts(
     Ok(out)
 }
 
+/// `s`, the step of `scan`, if it is below [`MAX_STEPS`]; else an error naming the scan: a
+/// timestamp far from the others (1e308 in a corrupt log) would otherwise make a run of billions of
+/// empty steps.
+fn within_max_steps(
+    input: &std::path::Path,
+    scan: &crate::scan::Scan,
+    s: u64,
+    step: Step,
+) -> Result<u64> {
+    if s < MAX_STEPS {
+        return Ok(s);
+    }
+    let what = match step {
+        Step::Seconds(dt) => format!("--step {dt}s"),
+        Step::Scans(n) => format!("--step {n}scans"),
+    };
+    let location = if input.extension().is_some_and(|e| e == "fmlog") {
+        crate::error::Location::File
+    } else {
+        crate::error::Location::Line(scan.source_line)
+    };
+    Err(Error::parse(
+        input,
+        location,
+        format!(
+            "scan {} (timestamp {:e} s) falls in time step {s} at {what}, beyond the {MAX_STEPS} \
+             steps a run may have: a timestamp far from the others, or a step too short",
+            scan.source_line, scan.timestamp
+        ),
+    ))
+}
+
 /// Time steps of `input` at `step` (a pass over the log's timestamps): to size a run before
 /// counting.
 pub fn count_steps(input: &std::path::Path, read: &ReadOptions, step: Step) -> Result<u64> {
@@ -252,6 +285,7 @@ pub fn count_steps(input: &std::path::Path, read: &ReadOptions, step: Step) -> R
         let s = step
             .index_of(index, scan.timestamp, &mut t0)
             .unwrap_or(last);
+        let s = within_max_steps(input, &scan, s, step)?;
         last = last.max(s);
         index += 1;
     }

@@ -191,12 +191,35 @@ pub fn open_scans(path: &Path, opts: &ReadOptions) -> Result<ScanReader> {
     Ok(ScanReader { inner })
 }
 
+/// Are `a` and `b` the same existing file (the same path, a link, or another name for it)?
+fn same_file(a: &Path, b: &Path) -> bool {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::MetadataExt;
+        if let (Ok(x), Ok(y)) = (std::fs::metadata(a), std::fs::metadata(b)) {
+            return x.dev() == y.dev() && x.ino() == y.ino();
+        }
+    }
+    matches!(
+        (std::fs::canonicalize(a), std::fs::canonicalize(b)),
+        (Ok(x), Ok(y)) if x == y
+    )
+}
+
 /// Convert any readable log to `.fmlog`, atomically: the scans go to a temporary file beside
 /// `output` (`.<name>.tmp-<pid>`), which is renamed to `output` only when all went well. On error
 /// the temporary file is removed and `output` is left as it was.
 ///
-/// Returns the statistics of reading `input`.
+/// Returns the statistics of reading `input`. Errors: [`Error::Param`] if `output` is `input`
+/// (under any name), before anything is written.
 pub fn convert_to_fmlog(input: &Path, output: &Path, opts: &ReadOptions) -> Result<ReadStats> {
+    if same_file(input, output) {
+        return Err(Error::Param(format!(
+            "{} is both the input and the output: the conversion would replace the log it reads; \
+             name another output file",
+            output.display()
+        )));
+    }
     let mut reader = open_scans(input, opts)?;
     let name = output.file_name().ok_or_else(|| {
         Error::Param(format!("output path {} has no file name", output.display()))

@@ -17,7 +17,7 @@ use std::time::Instant;
 
 use crate::error::{Error, Result};
 use crate::evidence::Backend;
-use crate::grid::LayerSet;
+use crate::grid::{GridGeometry, LayerSet};
 use crate::mapping::StaticConfig;
 use crate::output;
 use crate::output::png::ColorScale;
@@ -105,6 +105,7 @@ pub fn run_dynamic(
         / (BYTES_PER_CELL_STEP * steps.max(1)))
     .max(geometry.width as u64);
     let bands = crate::grid::row_bands(&geometry, budget_cells);
+    check_memory(cfg, &geometry, steps, budget_cells)?;
     let coupled = match cfg.method {
         DynamicMethod::Hmm => None,
         DynamicMethod::HmmMrf => Some("hmm-mrf couples every cell"),
@@ -277,6 +278,52 @@ pub fn fit(
 
 /// Counts and codes held in memory at once by default: 2 GiB.
 pub const CODES_BUDGET_BYTES: u64 = 2 << 30;
+
+/// Bytes per cell a run holds whatever the banding: the output layers (9 × f32), the EM state
+/// (32 B), the model-selection log-likelihoods and observation counts (12 B), and the layers' copy
+/// while they are written (a margin: 36 B).
+pub const BYTES_PER_CELL: u64 = 116;
+
+/// Refuse, before allocating, a run that needs more memory than the machine has available
+/// (`/proc/meminfo`'s `MemAvailable`; no check where it cannot be read): the whole-grid layers
+/// ([`BYTES_PER_CELL`]) plus one band's counts and codes. The error names the grid, the bytes and
+/// the flags that help.
+fn check_memory(
+    cfg: &DynamicConfig,
+    geometry: &GridGeometry,
+    steps: u64,
+    band_cells: u64,
+) -> Result<()> {
+    let cells = geometry.len() as u64;
+    let need = cells.saturating_mul(BYTES_PER_CELL).saturating_add(
+        band_cells
+            .min(cells)
+            .saturating_mul(BYTES_PER_CELL_STEP * steps),
+    );
+    let Some(avail) = crate::grid::available_memory() else {
+        return Ok(());
+    };
+    if need <= avail {
+        return Ok(());
+    }
+    let gib = |b: u64| b as f64 / (1u64 << 30) as f64;
+    Err(Error::Grid(format!(
+        "{}: a {} × {} grid at {} m ({} cells, {steps} steps) needs about {:.1} GiB, {:.1} GiB \
+         are available: choose --bounds, a coarser --resolution or a longer --step{}",
+        cfg.base.input.display(),
+        geometry.width,
+        geometry.height,
+        geometry.resolution,
+        cells,
+        gib(need),
+        gib(avail),
+        if cfg.base.bounds.is_none() {
+            " (the default bounds cover every pose and return of the log)"
+        } else {
+            ""
+        }
+    )))
+}
 
 /// Bytes per cell-step while a band's counts (2 B) are coded (1 B).
 pub const BYTES_PER_CELL_STEP: u64 = 3;
