@@ -469,6 +469,12 @@ fn parse_robotlaser(kind: &str, f: SplitAsciiWhitespace<'_>, line: u64) -> Resul
     let angle_start = finite(&mut f, "start_angle")?;
     finite(&mut f, "fov")?;
     let angle_step = finite(&mut f, "angular_res")?;
+    // CARMEN writes the angular resolution positive (beams counter-clockwise from start_angle).
+    if !(angle_step > 0.0 && angle_step <= std::f64::consts::PI) {
+        return Err(format!(
+            "angular_res is {angle_step} rad: it must be > 0 and at most π"
+        ));
+    }
     let max_range = finite(&mut f, "max_range")?;
     if max_range <= 0.0 || max_range > f64::from(f32::MAX) {
         return Err(format!("max_range is {max_range}: it must be > 0"));
@@ -660,6 +666,10 @@ mod tests {
         assert!(err(&line.replace(" 0 2 11 12 ", " 0 3 11 12 ")).contains("3 remissions"));
         assert!(err(&line.replace(" 0.01 0 5 ", " 0.01 0 6 ")).contains("6 beams"));
         assert!(err(&line.replace(" 80.0 ", " -1 ")).contains("max_range"));
+        for res in [" 0 ", " -0.75 ", " 4 "] {
+            let bad = line.replacen(" 0.75 ", res, 1);
+            assert!(err(&bad).contains("angular_res"), "{res}: {}", err(&bad));
+        }
         assert!(err(&line.replace(" 1.4 2.4 ", " nan 2.4 ")).contains("robot pose x is NaN"));
     }
 

@@ -507,12 +507,22 @@ mod tests {
             source_line: i + 1,
             timestamp: rng.f64(-1e9, 1e9),
             sensor_pose: Pose2::new(rng.f64(-1e4, 1e4), rng.f64(-1e4, 1e4), rng.f64(-3.0, 3.0)),
-            pose_cov: rng
-                .next()
-                .is_multiple_of(2)
-                .then(|| std::array::from_fn(|_| rng.f64(-1.0, 1.0))),
+            // A covariance L·Lᵀ (symmetric positive semi-definite, as the reader requires).
+            pose_cov: rng.next().is_multiple_of(2).then(|| {
+                let l: [f64; 6] = std::array::from_fn(|_| rng.f64(-1.0, 1.0));
+                let lm = [[l[0], 0.0, 0.0], [l[1], l[2], 0.0], [l[3], l[4], l[5]]];
+                std::array::from_fn(|k| {
+                    let (i, j) = (k / 3, k % 3);
+                    (0..3).map(|m| lm[i][m] * lm[j][m]).sum()
+                })
+            }),
             angle_start: rng.f64(-3.0, 0.0),
-            angle_step: rng.f64(-0.1, 0.1),
+            // Non-zero, either sense, the fan at most a full turn.
+            angle_step: {
+                let m = std::f64::consts::TAU / n.max(2) as f64;
+                let v = rng.f64(0.01 * m, m);
+                if rng.next().is_multiple_of(2) { v } else { -v }
+            },
             sensor_max: rng
                 .next()
                 .is_multiple_of(2)

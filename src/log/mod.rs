@@ -252,6 +252,47 @@ pub fn convert_to_fmlog(input: &Path, output: &Path, opts: &ReadOptions) -> Resu
     }
 }
 
+/// Widest fan of beams a scan may have: a full turn, with room for rounding.
+const MAX_FOV: f64 = std::f64::consts::TAU + 1e-6;
+
+/// Is the 3×3 row-major `cov` a covariance: symmetric (to 1e-9 of its scale) and positive
+/// semi-definite (leading principal minors, with the same slack)? A negative variance would make
+/// the sigma points of pose-uncertain mapping imaginary.
+fn covariance_ok(cov: &[f64; 9]) -> std::result::Result<(), String> {
+    let scale = cov
+        .iter()
+        .fold(0.0f64, |m, c| m.max(c.abs()))
+        .max(f64::MIN_POSITIVE);
+    let tol = 1e-9 * scale;
+    for (i, j) in [(0, 1), (0, 2), (1, 2)] {
+        if (cov[3 * i + j] - cov[3 * j + i]).abs() > tol {
+            return Err(format!(
+                "pose covariance is not symmetric: entry ({}, {}) is {} but ({}, {}) is {}",
+                i + 1,
+                j + 1,
+                cov[3 * i + j],
+                j + 1,
+                i + 1,
+                cov[3 * j + i]
+            ));
+        }
+    }
+    let c = |i: usize, j: usize| cov[3 * i + j];
+    let m1 = c(0, 0);
+    let m2 = c(0, 0) * c(1, 1) - c(0, 1) * c(1, 0);
+    let m3 = c(0, 0) * (c(1, 1) * c(2, 2) - c(1, 2) * c(2, 1))
+        - c(0, 1) * (c(1, 0) * c(2, 2) - c(1, 2) * c(2, 0))
+        + c(0, 2) * (c(1, 0) * c(2, 1) - c(1, 1) * c(2, 0));
+    let diag_ok = (0..3).all(|i| c(i, i) >= -tol);
+    if !diag_ok || m1 < -tol || m2 < -tol * scale || m3 < -tol * scale * scale {
+        return Err(format!(
+            "pose covariance {cov:?} is not positive semi-definite (a variance or a minor is \
+             negative)"
+        ));
+    }
+    Ok(())
+}
+
 /// Check the invariants every reader guarantees and the fmlog writer requires of a scan.
 fn check_scan(scan: &Scan) -> std::result::Result<(), String> {
     let p = &scan.sensor_pose;
@@ -270,10 +311,21 @@ fn check_scan(scan: &Scan) -> std::result::Result<(), String> {
             scan.angle_start, scan.angle_step
         ));
     }
-    if let Some(cov) = &scan.pose_cov
-        && cov.iter().any(|c| !c.is_finite())
-    {
-        return Err("pose covariance is not finite".to_owned());
+    // Beams must fan out: a zero step stacks every beam on one ray, and a fan wider than a full
+    // turn is no sensor (a clockwise sensor's negative step is fine).
+    let n = scan.ranges.len();
+    if n >= 2 && (scan.angle_step == 0.0 || scan.angle_step.abs() * (n - 1) as f64 > MAX_FOV) {
+        return Err(format!(
+            "angle step {} rad over {n} beams: the step must be non-zero and the beams span at \
+             most a full turn",
+            scan.angle_step
+        ));
+    }
+    if let Some(cov) = &scan.pose_cov {
+        if cov.iter().any(|c| !c.is_finite()) {
+            return Err("pose covariance is not finite".to_owned());
+        }
+        covariance_ok(cov)?;
     }
     if let Some(m) = scan.sensor_max
         && !(m.is_finite() && m > 0.0)
@@ -439,5 +491,23 @@ mod tests {
         assert!(bad(&|s| s.sensor_pose.y = f64::INFINITY).contains("pose"));
         assert!(bad(&|s| s.sensor_max = Some(0.0)).contains("max range"));
         assert!(bad(&|s| s.pose_cov = Some([f64::NAN; 9])).contains("covariance"));
+        assert!(bad(&|s| s.angle_step = 0.0).contains("angle step"));
+        assert!(bad(&|s| s.angle_step = 7.0).contains("full turn"));
+        let cov = |c: [f64; 9]| move |s: &mut Scan| s.pose_cov = Some(c);
+        let id = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
+        let mut asym = id;
+        asym[1] = 0.5;
+        assert!(bad(&cov(asym)).contains("not symmetric"));
+        let mut neg = id;
+        neg[4] = -0.1;
+        assert!(bad(&cov(neg)).contains("positive semi-definite"));
+        // Symmetric with positive diagonal but indefinite (|ρ| > 1).
+        let mut indef = id;
+        (indef[1], indef[3]) = (2.0, 2.0);
+        assert!(bad(&cov(indef)).contains("positive semi-definite"));
+        let mut ok = good.clone();
+        ok.angle_step = -0.1; // a clockwise sensor
+        ok.pose_cov = Some([0.01, 0.002, 0.0, 0.002, 0.02, 0.0, 0.0, 0.0, 0.001]);
+        assert!(check_scan(&ok).is_ok());
     }
 }
