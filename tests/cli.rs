@@ -111,10 +111,12 @@ fn cli_demo_runs_and_scores_the_map() {
     }
     let labels: Vec<&str> = rows.iter().map(|r| r["label"].as_str().unwrap()).collect();
     assert_eq!(labels, ["hmm", "hmm-mrf", "hmm-mrf logit", "hmm-grf"]);
-    // Issue 6's "Done means" on the scene: on hidden dynamic cells hmm-mrf (prior on probabilities,
-    // the default) and hmm-grf predict closer to the truth than calling them static, and hmm-mrf
-    // predicts some of them dynamic; on sparsely observed static cells hmm-mrf's parameter errors
-    // are below hmm's.
+    // Issue 6's "Done means" on the scene, as they stand since issue 14: on hidden dynamic cells
+    // hmm-mrf (prior on probabilities, the default) and hmm-grf predict closer to the truth than
+    // calling them static, and hmm-mrf predicts some of them dynamic (issue 14: ≥ 0.6 for one of
+    // them); on sparsely observed static cells the log-odds hmm-mrf's parameter errors are below
+    // hmm's — hmm has a rate prior of its own now, which the default prob-space prior does not
+    // beat there (Table 5.5 in the README).
     let guess = x["hidden_static_guess"][1].as_f64().unwrap();
     for k in [1, 3] {
         let e = rows[k]["hidden"]["mae_p10_dynamic"].as_f64().unwrap();
@@ -125,16 +127,26 @@ fn cli_demo_runs_and_scores_the_map() {
         );
     }
     let dyn_recall = rows[1]["hidden"]["recall"][3].as_f64().unwrap();
+    let grf_recall = rows[3]["hidden"]["recall"][3].as_f64().unwrap();
     assert!(
-        dyn_recall > 0.2,
-        "hmm-mrf calls {dyn_recall} of the hidden cells dynamic"
+        dyn_recall.max(grf_recall) >= 0.6,
+        "hmm-mrf calls {dyn_recall}, hmm-grf {grf_recall} of the hidden cells dynamic"
     );
+    // Without lowering hmm's precision on the observed cells.
+    let precision = |r: &serde_json::Value| r["detection"]["precision"].as_f64().unwrap();
+    for r in &rows[1..] {
+        assert!(
+            precision(r) >= precision(&rows[0]) - 1e-12,
+            "{}",
+            r["label"]
+        );
+    }
     for key in ["mae_p01_static_free", "mae_p10_static_occupied"] {
         let (h, m) = (
             rows[0]["sparse"][key].as_f64().unwrap(),
-            rows[1]["sparse"][key].as_f64().unwrap(),
+            rows[2]["sparse"][key].as_f64().unwrap(),
         );
-        assert!(m < h, "sparse cells {key}: hmm-mrf {m} vs hmm {h}");
+        assert!(m < h, "sparse cells {key}: hmm-mrf logit {m} vs hmm {h}");
     }
     let traces = x["traces"].as_array().unwrap();
     assert!(

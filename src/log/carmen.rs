@@ -244,6 +244,17 @@ fn parse_line(
     stats: &mut ReadStats,
     seen_message: &mut bool,
 ) -> Result<Option<Scan>, Fault> {
+    // A carriage return inside the line (not the `\r\n` end): the file separates its lines by CR
+    // alone (classic Mac), and read by `\n` it is one line — a leading comment would swallow it all.
+    let body = bytes.strip_suffix(b"\n").unwrap_or(bytes);
+    let body = body.strip_suffix(b"\r").unwrap_or(body);
+    if body.contains(&b'\r') {
+        return Err(Fault::fatal(
+            "the line holds a carriage return: the file separates lines by CR alone; convert its \
+             line endings to LF (e.g. `tr '\\r' '\\n'`)"
+                .to_string(),
+        ));
+    }
     // Comments are free text (possibly not UTF-8 in old logs): skip them unread.
     if bytes.trim_ascii_start().first() == Some(&b'#') {
         stats.comments += 1;
@@ -642,6 +653,14 @@ mod tests {
         // A heading outside (−π, π] is wrapped.
         let w = one("FLASER 1 2 0 0 7 0 0 0 1 h 1").unwrap().unwrap();
         assert!((w.sensor_pose.theta - (7.0 - 2.0 * PI)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn cr_only_line_endings_are_an_error_not_one_comment() {
+        let e = err("# written on a Mac\rFLASER 2 1 2 0 0 0 0 0 0 1 h 1\r");
+        assert!(e.contains("carriage return") && e.contains("LF"), "{e}");
+        // CRLF ends are fine.
+        assert!(one("FLASER 2 1 2 0 0 0 0 0 0 1 h 1\r\n").unwrap().is_some());
     }
 
     #[test]
