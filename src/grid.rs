@@ -102,10 +102,21 @@ impl GridGeometry {
         let w = ((max_x - ox) / resolution).floor() + 1.0;
         let h = ((max_y - oy) / resolution).floor() + 1.0;
         if w * h > MAX_CELLS as f64 || w > u32::MAX as f64 || h > u32::MAX as f64 {
+            // Shortest exact-enough form: 1e300 m bounds must not print 300 digits.
+            let num = |v: f64, digits: usize| {
+                if v.abs() < 1e9 {
+                    format!("{v:.digits$}")
+                } else {
+                    format!("{v:.3e}")
+                }
+            };
             return Err(Error::Grid(format!(
-                "bounds {:.1} x {:.1} m at {resolution} m would need {w} x {h} cells, over the limit of {MAX_CELLS}",
-                max_x - min_x,
-                max_y - min_y
+                "bounds {} x {} m at {resolution} m would need {} x {} cells, over the limit of \
+                 {MAX_CELLS}",
+                num(max_x - min_x, 1),
+                num(max_y - min_y, 1),
+                num(w, 0),
+                num(h, 0)
             )));
         }
         Self::new(ox, oy, resolution, w as u32, h as u32)
@@ -252,6 +263,17 @@ mod tests {
         assert!(
             g.cell_of(-1.23, 0.04).is_some() && g.cell_of(3.0, 2.0).is_some(),
             "both corners inside"
+        );
+    }
+
+    #[test]
+    fn a_huge_grid_error_stays_short() {
+        let e = GridGeometry::covering(0.0, 0.0, 1e300, 1.0, 0.05)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.len() < 200 && e.contains("1.000e300") && e.contains("x 21 cells"),
+            "{e}"
         );
     }
 

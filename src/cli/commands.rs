@@ -233,8 +233,9 @@ fn map_dynamic(a: MapDynamicArgs) -> Result<()> {
     }
     let backend = resolve_backend(a.evidence.backend, a.evidence.quiet)?;
     let pb = progress(a.evidence.quiet, "dynamic map");
-    let context = || format!("mapping {}", cfg.base.input.display());
-    let run = dynamic::run_dynamic(&cfg, backend, &pb).with_context(context)?;
+    let input = cfg.base.input.clone();
+    let context = |e| in_input(e, &input);
+    let run = dynamic::run_dynamic(&cfg, backend, &pb).map_err(context)?;
     pb.finish_and_clear();
     dynamic::write_dynamic_outputs(&a.out, &cfg, &run, backend, serde_json::Value::Null)
         .with_context(|| format!("writing outputs to {}", a.out.display()))?;
@@ -262,20 +263,33 @@ fn map_dynamic(a: MapDynamicArgs) -> Result<()> {
     Ok(())
 }
 
+/// A library error of a run on `input`, with "mapping INPUT" in front unless it names a file
+/// itself (parse and I/O errors do: the path would be printed twice).
+fn in_input(e: crate::Error, input: &Path) -> anyhow::Error {
+    let names_a_file = matches!(e, crate::Error::Parse { .. } | crate::Error::Io { .. });
+    let e = anyhow::Error::from(e);
+    if names_a_file {
+        e
+    } else {
+        e.context(format!("mapping {}", input.display()))
+    }
+}
+
 fn map_static(a: MapStaticArgs) -> Result<()> {
     let cfg = static_config(a.input, a.method, &a.evidence)?;
     let backend = resolve_backend(a.evidence.backend, a.evidence.quiet)?;
     let pb = progress(a.evidence.quiet, "mapping");
-    let context = || format!("mapping {}", cfg.input.display());
-    let (survey, survey_s) = survey_for(&cfg).with_context(context)?;
-    let geometry = geometry_for(&cfg, &survey).with_context(context)?;
+    let input = cfg.input.clone();
+    let context = |e| in_input(e, &input);
+    let (survey, survey_s) = survey_for(&cfg).map_err(context)?;
+    let geometry = geometry_for(&cfg, &survey).map_err(context)?;
     let band_rows = a.band_rows.or_else(|| {
         (geometry.len() > banded::BANDED_ABOVE_CELLS && cfg.method.bands())
             .then(|| (banded::AUTO_BAND_CELLS / geometry.width as usize).max(1) as u32)
     });
     if let Some(rows) = band_rows {
         let rep = banded::run_banded(&cfg, backend, rows, &a.out, &pb, survey, survey_s)
-            .with_context(context)?;
+            .map_err(context)?;
         pb.finish_and_clear();
         if !a.evidence.quiet {
             let t = rep.timings_s;
@@ -306,8 +320,7 @@ fn map_static(a: MapStaticArgs) -> Result<()> {
         }
         return Ok(());
     }
-    let mut run =
-        run_static_surveyed(&cfg, backend, &pb, survey, survey_s).with_context(context)?;
+    let mut run = run_static_surveyed(&cfg, backend, &pb, survey, survey_s).map_err(context)?;
     pb.finish_and_clear();
     write_static_outputs(&a.out, &cfg, &mut run, serde_json::Value::Null)
         .with_context(|| format!("writing outputs to {}", a.out.display()))?;
