@@ -431,6 +431,8 @@ fn simulate_dynamic(a: SimDynamicArgs) -> Result<()> {
         let (mx, my) = g.max_corner();
         let eps = g.resolution * 1e-3;
         let um = |v: f64| (v * 1e6).round() / 1e6;
+        // Once: on a random layout it draws the layout and its trajectory again.
+        let per_step = sim::scans_per_step(&cfg);
         eprintln!(
             "{} scans of {} beams, {} steps of {} scans ({:.1} s), {} objects, {} people → {}\n  \
              map it on the truth's grid with\n  fieldmap map dynamic --input {} --step {}scans \
@@ -438,13 +440,13 @@ fn simulate_dynamic(a: SimDynamicArgs) -> Result<()> {
             scans.len(),
             cfg.sim.beams,
             cfg.steps(),
-            sim::scans_per_step(&cfg),
-            sim::scans_per_step(&cfg) as f64 * sim::SCAN_PERIOD,
+            per_step,
+            per_step as f64 * sim::SCAN_PERIOD,
             scene.objects.len(),
             scene.walkers.len(),
             a.out.join("sim.log").display(),
             a.out.join("sim.log").display(),
-            sim::scans_per_step(&cfg),
+            per_step,
             g.resolution,
             um(g.origin_x + eps),
             um(g.origin_y + eps),

@@ -201,6 +201,26 @@ pub struct DetectionMetrics {
     pub mae_p10_identifiable: Option<f64>,
 }
 
+/// The static cells with a truly dynamic cell among their 8 neighbours (the dynamic cells'
+/// neighbourhoods, less the dynamic cells themselves).
+fn border_cells(tcls: &[f32], g: &crate::grid::GridGeometry) -> Vec<bool> {
+    let dynamic = |i: usize| tcls[i] as u8 == class::DYNAMIC;
+    let (w, h) = (g.width as usize, g.height as usize);
+    let mut border = vec![false; tcls.len()];
+    for i in (0..tcls.len()).filter(|&i| dynamic(i)) {
+        let (c, k) = (i % w, i / w);
+        for kk in k.saturating_sub(1)..(k + 2).min(h) {
+            for cc in c.saturating_sub(1)..(c + 2).min(w) {
+                border[kk * w + cc] = true;
+            }
+        }
+    }
+    for (i, b) in border.iter_mut().enumerate() {
+        *b &= !dynamic(i);
+    }
+    border
+}
+
 /// Score the dynamic class of `map` (layers `class`, `observations`, `steps_occupied`,
 /// `steps_free`, `p01`, `p10`) against `truth` (`class`, `inside`, `p01`, `p10`).
 pub fn eval_detection(map: &LayerSet, truth: &LayerSet) -> Result<DetectionMetrics> {
@@ -227,24 +247,7 @@ pub fn eval_detection(map: &LayerSet, truth: &LayerSet) -> Result<DetectionMetri
     );
     let (t01, t10) = (get(truth, "p01", "truth")?, get(truth, "p10", "truth")?);
     let transient = truth.get("transient");
-    let g = truth.geometry;
-    // Static cells with a dynamic cell among their 8 neighbours.
-    let border: Vec<bool> = (0..tcls.len())
-        .map(|i| {
-            let (c, k) = ((i % g.width as usize) as i64, (i / g.width as usize) as i64);
-            tcls[i] as u8 != class::DYNAMIC
-                && (-1..=1).any(|dk| {
-                    (-1..=1).any(|dc| {
-                        let (cc, kk) = (c + dc, k + dk);
-                        cc >= 0
-                            && kk >= 0
-                            && cc < g.width as i64
-                            && kk < g.height as i64
-                            && tcls[(kk * g.width as i64 + cc) as usize] as u8 == class::DYNAMIC
-                    })
-                })
-        })
-        .collect();
+    let border = border_cells(tcls, &truth.geometry);
     let mut m = DetectionMetrics::default();
     let mut transient_ok = 0u64;
     let (mut found_all, mut found_id, mut static_ok, mut static_exact) = (0u64, 0u64, 0u64, 0u64);

@@ -806,6 +806,18 @@ mod tests {
     use super::*;
     use crate::sim::{MIN_CLEARANCE, millimetres, ray_cast};
 
+    /// A beam model without noise: every reading is the ray-cast range to the millimetre.
+    fn noise_free(sim: SimConfig) -> SimConfig {
+        SimConfig {
+            w_hit: 1.0,
+            w_short: 0.0,
+            w_max: 0.0,
+            w_rand: 0.0,
+            sigma_hit: 0.0,
+            ..sim
+        }
+    }
+
     /// A small, quick configuration: `laps` laps of 5 beams.
     fn small(laps: usize, seed: u64) -> DynamicConfig {
         DynamicConfig {
@@ -1039,17 +1051,12 @@ mod tests {
         // A noise-free beam model: every reading is z* to the millimetre, so each scan must match a
         // ray cast against its own lap's occupancy.
         let cfg = DynamicConfig {
-            sim: SimConfig {
+            sim: noise_free(SimConfig {
                 seed: 4,
                 beams: 7,
                 laps: 8,
-                w_hit: 1.0,
-                w_short: 0.0,
-                w_max: 0.0,
-                w_rand: 0.0,
-                sigma_hit: 0.0,
                 ..SimConfig::default()
-            },
+            }),
             ..DynamicConfig::default()
         };
         let (scene, scans) = simulate_dynamic(&cfg).unwrap();
@@ -1108,18 +1115,13 @@ mod tests {
         // Noise-free beams again: each scan must be the ray cast against its step's occupancy plus
         // the people where they are then, and objects hold their state for both laps of a step.
         let cfg = DynamicConfig {
-            sim: SimConfig {
+            sim: noise_free(SimConfig {
                 seed: 3,
                 layout: Layout::Random,
                 beams: 9,
                 laps: 6,
-                w_hit: 1.0,
-                w_short: 0.0,
-                w_max: 0.0,
-                w_rand: 0.0,
-                sigma_hit: 0.0,
                 ..SimConfig::default()
-            },
+            }),
             rates: Rates::Fast,
             laps_per_step: 2,
             people: 2,
