@@ -9,8 +9,8 @@ import sys
 
 out, methods, logs = sys.argv[1], sys.argv[2].split(), sys.argv[3:]
 rows = [
-    "| log | map | AUC | log loss | beam ends on p > 0.5 | beam ends in ROS occupied | time (s) | of which fit (s) |",
-    "|---|---|---|---|---|---|---|---|",
+    "| log | map | AUC | log loss | beam ends on p > 0.5 | beam ends in ROS occupied | passes in ROS occupied | time (s) | of which fit (s) |",
+    "|---|---|---|---|---|---|---|---|---|",
 ]
 
 
@@ -50,7 +50,7 @@ for log in logs:
             rows.append(
                 f"| {log if k == 0 and j == 0 else ''} | {name} | {f(r['auc'], 4)} | "
                 f"{f(r['log_loss'], 4)} | {f(r['hits_above_half'], 3)} | "
-                f"{f(r['hits_marked_occupied'], 3)} | {approx + f(t, 0) if j == 0 else ''} | "
+                f"{f(r['hits_marked_occupied'], 3)} | {f(r.get('passes_marked_occupied'), 4)} | {approx + f(t, 0) if j == 0 else ''} | "
                 f"{approx + f(fit_s, 0) if j == 0 else ''} |"
             )
 # The bar for the default mrf-predict and grf: held-out AUC >= the blur's, log loss <= the

@@ -282,13 +282,8 @@ pub fn run_banded(
     rep.bands = bands.len();
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     let mut exr: Option<ExrBandWriter> = None;
-    let mut ros = RosMapWriter::create(
-        dir,
-        "map",
-        &geometry,
-        output::ros::ROS_OCCUPIED_THRESH,
-        output::ros::ROS_FREE_THRESH,
-    )?;
+    let (ros_occupied, ros_free) = cfg.ros_thresholds();
+    let mut ros = RosMapWriter::create(dir, "map", &geometry, ros_occupied, ros_free)?;
     let mut preview = Preview::new(&geometry);
     progress.set_position(0);
     progress.set_length(bands.len() as u64);
@@ -428,6 +423,7 @@ pub fn run_banded(
         "parameters": cfg,
         "geometry": geometry,
         "cells": { "total": geometry.len(), "observed": rep.observed_cells },
+        "ros": { "occupied_thresh": ros_occupied, "free_thresh": ros_free },
         "sensor": { "no_return": survey.no_return, "config": cfg.sensor },
         "read_stats": survey.stats,
         "scans_read": survey.scans,

@@ -51,6 +51,11 @@ pub struct StaticConfig {
     /// (the demo maps one run's counts with every method).
     #[serde(skip)]
     pub count_fit_parts: bool,
+    /// `occupied_thresh` and `free_thresh` of the ROS export; `None`: [`Self::ros_thresholds`]'s
+    /// defaults for the method.
+    pub ros_occupied: Option<f64>,
+    /// See `ros_occupied`.
+    pub ros_free: Option<f64>,
 }
 
 impl StaticConfig {
@@ -66,6 +71,32 @@ impl StaticConfig {
                     self.grf.evidence == EvidenceModel::Bernoulli && self.grf.fit == FitMode::Auto
                 }
             }
+    }
+
+    /// Is the map calibrated (bernoulli evidence: `probability` is a posterior occupancy)?
+    pub fn calibrated(&self) -> bool {
+        match self.method {
+            StaticMethod::Ogm => false,
+            StaticMethod::MrfFilter | StaticMethod::MrfPredict => {
+                self.mrf.evidence == EvidenceModel::Bernoulli
+            }
+            StaticMethod::Grf => self.grf.evidence == EvidenceModel::Bernoulli,
+        }
+    }
+
+    /// The ROS export's `(occupied_thresh, free_thresh)`: those given, else map_saver's 0.65 and
+    /// 0.196 for the classical maps and 0.5 and 0.196 for the calibrated ones
+    /// ([`output::ros::ROS_OCCUPIED_THRESH_CALIBRATED`] says why).
+    pub fn ros_thresholds(&self) -> (f64, f64) {
+        let occupied = if self.calibrated() {
+            output::ros::ROS_OCCUPIED_THRESH_CALIBRATED
+        } else {
+            output::ros::ROS_OCCUPIED_THRESH
+        };
+        (
+            self.ros_occupied.unwrap_or(occupied),
+            self.ros_free.unwrap_or(output::ros::ROS_FREE_THRESH),
+        )
     }
 
     /// Defaults for `input`: `ogm`, 0.05 m, fitted bounds with a 1 m margin.
@@ -84,6 +115,8 @@ impl StaticConfig {
             mrf: MrfConfig::default(),
             grf: GrfConfig::default(),
             count_fit_parts: false,
+            ros_occupied: None,
+            ros_free: None,
         }
     }
 
@@ -479,15 +512,8 @@ pub fn write_static_outputs(
         };
         output::png::write_layer_png(&dir.join("variance.png"), &g, var, scale)?;
     }
-    output::ros::write_ros_map(
-        dir,
-        "map",
-        &g,
-        prob,
-        observed,
-        output::ros::ROS_OCCUPIED_THRESH,
-        output::ros::ROS_FREE_THRESH,
-    )?;
+    let (ros_occupied, ros_free) = cfg.ros_thresholds();
+    output::ros::write_ros_map(dir, "map", &g, prob, observed, ros_occupied, ros_free)?;
     run.timings.write_s = t.elapsed().as_secs_f64();
     let observed_cells = observed.iter().filter(|&&o| o > 0.0).count();
     let input_size = std::fs::metadata(&cfg.input).map(|m| m.len()).ok();
@@ -499,6 +525,7 @@ pub fn write_static_outputs(
         "parameters": cfg,
         "geometry": g,
         "cells": { "total": g.len(), "observed": observed_cells },
+        "ros": { "occupied_thresh": ros_occupied, "free_thresh": ros_free },
         "sensor": { "no_return": run.survey.no_return, "config": cfg.sensor },
         "read_stats": run.survey.stats,
         "scans_read": run.survey.scans,
@@ -516,4 +543,31 @@ pub fn write_static_outputs(
         "extra": extra,
     });
     output::report::write_json(&dir.join("report.json"), &report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ros_thresholds_are_the_conventions_for_classical_maps_and_one_half_for_calibrated_ones() {
+        let mut cfg = StaticConfig::new("log");
+        assert_eq!(cfg.ros_thresholds(), (0.65, 0.196), "ogm: map_saver's");
+        for method in [
+            StaticMethod::MrfFilter,
+            StaticMethod::MrfPredict,
+            StaticMethod::Grf,
+        ] {
+            cfg.method = method;
+            assert_eq!(cfg.ros_thresholds(), (0.5, 0.196), "{method:?} bernoulli");
+        }
+        cfg.grf.evidence = EvidenceModel::Summed;
+        assert_eq!(cfg.ros_thresholds(), (0.65, 0.196), "grf summed");
+        cfg.method = StaticMethod::MrfPredict;
+        cfg.mrf.evidence = EvidenceModel::Summed;
+        assert_eq!(cfg.ros_thresholds(), (0.65, 0.196), "mrf summed");
+        cfg.ros_occupied = Some(0.8);
+        cfg.ros_free = Some(0.1);
+        assert_eq!(cfg.ros_thresholds(), (0.8, 0.1), "given values win");
+    }
 }

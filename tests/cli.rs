@@ -260,8 +260,24 @@ fn cli_impossible_grid_is_an_error() {
     );
 }
 
-/// Reload map.yaml + map.pgm with map_server's rules and compare with what the map meant.
-fn assert_ros_reload_matches(dir: &Path) {
+/// Reload map.yaml + map.pgm with map_server's rules and compare with what the map meant, at the
+/// thresholds the export should have used (and report.json says it used).
+fn assert_ros_reload_matches(dir: &Path, occupied_thresh: f64, free_thresh: f64) {
+    let yaml = std::fs::read_to_string(dir.join("map.yaml")).unwrap();
+    assert!(
+        yaml.contains(&format!("occupied_thresh: {occupied_thresh:?}\n"))
+            && yaml.contains(&format!("free_thresh: {free_thresh:?}\n")),
+        "{yaml}"
+    );
+    let r = report(dir);
+    assert_eq!(
+        (
+            r["ros"]["occupied_thresh"].as_f64(),
+            r["ros"]["free_thresh"].as_f64()
+        ),
+        (Some(occupied_thresh), Some(free_thresh)),
+        "report.json's ros entry"
+    );
     let map = fieldmap::output::exr::read_exr(&dir.join("map.exr")).unwrap();
     let ros = read_ros_map(&dir.join("map.yaml")).unwrap();
     assert_eq!(ros.geometry.width, map.geometry.width, "width");
@@ -277,7 +293,7 @@ fn assert_ros_reload_matches(dir: &Path) {
     );
     let mut n = [0usize; 3];
     for i in 0..p.len() {
-        let want = ros_classify(p[i], o[i] > 0.0, ROS_OCCUPIED_THRESH, ROS_FREE_THRESH);
+        let want = ros_classify(p[i], o[i] > 0.0, occupied_thresh, free_thresh);
         assert_eq!(ros.cells[i], want, "cell {i}: p {} observed {}", p[i], o[i]);
         n[want as usize] += 1;
         if o[i] == 0.0 {
@@ -301,7 +317,55 @@ fn cli_intel_map_reloads_in_ros_semantics_and_scores_on_heldout_scans() {
     let out = dir.path().join("intel");
     let o = map_static(&log, &out, &["--holdout", "10", "--quiet"], &[]);
     assert!(o.status.success(), "{}", text(&o));
-    assert_ros_reload_matches(&out);
+    assert_ros_reload_matches(&out, ROS_OCCUPIED_THRESH, ROS_FREE_THRESH);
+    // `export` rewrites the ROS files at other thresholds from map.exr.
+    let o = fieldmap(
+        &[
+            "export",
+            "--map",
+            out.to_str().unwrap(),
+            "--ros-occupied",
+            "0.9",
+            "--ros-free",
+            "0.1",
+        ],
+        &[],
+    );
+    assert!(o.status.success(), "{}", text(&o));
+    assert_ros_reload_matches(&out, 0.9, 0.1);
+    let o = fieldmap(
+        &[
+            "export",
+            "--map",
+            out.to_str().unwrap(),
+            "--ros-occupied",
+            "1.5",
+        ],
+        &[],
+    );
+    assert!(
+        !o.status.success() && text(&o).contains("occupied"),
+        "an impossible threshold is an error: {}",
+        text(&o)
+    );
+    let o = fieldmap(&["export", "--map", out.to_str().unwrap()], &[]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert_ros_reload_matches(&out, ROS_OCCUPIED_THRESH, ROS_FREE_THRESH);
+    // A calibrated map exports at 0.5: its probability is a posterior (README, "Which layer for
+    // what").
+    let calibrated = dir.path().join("calibrated");
+    let o = map_static(
+        &log,
+        &calibrated,
+        &["--method", "mrf-predict", "--fit", "off", "--quiet"],
+        &[],
+    );
+    assert!(o.status.success(), "{}", text(&o));
+    assert_ros_reload_matches(
+        &calibrated,
+        fieldmap::output::ros::ROS_OCCUPIED_THRESH_CALIBRATED,
+        ROS_FREE_THRESH,
+    );
     let json = dir.path().join("heldout.json");
     let o = fieldmap(
         &[

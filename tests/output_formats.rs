@@ -375,6 +375,12 @@ fn check_ros_round_trip(occupied_thresh: f64, free_thresh: f64, seed: u64) {
 #[test]
 fn ros_round_trip_keeps_every_cell_class() {
     check_ros_round_trip(ROS_OCCUPIED_THRESH, ROS_FREE_THRESH, 11);
+    // The calibrated maps' export.
+    check_ros_round_trip(
+        fieldmap::output::ros::ROS_OCCUPIED_THRESH_CALIBRATED,
+        ROS_FREE_THRESH,
+        13,
+    );
 }
 
 #[test]

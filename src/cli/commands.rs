@@ -8,8 +8,8 @@ use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use super::{
-    Cli, Command, ConvertArgs, DemoArgs, EvalArgs, EvidenceArgs, MapCommand, MapDynamicArgs,
-    MapStaticArgs, SimDynamicArgs, SimStaticArgs, SimulateCommand,
+    Cli, Command, ConvertArgs, DemoArgs, EvalArgs, EvidenceArgs, ExportArgs, MapCommand,
+    MapDynamicArgs, MapStaticArgs, SimDynamicArgs, SimStaticArgs, SimulateCommand,
 };
 use crate::banded;
 use crate::evidence::{Backend, BackendChoice, NoReturn, SensorConfig};
@@ -44,6 +44,7 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Convert(a) => convert(a),
         Command::Eval(a) => eval_cmd(a),
+        Command::Export(a) => export_cmd(a),
         Command::Bench(a) if a.hmm.is_some() => {
             let cells = a.hmm.unwrap_or(0);
             if !(1..=1 << 26).contains(&cells) || !(2..=65_535).contains(&a.hmm_steps) {
@@ -166,6 +167,8 @@ fn static_config(input: PathBuf, method: StaticMethod, e: &EvidenceArgs) -> Resu
         max_tile_cells: e.max_tile_cells,
         mrf: e.mrf.config(method),
         count_fit_parts: false,
+        ros_occupied: None,
+        ros_free: None,
         grf: GrfConfig {
             evidence: e.mrf.evidence,
             fit: if e.mrf.evidence == EvidenceModel::Bernoulli {
@@ -276,7 +279,11 @@ fn in_input(e: crate::Error, input: &Path) -> anyhow::Error {
 }
 
 fn map_static(a: MapStaticArgs) -> Result<()> {
-    let cfg = static_config(a.input, a.method, &a.evidence)?;
+    let mut cfg = static_config(a.input, a.method, &a.evidence)?;
+    cfg.ros_occupied = a.ros_occupied;
+    cfg.ros_free = a.ros_free;
+    let (occupied, free) = cfg.ros_thresholds();
+    output::ros::check_thresholds(occupied, free).context("--ros-occupied / --ros-free")?;
     let backend = resolve_backend(a.evidence.backend, a.evidence.quiet)?;
     let pb = progress(a.evidence.quiet, "mapping");
     let input = cfg.input.clone();
@@ -483,6 +490,52 @@ fn map_report(dir: &Path) -> Result<serde_json::Value> {
     serde_json::from_str(&text).with_context(|| format!("{}: not valid JSON", p.display()))
 }
 
+/// `export`: the ROS files again from map.exr, at the given thresholds or the method's defaults
+/// (decided from report.json as `map static` decides them); report.json's `ros` entry follows.
+fn export_cmd(a: ExportArgs) -> Result<()> {
+    let mut report = map_report(&a.map)?;
+    let method = report["method"].as_str().unwrap_or_default().to_string();
+    let evidence = |m: &str| report["parameters"][m]["evidence"].as_str() == Some("bernoulli");
+    let calibrated = match method.as_str() {
+        "ogm" => false,
+        "mrf-filter" | "mrf-predict" => evidence("mrf"),
+        "grf" => evidence("grf"),
+        other => bail!(
+            "{}: export rewrites static maps' ROS files; this map's method is `{other}`",
+            a.map.join("report.json").display()
+        ),
+    };
+    let occupied = a.ros_occupied.unwrap_or(if calibrated {
+        output::ros::ROS_OCCUPIED_THRESH_CALIBRATED
+    } else {
+        output::ros::ROS_OCCUPIED_THRESH
+    });
+    let free = a.ros_free.unwrap_or(output::ros::ROS_FREE_THRESH);
+    output::ros::check_thresholds(occupied, free).context("--ros-occupied / --ros-free")?;
+    let exr = a.map.join("map.exr");
+    let map = output::exr::read_exr(&exr)?;
+    let layer = |name: &str| {
+        map.get(name)
+            .with_context(|| format!("{}: no `{name}` layer", exr.display()))
+    };
+    let (prob, observed) = (layer("probability")?, layer("observed")?);
+    output::ros::write_ros_map(&a.map, "map", &map.geometry, prob, observed, occupied, free)?;
+    report["ros"] = serde_json::json!({ "occupied_thresh": occupied, "free_thresh": free });
+    output::report::write_json(&a.map.join("report.json"), &report)?;
+    let ros = prob
+        .iter()
+        .zip(observed)
+        .filter(|&(&p, &o)| {
+            output::ros::ros_classify(p, o > 0.0, occupied, free) == output::ros::RosCell::Occupied
+        })
+        .count();
+    println!(
+        "{}: map.pgm + map.yaml ({method}, occupied_thresh {occupied}, free_thresh {free}): {ros} occupied cells",
+        a.map.display()
+    );
+    Ok(())
+}
+
 fn eval_cmd(a: EvalArgs) -> Result<()> {
     let map = output::exr::read_exr(&a.map.join("map.exr"))
         .with_context(|| format!("reading the map in {}", a.map.display()))?;
@@ -604,18 +657,19 @@ fn eval_cmd(a: EvalArgs) -> Result<()> {
                 rows.push((b.name.to_string(), mb));
             }
             println!(
-                "{:<16} {:>8} {:>9} {:>10} {:>12}",
-                "map", "AUC", "log loss", "hits p>0.5", "hits in ROS"
+                "{:<16} {:>8} {:>9} {:>10} {:>12} {:>14}",
+                "map", "AUC", "log loss", "hits p>0.5", "hits in ROS", "passes in ROS"
             );
             let f = |v: Option<f64>, d: usize| v.map_or("-".to_string(), |v| format!("{v:.d$}"));
             for (name, r) in &rows {
                 println!(
-                    "{:<16} {:>8} {:>9} {:>10} {:>12}",
+                    "{:<16} {:>8} {:>9} {:>10} {:>12} {:>14}",
                     name,
                     f(r.auc, 4),
                     f(r.log_loss, 4),
                     f(r.hits_above_half, 3),
-                    f(r.hits_marked_occupied, 3)
+                    f(r.hits_marked_occupied, 3),
+                    f(r.passes_marked_occupied, 4)
                 );
             }
             // A list, in order: the map first, then the baselines.

@@ -42,6 +42,9 @@ pub enum Command {
     Convert(ConvertArgs),
     /// Score a map against ground truth or held-out beams.
     Eval(EvalArgs),
+    /// Rewrite a static map's ROS export (map.pgm + map.yaml) at other thresholds, from its
+    /// map.exr, without recomputing the map.
+    Export(ExportArgs),
     /// Measure beam integration throughput, CPU vs GPU, on a log.
     Bench(BenchArgs),
     /// Record the robot's serial frames into an .fmlog (until Ctrl-C, --duration or disconnect).
@@ -325,6 +328,14 @@ pub struct MapStaticArgs {
     /// cells when the grid has more than 64 Mi cells, else the whole grid at once.
     #[arg(long)]
     pub band_rows: Option<u32>,
+    /// `occupied_thresh` of the ROS export (map.pgm + map.yaml): cells with `probability` above it
+    /// are obstacles. Default: 0.65 (map_saver's) for ogm and summed evidence, 0.5 for the
+    /// calibrated maps, whose probability is a posterior (README, "Which layer for what").
+    #[arg(long)]
+    pub ros_occupied: Option<f64>,
+    /// `free_thresh` of the ROS export: cells below it are free (default 0.196, map_saver's).
+    #[arg(long)]
+    pub ros_free: Option<f64>,
     /// Evidence flags.
     #[command(flatten)]
     pub evidence: EvidenceArgs,
@@ -586,6 +597,20 @@ pub struct EvalArgs {
     /// p > 0.5 and on cells the ROS export marks occupied).
     #[arg(long, requires = "heldout")]
     pub baselines: bool,
+}
+
+/// `export` flags.
+#[derive(Debug, Args)]
+pub struct ExportArgs {
+    /// A map folder written by `map static` (map.exr, report.json).
+    #[arg(long)]
+    pub map: PathBuf,
+    /// `occupied_thresh` (default: the method's, as `map static --ros-occupied`).
+    #[arg(long)]
+    pub ros_occupied: Option<f64>,
+    /// `free_thresh` (default 0.196).
+    #[arg(long)]
+    pub ros_free: Option<f64>,
 }
 
 /// `bench` flags.

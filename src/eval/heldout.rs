@@ -52,6 +52,9 @@ pub struct HeldoutMetrics {
     /// Share of the occupied labels on cells marked occupied by a given classification (the map's
     /// ROS export in `eval --baselines`); `None` when none was given.
     pub hits_marked_occupied: Option<f64>,
+    /// Share of the free labels (held-out beams passing through a cell) on cells marked occupied:
+    /// the false obstacles a planner would meet, the price of `hits_marked_occupied`.
+    pub passes_marked_occupied: Option<f64>,
 }
 
 /// The labels of a log's held-out beams on a grid: per cell, how many held-out beams ended there
@@ -181,7 +184,7 @@ pub fn score_heldout(
         }
     }
     let (mut labels_occupied, mut labels_free, mut on_unobserved) = (0u64, 0u64, 0u64);
-    let (mut above_half, mut marked) = (0u64, 0u64);
+    let (mut above_half, mut marked, mut marked_free) = (0u64, 0u64, 0u64);
     let mut log_loss = 0.0f64;
     let mut cells: Vec<(f32, u64, u64)> = Vec::new();
     for i in 0..n {
@@ -201,6 +204,7 @@ pub fn score_heldout(
         }
         if marked_occupied.is_some_and(|m| m[i]) {
             marked += o;
+            marked_free += f;
         }
         cells.push((p as f32, o, f));
     }
@@ -216,6 +220,8 @@ pub fn score_heldout(
         labels_on_unobserved: observed.map(|_| on_unobserved),
         hits_above_half: share(above_half),
         hits_marked_occupied: marked_occupied.and_then(|_| share(marked)),
+        passes_marked_occupied: marked_occupied
+            .and_then(|_| (labels_free > 0).then(|| marked_free as f64 / labels_free as f64)),
     })
 }
 
@@ -343,6 +349,41 @@ mod tests {
                 "case {case}: rank AUC {a} vs pairwise {b}"
             );
         }
+    }
+
+    #[test]
+    fn marked_cells_count_the_hits_they_keep_and_the_passes_they_block() {
+        let geometry = GridGeometry::new(0.0, 0.0, 1.0, 4, 1).unwrap();
+        let labels = HeldoutLabels {
+            geometry,
+            scans: 1,
+            beams: 4,
+            occupied: vec![3, 0, 1, 0],
+            free: vec![1, 5, 0, 4],
+        };
+        let p = [0.9f32, 0.6, 0.4, 0.1];
+        let marked = [true, true, false, false];
+        let m = score_heldout(&labels, &p, None, None, Some(&marked)).unwrap();
+        assert_eq!(m.hits_above_half, Some(0.75), "3 of 4 beam ends on p > 0.5");
+        assert_eq!(
+            m.hits_marked_occupied,
+            Some(0.75),
+            "3 of 4 beam ends marked"
+        );
+        assert_eq!(
+            m.passes_marked_occupied,
+            Some(0.6),
+            "6 of 10 passes blocked"
+        );
+        let unmarked = score_heldout(&labels, &p, None, None, None).unwrap();
+        assert_eq!(
+            (
+                unmarked.hits_marked_occupied,
+                unmarked.passes_marked_occupied
+            ),
+            (None, None),
+            "no classification given"
+        );
     }
 
     #[test]

@@ -28,6 +28,16 @@ use crate::grid::GridGeometry;
 pub const ROS_OCCUPIED_THRESH: f64 = 0.65;
 /// map_server's customary `free_thresh` (what map_saver writes).
 pub const ROS_FREE_THRESH: f64 = 0.196;
+/// `occupied_thresh` of the calibrated maps' exports (`mrf-filter`, `mrf-predict`, `grf` under
+/// bernoulli evidence). Their `probability` is a posterior probability of the event "this cell is
+/// an obstacle" (its beam-end rate above the inverse model's break-even,
+/// [`crate::methods::static_map::beam_model::occupancy`]), so the export marks a cell occupied when
+/// that event is more likely than not — the Bayes decision when a missed obstacle and a false one
+/// cost the same. map_saver's 0.65 is a convention for the classical grid, whose `p` is not a
+/// posterior (one hit gives 0.7): on a calibrated map it asks for 65 % certainty before a cell
+/// blocks a planner, which drops walls seen by few beams (measured on the Freiburg campus log: see
+/// the README's "Which layer for what"). `map static --ros-occupied` overrides it.
+pub const ROS_OCCUPIED_THRESH_CALIBRATED: f64 = 0.5;
 
 /// Preferred pixel value of occupied cells (map_saver's).
 const PIXEL_OCCUPIED: u8 = 0;
@@ -83,6 +93,12 @@ pub fn map_server_cell(v: u8, negate: bool, occupied_thresh: f64, free_thresh: f
     } else {
         RosCell::Unknown
     }
+}
+
+/// Check that an export can be written with these thresholds (finite, `free <= occupied`, and
+/// an 8-bit pixel value for each class); the errors of [`write_ros_map`].
+pub fn check_thresholds(occupied_thresh: f64, free_thresh: f64) -> Result<()> {
+    pixel_values(occupied_thresh, free_thresh).map(|_| ())
 }
 
 /// Pixel values `(occupied, free, unknown)` that `map_server` reads back as those classes under
