@@ -15,7 +15,7 @@ fn inputs() -> Vec<(&'static str, GridGeometry, Vec<Beam>)> {
     let mut out = Vec::new();
     let intel = fieldmap::bench::default_log();
     let (g, mut beams, _) =
-        fieldmap::bench::load_beams(&intel, 0.05).expect("the Intel log of ../shared/data");
+        fieldmap::bench::load_beams(&intel, 0.05).expect("the Intel log of data");
     if crate::smoke() {
         beams.truncate(5000);
     }

@@ -25,7 +25,7 @@ fn grf_update(c: &mut Criterion) {
     }
     let cfg = StaticConfig::new(fieldmap::bench::default_log());
     let counts: Counts = run_static(&cfg, Backend::Cpu, &indicatif::ProgressBar::hidden())
-        .expect("the Intel log of ../shared/data")
+        .expect("the Intel log of data")
         .counts;
     let tiles = if crate::smoke() { 3 } else { 32 };
     let mut group = c.benchmark_group("kernels/grf_update");

@@ -16,10 +16,10 @@ use crate::mapping::{StaticConfig, geometry_for};
 use crate::solver::GridSystem;
 use rayon::prelude::*;
 
-/// The Intel lab log of `../shared/data` (the bench's default input).
+/// The Intel lab log of the repository's `data/` (the bench's default input).
 pub fn default_log() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared/data/intel-lab-gfs-corrected/intel-corrected.log.gz")
+        .join("data/intel-lab-gfs-corrected/intel-corrected.log.gz")
 }
 
 /// All beams of a log prepared against its fitted grid (default sensor options), for benchmarking.

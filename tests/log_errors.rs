@@ -1,7 +1,7 @@
 //! Log readers on bad input: every malformed log in `tests/corpus/` (plus a few made at test time:
 //! truncated `.gz`, damaged `.fmlog`) must give an error that names the file, the line or byte
 //! offset and the problem, never a panic; `lenient` must skip exactly the bad records. Also reads
-//! the real logs of `../shared/data` in full and checks their counts.
+//! the real logs of `data/` in full and checks their counts.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -333,13 +333,13 @@ fn log_errors_missing_file_is_an_io_error() {
     assert!(err.contains("no_such_file.log"), "{err}");
 }
 
-// ---- the real logs of ../shared/data ----
+// ---- the real logs of data/ ----
 
 fn data_dir() -> PathBuf {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data");
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("data");
     assert!(
         dir.is_dir(),
-        "the shared robot logs are expected at {} (the shared/ folder beside the repository clone); \
+        "the robot logs are expected at {} (the repository's data/ folder); \
          these tests need them and do not skip",
         dir.display()
     );
@@ -357,7 +357,7 @@ struct Expect {
     sensor_max: Option<f32>,
 }
 
-/// Every CARMEN log of the shared data, with its counts (see each folder's SOURCE.md).
+/// Every CARMEN log of `data/`, with its counts (see each folder's SOURCE.md).
 #[rustfmt::skip]
 const CARMEN_LOGS: &[Expect] = &[
     Expect { file: "intel-lab-gfs-corrected/intel-corrected.log.gz", scans: 910, beams: 180, odom: 14541, params: 2, neff: 910, comments: 2, sensor_max: None },
@@ -375,7 +375,7 @@ const CARMEN_LOGS: &[Expect] = &[
 
 fn check_log(e: &Expect) {
     let path = data_dir().join(e.file);
-    assert!(path.is_file(), "missing shared log {}", path.display());
+    assert!(path.is_file(), "missing log {}", path.display());
     let t0 = std::time::Instant::now();
     let mut reader = open_scans(&path, &STRICT).unwrap();
     let mut n = 0u64;
@@ -446,20 +446,20 @@ fn log_errors_real_intel_and_csail() {
 }
 
 #[test]
-fn log_errors_every_shared_carmen_log_parses_strictly() {
+fn log_errors_every_carmen_log_in_data_parses_strictly() {
     for e in CARMEN_LOGS {
         check_log(e);
     }
 }
 
 #[test]
-fn log_errors_non_carmen_shared_logs_are_refused() {
+fn log_errors_non_carmen_logs_in_data_are_refused() {
     for (file, first_field) in [
         ("duke-loop5-dpslam/loop5.log", "'Odometry'"),
         ("mines-paristech-coreslam/exp1.dat", "'212387282'"),
     ] {
         let path = data_dir().join(file);
-        assert!(path.is_file(), "missing shared log {}", path.display());
+        assert!(path.is_file(), "missing log {}", path.display());
         for opts in [STRICT, LENIENT] {
             let (scans, error, _) = read(&path, &opts);
             let error = error.unwrap_or_else(|| panic!("{file} was read as CARMEN"));

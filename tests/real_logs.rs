@@ -1,4 +1,4 @@
-//! Real CARMEN logs of ../shared/data end to end: both backends give identical `hits`/`misses`, and
+//! Real CARMEN logs of `data/` end to end: both backends give identical `hits`/`misses`, and
 //! the Intel map scores well on held-out scans.
 
 use fieldmap::evidence::Backend;
@@ -55,7 +55,7 @@ fn csail_robotlaser_counts_identical_on_cpu_and_gpu() {
     parity_on("mit-csail-course-robotlaser/csail.log", 0.05);
 }
 
-/// Every CARMEN log of ../shared/data (FLASER, ROBOTLASER1; plain, .clf and .gz).
+/// Every CARMEN log of `data/` (FLASER, ROBOTLASER1; plain, .clf and .gz).
 pub(crate) const CARMEN_LOGS: &[&str] = &[
     "aces-gfs-corrected/aces-corrected.log.gz",
     "fhw-museum-gfs-corrected/fhw-corrected.log.gz",

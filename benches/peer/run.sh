@@ -37,8 +37,8 @@ cd "$(dirname "$0")/../.."
 REPEAT="${REPEAT:-5}"
 RES="${RES:-0.05}"
 LOGS=(
-  ../shared/data/intel-lab-gfs-corrected/intel-corrected.log.gz
-  ../shared/data/fr079-gfs-corrected/freiburg-079-corrected.log.gz
+  data/intel-lab-gfs-corrected/intel-corrected.log.gz
+  data/fr079-gfs-corrected/freiburg-079-corrected.log.gz
 )
 OUTDIR=target/peer
 mkdir -p "$OUTDIR"

@@ -616,7 +616,7 @@ pub struct ExportArgs {
 /// `bench` flags.
 #[derive(Debug, Args)]
 pub struct BenchArgs {
-    /// Log to integrate (default: the Intel lab log of ../shared/data).
+    /// Log to integrate (default: the Intel lab log in the repository's data/).
     #[arg(long)]
     pub input: Option<PathBuf>,
     /// Cell side in metres.

@@ -2,7 +2,7 @@
 //! the max-range-as-free switch, and the beam model each scan gets.
 //!
 //! No-return detection: each laser writes its own code when nothing comes back (81.91, 81.83, ~51.1,
-//! 50.0, 32.767 m, 8.18–8.19 m in the logs of `shared/data`; see their SOURCE.md). Such a code is the
+//! 50.0, 32.767 m, 8.18–8.19 m in the logs of `data/`; see their SOURCE.md). Such a code is the
 //! *most common per-scan maximum* of a log, because most scans contain at least one beam with no
 //! return. So: take the mode of the per-scan maxima; if it falls in a known code's interval, every
 //! reading at or above the interval's lower end is "no hit". Otherwise no reading is a no-return

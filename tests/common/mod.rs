@@ -23,14 +23,14 @@ pub(crate) fn gpu() -> &'static Gpu {
     g
 }
 
-/// `../shared/data/<rel>` beside the repository (CI lays shared/ there). Missing data is a failure.
+/// `data/<rel>` in the repository (the public logs, each with its SOURCE.md). Missing data is a failure.
 pub(crate) fn data(rel: &str) -> PathBuf {
     let p = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared/data")
+        .join("data")
         .join(rel);
     assert!(
         p.exists(),
-        "test data {} is missing: the shared/ folder must sit beside the repository",
+        "test data {} is missing: it belongs in the repository's data/ folder",
         p.display()
     );
     p
