@@ -10,8 +10,20 @@ pub enum Location {
     Line(u64),
     /// Byte offset into a binary file (or into the decompressed stream of a `.gz`).
     Offset(u64),
+    /// 1-based index of a message in a bag (in the order the bag stores them).
+    Message(u64),
     /// No finer position is known (e.g. the file could not be opened).
     File,
+}
+
+impl Location {
+    /// `": line 12"` and the like after a file name; nothing for [`Location::File`].
+    fn suffix(&self) -> String {
+        match self {
+            Location::File => String::new(),
+            l => format!(": {l}"),
+        }
+    }
 }
 
 impl std::fmt::Display for Location {
@@ -19,6 +31,7 @@ impl std::fmt::Display for Location {
         match self {
             Location::Line(l) => write!(f, "line {l}"),
             Location::Offset(o) => write!(f, "byte offset {o}"),
+            Location::Message(m) => write!(f, "message {m}"),
             Location::File => write!(f, "file"),
         }
     }
@@ -28,7 +41,7 @@ impl std::fmt::Display for Location {
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     /// An input file is malformed: names the file, the line or byte offset, and the problem.
-    #[error("{}: {location}: {message}", path.display())]
+    #[error("{}{}: {message}", path.display(), location.suffix())]
     Parse {
         /// The offending file.
         path: PathBuf,

@@ -34,8 +34,7 @@ pub struct StaticConfig {
     pub margin: f64,
     /// Sensor interpretation.
     pub sensor: SensorConfig,
-    /// Reader options.
-    #[serde(skip)]
+    /// Reader options (recorded: `eval --heldout` reads the log as the map did).
     pub read: ReadOptions,
     /// Hold out every N-th scan (index % N == 0) for `eval --heldout`.
     pub holdout_every: Option<u32>,
@@ -227,6 +226,17 @@ pub fn survey_for(cfg: &StaticConfig) -> Result<(Survey, f64)> {
             o.len(),
             shown.join(", "),
             if o.len() > 5 { ", …" } else { "" }
+        );
+    }
+    for w in &survey.stats.warnings {
+        eprintln!("warning: {}: {w}", cfg.input.display());
+    }
+    if survey.stats.scans_without_pose > 0 {
+        eprintln!(
+            "warning: {}: {} scan(s) skipped: their stamps lie outside the poses' time span (no \
+             transform to interpolate)",
+            cfg.input.display(),
+            survey.stats.scans_without_pose
         );
     }
     Ok((survey, t.elapsed().as_secs_f64()))

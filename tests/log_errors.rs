@@ -9,8 +9,8 @@ use std::path::{Path, PathBuf};
 use fieldmap::log::{FmlogWriter, ReadOptions, ReadStats, open_scans};
 use fieldmap::scan::Scan;
 
-const STRICT: ReadOptions = ReadOptions { lenient: false };
-const LENIENT: ReadOptions = ReadOptions { lenient: true };
+const STRICT: ReadOptions = ReadOptions::new(false);
+const LENIENT: ReadOptions = ReadOptions::new(true);
 
 fn corpus(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))

@@ -1,5 +1,6 @@
 //! The one integration-test binary (one link instead of many): each module is one area.
 
+mod bags;
 mod cli;
 mod common;
 mod dynamic;

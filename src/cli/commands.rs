@@ -8,7 +8,7 @@ use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use super::{
-    Cli, Command, ConvertArgs, DemoArgs, EvalArgs, EvidenceArgs, ExportArgs, MapCommand,
+    Cli, Command, ConvertArgs, DemoArgs, EvalArgs, EvidenceArgs, ExportArgs, InfoArgs, MapCommand,
     MapDynamicArgs, MapStaticArgs, SimDynamicArgs, SimStaticArgs, SimulateCommand,
 };
 use crate::banded;
@@ -84,7 +84,10 @@ pub fn run(cli: Cli) -> Result<()> {
             crate::robot::capture::run_capture_cli(&a.port, a.baud, &a.out, a.duration, a.quiet)
         }
         Command::Localize(a) => crate::robot::localize::run_localize_cli(&a),
-        Command::Info => info(),
+        Command::Info(a) => match &a.input {
+            Some(input) => describe_log(input, &a),
+            None => info(),
+        },
     }
 }
 
@@ -162,7 +165,10 @@ fn static_config(input: PathBuf, method: StaticMethod, e: &EvidenceArgs) -> Resu
             alpha: e.alpha,
             pose_uncertainty: !e.mean_poses,
         },
-        read: ReadOptions { lenient: e.lenient },
+        read: ReadOptions {
+            lenient: e.lenient,
+            bag: e.bag.options(),
+        },
         holdout_every: e.holdout,
         max_tile_cells: e.max_tile_cells,
         mrf: e.mrf.config(method),
@@ -465,11 +471,15 @@ fn simulate_dynamic(a: SimDynamicArgs) -> Result<()> {
 }
 
 fn convert(a: ConvertArgs) -> Result<()> {
-    let stats =
-        crate::log::convert_to_fmlog(&a.input, &a.output, &ReadOptions { lenient: a.lenient })
-            .with_context(|| {
-                format!("converting {} to {}", a.input.display(), a.output.display())
-            })?;
+    let stats = crate::log::convert_to_fmlog(
+        &a.input,
+        &a.output,
+        &ReadOptions {
+            lenient: a.lenient,
+            bag: a.bag.options(),
+        },
+    )
+    .with_context(|| format!("converting {} to {}", a.input.display(), a.output.display()))?;
     eprintln!(
         "{} scans → {} ({} odom, {} param, {} unknown message types, {} malformed skipped)",
         stats.scans,
@@ -603,15 +613,11 @@ fn eval_cmd(a: EvalArgs) -> Result<()> {
             .context("report.json: sensor.config")?;
         let no_return: NoReturn = serde_json::from_value(report["sensor"]["no_return"].clone())
             .context("report.json: sensor.no_return")?;
-        let labels = eval::heldout_labels(
-            &map.geometry,
-            log,
-            &ReadOptions::default(),
-            &sensor,
-            &no_return,
-            every,
-        )
-        .with_context(|| format!("scoring on held-out scans of {}", log.display()))?;
+        // The log is read as the map read it (a bag's topics and pose source).
+        let read: ReadOptions =
+            serde_json::from_value(report["parameters"]["read"].clone()).unwrap_or_default();
+        let labels = eval::heldout_labels(&map.geometry, log, &read, &sensor, &no_return, every)
+            .with_context(|| format!("scoring on held-out scans of {}", log.display()))?;
         // The map's own ROS export, as a planner loads it.
         let yaml = a.map.join("map.yaml");
         let ros_occupied: Option<Vec<bool>> = if yaml.exists() {
@@ -1304,6 +1310,69 @@ fn demo_sweeps(
         out.push((name, rows));
     }
     Ok(out)
+}
+
+/// `info --input LOG`: a bag's topics and what `map` would use; another log's record counts.
+fn describe_log(input: &Path, a: &InfoArgs) -> Result<()> {
+    let read = ReadOptions {
+        lenient: false,
+        bag: a.bag.options(),
+    };
+    let storage = crate::log::bag::storage_file(input)?;
+    if crate::log::bag::sniff(&storage)?.is_some() {
+        let info = crate::log::bag::bag_info(input, &read)?;
+        if a.json {
+            println!("{}", serde_json::to_string_pretty(&info)?);
+            return Ok(());
+        }
+        println!("{}: {} bag", input.display(), info.format);
+        let w = info
+            .topics
+            .iter()
+            .map(|t| t.topic.len())
+            .max()
+            .unwrap_or(5)
+            .max(5);
+        let tw = info
+            .topics
+            .iter()
+            .map(|t| t.type_name.len())
+            .max()
+            .unwrap_or(4)
+            .max(4);
+        println!("  {:<w$}  {:<tw$}  {:>9}", "topic", "type", "messages");
+        for t in &info.topics {
+            println!("  {:<w$}  {:<tw$}  {:>9}", t.topic, t.type_name, t.count);
+        }
+        println!("  TF frames: {}", info.frames.join(", "));
+        match (&info.scan_topic, &info.pose_source, &info.problem) {
+            (Some(s), Some(p), _) => {
+                println!("map would read scans from {s}, poses from {p}")
+            }
+            (_, _, Some(problem)) => println!("map cannot read it as it is: {problem}"),
+            _ => {}
+        }
+        for w in &info.warnings {
+            println!("warning: {w}");
+        }
+        return Ok(());
+    }
+    let mut r = crate::log::open_scans(input, &read)?;
+    let scans = (&mut r).try_fold(0u64, |n, s| s.map(|_| n + 1))?;
+    let stats = r.stats();
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(stats)?);
+    } else {
+        println!(
+            "{}: {} log, {} scans, {} odometry messages, {} lines",
+            input.display(),
+            stats.format,
+            scans,
+            stats.odom,
+            stats.lines
+        );
+    }
+    Ok(())
 }
 
 fn info() -> Result<()> {

@@ -67,8 +67,9 @@ pub enum Command {
     /// (per frame: dead reckoning, UKF, URTS means and the URTS covariance) and `report.json`
     /// (update counts; with --truth the RMSE of each estimate).
     Localize(LocalizeArgs),
-    /// List GPU adapters, their limits and features.
-    Info,
+    /// List GPU adapters, their limits and features; with --input, describe a log instead (a
+    /// bag's topics, types and counts, and what `map` would read from it).
+    Info(InfoArgs),
 }
 
 /// `map` subcommands.
@@ -135,6 +136,9 @@ pub struct EvidenceArgs {
     /// Skip malformed records (and count them) instead of stopping at the first.
     #[arg(long)]
     pub lenient: bool,
+    /// Bag topics.
+    #[command(flatten)]
+    pub bag: BagArgs,
     /// Leave out every N-th scan (scan index % N == 0), to score the map on them with `eval --heldout`.
     #[arg(long)]
     pub holdout: Option<u32>,
@@ -317,7 +321,8 @@ pub struct MapStaticArgs {
     /// Method.
     #[arg(long, value_enum, default_value_t = StaticMethod::Ogm)]
     pub method: StaticMethod,
-    /// The log: CARMEN text (.log, .clf), gzip-compressed CARMEN, or .fmlog.
+    /// The log: CARMEN text (.log, .clf), gzip-compressed CARMEN, .fmlog, or a ROS bag (ROS 1
+    /// .bag, ROS 2 .mcap or .db3, or a rosbag2 folder).
     #[arg(long)]
     pub input: PathBuf,
     /// Output folder (created if missing).
@@ -564,13 +569,40 @@ pub struct DemoArgs {
 /// `convert` arguments.
 #[derive(Debug, Args)]
 pub struct ConvertArgs {
-    /// Input log (CARMEN text, .gz, or .fmlog).
+    /// Input log (CARMEN text, .gz, .fmlog, or a ROS bag: .bag, .mcap, .db3 or a rosbag2 folder).
     pub input: PathBuf,
     /// Output .fmlog.
     pub output: PathBuf,
     /// Skip malformed records instead of stopping.
     #[arg(long)]
     pub lenient: bool,
+    /// Bag topics.
+    #[command(flatten)]
+    pub bag: BagArgs,
+}
+
+/// Which topics of a ROS bag to read (other logs ignore them).
+#[derive(Debug, Clone, Args)]
+pub struct BagArgs {
+    /// ROS bags: the LaserScan or MultiEchoLaserScan topic (default: the bag's only one).
+    #[arg(long)]
+    pub scan_topic: Option<String>,
+    /// ROS bags: where the laser's pose comes from — `tf:FIXED_FRAME` (the TF chain to the
+    /// laser's frame at each scan's stamp), `odom:TOPIC` (nav_msgs/Odometry) or `pose:TOPIC`
+    /// (PoseStamped / PoseWithCovarianceStamped, covariances feed pose-uncertain mapping), both
+    /// composed with the TF base → laser. Default: tf:map, else tf:odom with a warning.
+    #[arg(long)]
+    pub pose_source: Option<crate::log::bag::PoseSource>,
+}
+
+impl BagArgs {
+    /// The reader's options.
+    pub fn options(&self) -> crate::log::bag::BagOptions {
+        crate::log::bag::BagOptions {
+            scan_topic: self.scan_topic.clone(),
+            pose_source: self.pose_source.clone(),
+        }
+    }
 }
 
 /// `eval` flags.
@@ -597,6 +629,20 @@ pub struct EvalArgs {
     /// p > 0.5 and on cells the ROS export marks occupied).
     #[arg(long, requires = "heldout")]
     pub baselines: bool,
+}
+
+/// `info` flags.
+#[derive(Debug, Args)]
+pub struct InfoArgs {
+    /// A log to describe (any format `map` reads).
+    #[arg(long)]
+    pub input: Option<PathBuf>,
+    /// Bag topics (as `map` would be given them).
+    #[command(flatten)]
+    pub bag: BagArgs,
+    /// Print the description as JSON.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// `export` flags.

@@ -761,7 +761,7 @@ mod tests {
         let mut r = CarmenReader::new(
             text,
             Path::new("mem.log"),
-            &ReadOptions { lenient },
+            &ReadOptions::new(lenient),
             "carmen",
         );
         let items: Vec<_> = (&mut r).collect();

@@ -563,7 +563,8 @@ mod tests {
     }
 
     fn read_bytes(bytes: &[u8], lenient: bool) -> (Result<Vec<Scan>>, ReadStats) {
-        let mut r = match FmlogReader::open(bytes, Path::new("t.fmlog"), &ReadOptions { lenient }) {
+        let mut r = match FmlogReader::open(bytes, Path::new("t.fmlog"), &ReadOptions::new(lenient))
+        {
             Ok(r) => r,
             Err(e) => return (Err(e), ReadStats::default()),
         };

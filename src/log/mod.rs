@@ -14,6 +14,7 @@
 //! (or byte offset). [`ReadOptions::lenient`] skips bad records instead and counts them in
 //! [`ReadStats`], for salvaging damaged logs.
 
+pub mod bag;
 mod carmen;
 pub mod fmlog;
 
@@ -33,12 +34,25 @@ pub const MAX_BEAMS: usize = 100_000;
 const MAX_BAD_EXAMPLES: usize = 5;
 
 /// How to read a log.
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ReadOptions {
     /// Skip malformed records (counting them in [`ReadStats`]) instead of stopping at the first one.
     /// Errors that make the rest of the file unreadable (I/O errors, a truncated or corrupt gzip
     /// stream or fmlog tail, a file that is not a log at all) still end reading.
     pub lenient: bool,
+    /// Which topics of a ROS bag to read (ignored for other logs).
+    #[serde(default)]
+    pub bag: bag::BagOptions,
+}
+
+impl ReadOptions {
+    /// Strict (`lenient` false) or lenient reading, bag defaults.
+    pub const fn new(lenient: bool) -> Self {
+        ReadOptions {
+            lenient,
+            bag: bag::BagOptions::DEFAULT,
+        }
+    }
 }
 
 /// What a reader has seen so far (final once the iterator returned `None`).
@@ -62,8 +76,13 @@ pub struct ReadStats {
     pub bad_records_skipped: u64,
     /// The error messages of the first few skipped records.
     pub bad_record_examples: Vec<String>,
-    /// `"carmen"`, `"carmen.gz"` or `"fmlog"`.
+    /// `"carmen"`, `"carmen.gz"`, `"fmlog"`, `"ros1-bag"`, `"mcap"` or `"db3"`.
     pub format: String,
+    /// Bags: scans skipped because no pose covers their stamp (before the first transform or
+    /// after the last).
+    pub scans_without_pose: u64,
+    /// Things the reader noticed that a user should hear about (e.g. a bag read in `odom`).
+    pub warnings: Vec<String>,
 }
 
 impl ReadStats {
@@ -109,6 +128,7 @@ enum Inner {
     Text(carmen::CarmenReader<BufReader<File>>),
     Gz(carmen::CarmenReader<carmen::GzSource>),
     Fmlog(fmlog::FmlogReader<BufReader<File>>),
+    Bag(Box<bag::BagScans>),
 }
 
 impl ScanReader {
@@ -118,6 +138,7 @@ impl ScanReader {
             Inner::Text(r) => r.stats(),
             Inner::Gz(r) => r.stats(),
             Inner::Fmlog(r) => r.stats(),
+            Inner::Bag(r) => r.stats(),
         }
     }
 }
@@ -130,6 +151,7 @@ impl Iterator for ScanReader {
             Inner::Text(r) => r.next(),
             Inner::Gz(r) => r.next(),
             Inner::Fmlog(r) => r.next(),
+            Inner::Bag(r) => r.next(),
         }
     }
 }
@@ -152,14 +174,19 @@ const FOREIGN_MAGIC: &[(&[u8], &str)] = &[
 /// Errors here: the file cannot be opened, or its header says it is not a log (a PNG, an fmlog
 /// with a bad magic or an unknown version). Everything later is reported by the iterator.
 pub fn open_scans(path: &Path, opts: &ReadOptions) -> Result<ScanReader> {
+    // A rosbag2 folder stands for its storage file.
+    let storage = bag::storage_file(path)?;
+    let path = storage.as_path();
     let mut file = File::open(path).map_err(|e| Error::io(path, e))?;
-    let mut magic = [0u8; 8];
+    let mut magic = [0u8; 16];
     let got = read_full(&mut file, &mut magic).map_err(|e| Error::io(path, e))?;
     let magic = &magic[..got];
     file.seek(SeekFrom::Start(0))
         .map_err(|e| Error::io(path, e))?;
 
-    let inner = if magic.starts_with(&[0x1f, 0x8b]) {
+    let inner = if let Some(format) = bag::BagFormat::detect(magic) {
+        Inner::Bag(Box::new(bag::open_bag(path, format, opts)?))
+    } else if magic.starts_with(&[0x1f, 0x8b]) {
         Inner::Gz(carmen::CarmenReader::new(
             carmen::gz_source(file),
             path,
@@ -177,7 +204,7 @@ pub fn open_scans(path: &Path, opts: &ReadOptions) -> Result<ScanReader> {
             path,
             Location::Offset(0),
             format!(
-                "this is {what}, not a log (expected a CARMEN text log, a .gz of one, or an .fmlog)"
+                "this is {what}, not a log (expected a CARMEN text log, a .gz of one, an .fmlog or a ROS bag: .bag, .mcap, .db3)"
             ),
         ));
     } else {
@@ -448,7 +475,7 @@ mod tests {
         );
 
         // Lenient: the bad record is skipped and counted, the output is written.
-        let stats = convert_to_fmlog(&input, &out, &ReadOptions { lenient: true }).unwrap();
+        let stats = convert_to_fmlog(&input, &out, &ReadOptions::new(true)).unwrap();
         assert_eq!((stats.scans, stats.bad_records_skipped), (2, 1));
         assert!(out.exists());
     }
@@ -458,7 +485,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("x.log");
         std::fs::write(&p, b"\x89PNG\r\n\x1a\n\0\0\0\rIHDR").unwrap();
-        let err = open_scans(&p, &ReadOptions { lenient: true })
+        let err = open_scans(&p, &ReadOptions::new(true))
             .err()
             .unwrap()
             .to_string();
