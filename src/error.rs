@@ -51,13 +51,13 @@ pub enum Error {
         message: String,
     },
     /// An I/O error on a named file.
-    #[error("{}: {source}", path.display())]
+    #[error("{}: {error}", path.display())]
     Io {
         /// The file being read or written.
         path: PathBuf,
-        /// The underlying error.
-        #[source]
-        source: std::io::Error,
+        /// The underlying error. Not a `source()`: the message already holds its text, and an
+        /// error chain printed in full (`{:#}`) would repeat it.
+        error: std::io::Error,
     },
     /// A grid that cannot be built (zero or absurd size, non-finite bounds, too much memory).
     #[error("invalid grid: {0}")]
@@ -86,7 +86,7 @@ impl Error {
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Error::Io {
             path: path.into(),
-            source,
+            error: source,
         }
     }
 }

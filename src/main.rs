@@ -17,9 +17,29 @@ fn main() -> ExitCode {
                 return ExitCode::SUCCESS;
             }
             eprintln!("error: {e:#}");
-            ExitCode::from(2)
+            ExitCode::from(exit_code(&e))
         }
     }
+}
+
+/// The exit status of a failed run (README, "Exit codes"), from the first library error in the
+/// chain: 65 (EX_DATAERR) for malformed input data, 66 (EX_NOINPUT) for an input that does not
+/// exist, 2 for parameters out of their domain (as clap for a bad command line), 1 for the rest
+/// (I/O, GPU, …). 130 is the shell's for Ctrl-C, which ends a run by the signal.
+fn exit_code(e: &anyhow::Error) -> u8 {
+    use fieldmap::error::Error;
+    for cause in e.chain() {
+        match cause.downcast_ref::<Error>() {
+            Some(Error::Parse { .. }) => return 65,
+            Some(Error::Io { error, .. }) if error.kind() == std::io::ErrorKind::NotFound => {
+                return 66;
+            }
+            Some(Error::Param(_) | Error::Grid(_)) => return 2,
+            Some(_) => return 1,
+            None => {}
+        }
+    }
+    1
 }
 
 use fieldmap::cli as fieldmap_cli;

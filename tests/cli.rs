@@ -178,7 +178,7 @@ fn cli_gpu_without_adapter_fails_naming_the_fix_and_auto_falls_back() {
     let o = map_static(&log, &out, &["--backend", "gpu"], &no_gpu);
     assert_eq!(
         o.status.code(),
-        Some(2),
+        Some(1),
         "gpu without adapter must fail: {}",
         text(&o)
     );
@@ -200,6 +200,25 @@ fn cli_gpu_without_adapter_fails_naming_the_fix_and_auto_falls_back() {
         report.contains("\"used\": \"cpu\""),
         "report names the backend used"
     );
+    // A software adapter (lavapipe, where these tests run) is slower than the CPU path: `auto`
+    // passes it by and says so; on a machine with a real GPU `auto` takes the GPU.
+    let software = crate::common::gpu().info.device_type == wgpu::DeviceType::Cpu;
+    let out2 = dir.path().join("m2");
+    let o = map_static(&log, &out2, &["--backend", "auto"], &[]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert_eq!(
+        text(&o).contains("is a software renderer") && report_used(&out2) == "cpu",
+        software,
+        "{}",
+        text(&o)
+    );
+}
+
+fn report_used(dir: &Path) -> String {
+    report(dir)["backend"]["used"]
+        .as_str()
+        .unwrap_or("")
+        .to_string()
 }
 
 #[test]
@@ -209,13 +228,21 @@ fn cli_bad_log_fails_with_file_and_line_and_leaves_no_output() {
     std::fs::write(&bad, "FLASER 3 1.0 2.0 3.0 0 0 0 0 0 0 1.0 host 1.0\nFLASER 3 1.0 nan 3.0 0 0 0 0 0 0 1.0 host 1.0\n").unwrap();
     let out = dir.path().join("m");
     let o = map_static(&bad, &out, &["--backend", "cpu"], &[]);
-    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert_eq!(o.status.code(), Some(65), "bad input data: {}", text(&o));
     let t = text(&o);
     assert!(
         t.contains("bad.log") && t.contains("line 2"),
         "error names file and line: {t}"
     );
     assert!(!out.exists(), "nothing written");
+    let o = map_static(&dir.path().join("missing.log"), &out, &[], &[]);
+    assert_eq!(o.status.code(), Some(66), "missing input: {}", text(&o));
+    assert_eq!(
+        text(&o).matches("no such file").count(),
+        1,
+        "the OS error once: {}",
+        text(&o)
+    );
     let o = map_static(
         &bad,
         &out,
@@ -767,4 +794,97 @@ fn cli_refuses_a_far_timestamp_and_converting_a_log_onto_itself() {
         "{t}"
     );
     assert_eq!(std::fs::read(&log).unwrap(), before, "the log is untouched");
+}
+
+/// Every file of a folder, by name.
+fn folder(dir: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| {
+            let e = e.unwrap();
+            (
+                e.file_name().to_string_lossy().into_owned(),
+                std::fs::read(e.path()).unwrap(),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn cli_a_killed_map_leaves_the_whole_old_output_set_or_the_whole_new_one() {
+    use std::time::{Duration, Instant};
+    let dir = tempfile::tempdir().unwrap();
+    let log = data("orebro-gfs-corrected/orebro-corrected.log.gz");
+    let args = |res: &'static str| ["--resolution", res, "--backend", "cpu", "--quiet"];
+    // The old set: a 0.1 m map, with a file of the user's beside it; the new set: 0.05 m.
+    let out = dir.path().join("m");
+    assert!(map_static(&log, &out, &args("0.1"), &[]).status.success());
+    std::fs::write(out.join("notes.txt"), "mine").unwrap();
+    let old = folder(&out);
+    let reference = dir.path().join("ref");
+    let t0 = Instant::now();
+    assert!(
+        map_static(&log, &reference, &args("0.05"), &[])
+            .status
+            .success()
+    );
+    let run = t0.elapsed();
+    let mut new = folder(&reference);
+    new.insert("notes.txt".into(), b"mine".to_vec());
+    let mut rng = kernels_ref::rng::SplitMix64::new(7);
+    let (mut saw_old, mut saw_new) = (0, 0);
+    for _ in 0..16 {
+        // Back to the old set, then a new run killed at a random moment of it.
+        std::fs::remove_dir_all(&out).unwrap();
+        std::fs::create_dir(&out).unwrap();
+        for (name, bytes) in &old {
+            std::fs::write(out.join(name), bytes).unwrap();
+        }
+        let mut child = Command::new(env!("CARGO_BIN_EXE_fieldmap"))
+            .args(["map", "static", "--input", log.to_str().unwrap(), "--out"])
+            .arg(&out)
+            .args(args("0.05"))
+            .spawn()
+            .unwrap();
+        std::thread::sleep(run.mul_f64(1.2 * rng.uniform()));
+        let _ = child.kill();
+        child.wait().unwrap();
+        let now = folder(&out);
+        if now == old {
+            saw_old += 1;
+            continue;
+        }
+        assert_eq!(
+            now.keys().collect::<Vec<_>>(),
+            new.keys().collect::<Vec<_>>(),
+            "neither the old set nor the new one"
+        );
+        for (name, bytes) in &now {
+            // map.exr's header attributes come in hash order and report.json has timings: those
+            // two are checked by content, the rest byte for byte.
+            match name.as_str() {
+                "report.json" => {
+                    assert_eq!(report(&out)["geometry"], report(&reference)["geometry"])
+                }
+                "map.exr" => assert_eq!(
+                    fieldmap::output::exr::read_exr(&out.join(name)).unwrap(),
+                    fieldmap::output::exr::read_exr(&reference.join(name)).unwrap()
+                ),
+                _ => assert!(*bytes == new[name], "{name} is not the new set's"),
+            }
+        }
+        saw_new += 1;
+    }
+    // A run to the end removes what the killed ones left (their staging folders).
+    assert!(map_static(&log, &out, &args("0.05"), &[]).status.success());
+    let left: Vec<String> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(left.len(), 2, "only m and ref: {left:?}");
+    eprintln!("killed runs: {saw_old} left the old set, {saw_new} the new one");
+    assert!(
+        run < Duration::from_secs(3),
+        "the map must be quick for this test to kill it often"
+    );
 }

@@ -84,6 +84,17 @@ pub fn run(cli: Cli) -> Result<()> {
             crate::robot::capture::run_capture_cli(&a.port, a.baud, &a.out, a.duration, a.quiet)
         }
         Command::Localize(a) => crate::robot::localize::run_localize_cli(&a),
+        Command::Completions { shell } => {
+            let mut cmd = <Cli as clap::CommandFactory>::command();
+            clap_complete::generate(shell, &mut cmd, "fieldmap", &mut std::io::stdout());
+            Ok(())
+        }
+        Command::Man => {
+            let cmd = <Cli as clap::CommandFactory>::command();
+            clap_mangen::Man::new(cmd)
+                .render(&mut std::io::stdout())
+                .context("writing the manual page")
+        }
         Command::Info(a) => match &a.input {
             Some(input) => describe_log(input, &a),
             None => info(),
@@ -118,6 +129,36 @@ fn resolve_backend(choice: BackendChoice, quiet: bool) -> Result<Backend> {
     Ok(backend)
 }
 
+/// `--input -`: the log from stdin, spooled to a temporary file (mapping reads a log more than
+/// once: the survey, the evidence, the fit's split), removed when the guard drops.
+struct Spooled(Option<PathBuf>);
+
+impl Drop for Spooled {
+    fn drop(&mut self) {
+        if let Some(p) = &self.0 {
+            let _ = std::fs::remove_file(p);
+        }
+    }
+}
+
+fn spool_stdin(input: PathBuf) -> Result<(PathBuf, Spooled)> {
+    if input.as_os_str() != "-" {
+        return Ok((input, Spooled(None)));
+    }
+    let path = std::env::temp_dir().join(format!(".fieldmap-stdin-{}.log", std::process::id()));
+    let guard = Spooled(Some(path.clone()));
+    let mut f = std::fs::File::create(&path)
+        .with_context(|| format!("spooling stdin to {}", path.display()))?;
+    let n = std::io::copy(&mut std::io::stdin().lock(), &mut f)
+        .with_context(|| format!("spooling stdin to {}", path.display()))?;
+    if n == 0 {
+        bail!(
+            "--input -: stdin is empty (pipe a log into it: `zcat log.gz | fieldmap … --input -`)"
+        );
+    }
+    Ok((path, guard))
+}
+
 fn static_config(input: PathBuf, method: StaticMethod, e: &EvidenceArgs) -> Result<StaticConfig> {
     let bounds = match &e.bounds {
         Some(b) if b.len() == 4 => Some([b[0], b[1], b[2], b[3]]),
@@ -149,7 +190,11 @@ fn static_config(input: PathBuf, method: StaticMethod, e: &EvidenceArgs) -> Resu
         bail!("--holdout must be at least 1");
     }
     if !input.exists() {
-        bail!("{}: no such file", input.display());
+        return Err(crate::error::Error::io(
+            &input,
+            std::io::Error::new(std::io::ErrorKind::NotFound, "no such file"),
+        )
+        .into());
     }
     Ok(StaticConfig {
         input,
@@ -212,7 +257,8 @@ fn static_config(input: PathBuf, method: StaticMethod, e: &EvidenceArgs) -> Resu
 
 fn map_dynamic(a: MapDynamicArgs) -> Result<()> {
     use crate::methods::dynamic::{self, DynamicConfig, hmm::HmmConfig};
-    let base = static_config(a.input, StaticMethod::Ogm, &a.evidence)?;
+    let (input, _spooled) = spool_stdin(a.input)?;
+    let base = static_config(input, StaticMethod::Ogm, &a.evidence)?;
     let grf = crate::methods::dynamic::hmm_grf::HmmGrfConfig {
         prior_mean: a.prior_mean,
         ..crate::methods::dynamic::hmm_grf::HmmGrfConfig::from_grf(&base.grf)
@@ -246,8 +292,11 @@ fn map_dynamic(a: MapDynamicArgs) -> Result<()> {
     let context = |e| in_input(e, &input);
     let run = dynamic::run_dynamic(&cfg, backend, &pb).map_err(context)?;
     pb.finish_and_clear();
-    dynamic::write_dynamic_outputs(&a.out, &cfg, &run, backend, serde_json::Value::Null)
+    let set = output::set::OutputSet::begin(&a.out)?;
+    dynamic::write_dynamic_outputs(set.dir(), &cfg, &run, backend, serde_json::Value::Null)
         .with_context(|| format!("writing outputs to {}", a.out.display()))?;
+    set.commit()
+        .with_context(|| format!("moving the outputs into {}", a.out.display()))?;
     if !a.evidence.quiet {
         let g = run.layers.geometry;
         let e = &run.em;
@@ -285,7 +334,8 @@ fn in_input(e: crate::Error, input: &Path) -> anyhow::Error {
 }
 
 fn map_static(a: MapStaticArgs) -> Result<()> {
-    let mut cfg = static_config(a.input, a.method, &a.evidence)?;
+    let (input, _spooled) = spool_stdin(a.input)?;
+    let mut cfg = static_config(input, a.method, &a.evidence)?;
     cfg.ros_occupied = a.ros_occupied;
     cfg.ros_free = a.ros_free;
     let (occupied, free) = cfg.ros_thresholds();
@@ -301,8 +351,11 @@ fn map_static(a: MapStaticArgs) -> Result<()> {
             .then(|| (banded::AUTO_BAND_CELLS / geometry.width as usize).max(1) as u32)
     });
     if let Some(rows) = band_rows {
-        let rep = banded::run_banded(&cfg, backend, rows, &a.out, &pb, survey, survey_s)
+        let set = output::set::OutputSet::begin(&a.out)?;
+        let rep = banded::run_banded(&cfg, backend, rows, set.dir(), &pb, survey, survey_s)
             .map_err(context)?;
+        set.commit()
+            .with_context(|| format!("moving the outputs into {}", a.out.display()))?;
         pb.finish_and_clear();
         if !a.evidence.quiet {
             let t = rep.timings_s;
@@ -335,8 +388,11 @@ fn map_static(a: MapStaticArgs) -> Result<()> {
     }
     let mut run = run_static_surveyed(&cfg, backend, &pb, survey, survey_s).map_err(context)?;
     pb.finish_and_clear();
-    write_static_outputs(&a.out, &cfg, &mut run, serde_json::Value::Null)
+    let set = output::set::OutputSet::begin(&a.out)?;
+    write_static_outputs(set.dir(), &cfg, &mut run, serde_json::Value::Null)
         .with_context(|| format!("writing outputs to {}", a.out.display()))?;
+    set.commit()
+        .with_context(|| format!("moving the outputs into {}", a.out.display()))?;
     if !a.evidence.quiet {
         let g = run.layers.geometry;
         let t = &run.timings;
@@ -471,8 +527,9 @@ fn simulate_dynamic(a: SimDynamicArgs) -> Result<()> {
 }
 
 fn convert(a: ConvertArgs) -> Result<()> {
+    let (input, _spooled) = spool_stdin(a.input.clone())?;
     let stats = crate::log::convert_to_fmlog(
-        &a.input,
+        &input,
         &a.output,
         &ReadOptions {
             lenient: a.lenient,

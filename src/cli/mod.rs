@@ -67,6 +67,14 @@ pub enum Command {
     /// (per frame: dead reckoning, UKF, URTS means and the URTS covariance) and `report.json`
     /// (update counts; with --truth the RMSE of each estimate).
     Localize(LocalizeArgs),
+    /// Print a shell completion script (bash, zsh, fish, elvish, powershell) to stdout, e.g.
+    /// `fieldmap completions bash > ~/.local/share/bash-completion/completions/fieldmap`.
+    Completions {
+        /// The shell.
+        shell: clap_complete::Shell,
+    },
+    /// Print the manual page (roff) to stdout, e.g. `fieldmap man > fieldmap.1; man ./fieldmap.1`.
+    Man,
     /// List GPU adapters, their limits and features; with --input, describe a log instead (a
     /// bag's topics, types and counts, and what `map` would read from it).
     Info(InfoArgs),
@@ -322,7 +330,7 @@ pub struct MapStaticArgs {
     #[arg(long, value_enum, default_value_t = StaticMethod::Ogm)]
     pub method: StaticMethod,
     /// The log: CARMEN text (.log, .clf), gzip-compressed CARMEN, .fmlog, or a ROS bag (ROS 1
-    /// .bag, ROS 2 .mcap or .db3, or a rosbag2 folder).
+    /// .bag, ROS 2 .mcap or .db3, or a rosbag2 folder); `-` reads it from stdin.
     #[arg(long)]
     pub input: PathBuf,
     /// Output folder (created if missing).
@@ -392,7 +400,8 @@ pub struct MapDynamicArgs {
     /// Method.
     #[arg(long, value_enum, default_value_t = crate::methods::dynamic::DynamicMethod::Hmm)]
     pub method: crate::methods::dynamic::DynamicMethod,
-    /// The log (as for `map static`); its timestamps or scan order define the time steps.
+    /// The log (as for `map static`, `-` for stdin); its timestamps or scan order define the time
+    /// steps.
     #[arg(long)]
     pub input: PathBuf,
     /// Output folder (created if missing).
@@ -569,7 +578,8 @@ pub struct DemoArgs {
 /// `convert` arguments.
 #[derive(Debug, Args)]
 pub struct ConvertArgs {
-    /// Input log (CARMEN text, .gz, .fmlog, or a ROS bag: .bag, .mcap, .db3 or a rosbag2 folder).
+    /// Input log (CARMEN text, .gz, .fmlog, or a ROS bag: .bag, .mcap, .db3 or a rosbag2 folder;
+    /// `-` for stdin).
     pub input: PathBuf,
     /// Output .fmlog.
     pub output: PathBuf,

@@ -44,12 +44,23 @@ pub enum Backend {
 }
 
 impl Backend {
-    /// Resolve a choice. For `auto` without an adapter, returns the CPU and the reason as a note.
+    /// Resolve a choice. `auto` takes the GPU only when it is real hardware: without an adapter,
+    /// or with only a software one (lavapipe / llvmpipe, device type `Cpu`, which runs every
+    /// kernel slower than the CPU path: see benches/PERFORMANCE.md), it returns the CPU and the
+    /// reason as a note. `gpu` takes whatever adapter there is.
     pub fn resolve(choice: BackendChoice) -> Result<(Backend, Option<String>)> {
         match choice {
             BackendChoice::Cpu => Ok((Backend::Cpu, None)),
             BackendChoice::Gpu => Ok((Backend::Gpu(Gpu::shared()?), None)),
             BackendChoice::Auto => match Gpu::shared() {
+                Ok(g) if g.info.device_type == wgpu::DeviceType::Cpu => Ok((
+                    Backend::Cpu,
+                    Some(format!(
+                        "--backend auto: the only GPU adapter, {}, is a software renderer, slower \
+                         than the CPU path: using the CPU (--backend gpu forces it)",
+                        g.describe()
+                    )),
+                )),
                 Ok(g) => Ok((Backend::Gpu(g), None)),
                 Err(e) => Ok((
                     Backend::Cpu,

@@ -6,7 +6,8 @@
 //! - [`report`]: JSON summaries.
 //!
 //! Every file is written through [`atomic::write_atomic`] (temporary sibling, fsync, rename), so a
-//! failed or killed run never leaves a half-written output behind. Images are north up: row 0 of
+//! failed or killed run never leaves a half-written output behind; and a run's files appear
+//! together ([`set::OutputSet`]: staged in a sibling folder, swapped in by one atomic rename). Images are north up: row 0 of
 //! an image is the grid's northern row (grids keep row 0 south, see [`crate::grid`]).
 
 pub mod atomic;
@@ -15,6 +16,7 @@ pub mod plot;
 pub mod png;
 pub mod report;
 pub mod ros;
+pub mod set;
 
 pub use self::atomic::{write_atomic, write_atomic_bytes};
 pub use self::exr::{read_exr, write_exr};

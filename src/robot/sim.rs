@@ -404,7 +404,7 @@ fn write_fmlog(path: &Path, frames: &[Frame]) -> Result<()> {
         let _ = std::fs::remove_file(&tmp);
     }
     result.map_err(|e| match e {
-        Error::Io { source, .. } => Error::io(path, source),
+        Error::Io { error, .. } => Error::io(path, error),
         e => e,
     })
 }
