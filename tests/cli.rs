@@ -54,8 +54,8 @@ fn cli_demo_runs_and_scores_the_map() {
     assert!(o.status.success(), "demo failed: {}", text(&o));
     let t = text(&o);
     assert!(
-        t.contains("ogm") && t.contains("MSE obs"),
-        "demo prints its table: {t}"
+        t.contains("ogm") && t.contains("MSE obs") && t.contains("blur") && t.contains("grf"),
+        "demo prints its table, baselines included: {t}"
     );
     for f in [
         "sim.log",
@@ -74,6 +74,50 @@ fn cli_demo_runs_and_scores_the_map() {
         "dynamic/hmm/class.png",
         "dynamic/hmm/expected_duration.png",
         "dynamic/hmm/report.json",
+    ] {
+        assert!(out.join(f).exists(), "demo wrote {f}");
+    }
+    assert!(
+        t.contains("confusion") && t.contains("demo --full"),
+        "demo prints the dynamic scores and where the rest is: {t}"
+    );
+    assert!(!out.join("dynamic/table5_5").exists(), "Table 5.5 is --full's");
+    let report = report(&out.join("ogm"));
+    assert!(
+        report["extra"]["demo"]["sim"]["laps"].is_number(),
+        "the simulation's parameters as JSON"
+    );
+    let mse_obs = report["extra"]["demo"]["truth"]["mse_observed"]
+        .as_f64()
+        .expect("mse_observed in report");
+    let mse_half = report["extra"]["demo"]["unknown_half"]["mse_observed"]
+        .as_f64()
+        .unwrap();
+    assert!(
+        mse_obs < 0.05 && mse_obs < mse_half / 5.0,
+        "ogm MSE on observed cells {mse_obs} vs 0.5-map {mse_half}"
+    );
+}
+
+/// `demo --full`'s Table 5.5 (run alone: the other parts have tests of their own).
+#[test]
+fn cli_demo_table_5_5_predicts_hidden_dynamic_cells() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo");
+    let o = fieldmap(
+        &[
+            "demo",
+            "--out",
+            out.to_str().unwrap(),
+            "--quiet",
+            "--only",
+            "dynamic,table5_5",
+        ],
+        &[],
+    );
+    assert!(o.status.success(), "demo failed: {}", text(&o));
+    let t = text(&o);
+    for f in [
         "dynamic/table5_5/hmm/map.exr",
         "dynamic/table5_5/hmm-mrf/map.exr",
         "dynamic/table5_5/hmm-mrf-logit/map.exr",
@@ -154,17 +198,6 @@ fn cli_demo_runs_and_scores_the_map() {
             && traces
                 .iter()
                 .all(|t| t["hmm"].as_array().unwrap().len() == 101)
-    );
-    let report = report(&out.join("ogm"));
-    let mse_obs = report["extra"]["demo"]["truth"]["mse_observed"]
-        .as_f64()
-        .expect("mse_observed in report");
-    let mse_half = report["extra"]["demo"]["unknown_half"]["mse_observed"]
-        .as_f64()
-        .unwrap();
-    assert!(
-        mse_obs < 0.05 && mse_obs < mse_half / 5.0,
-        "ogm MSE on observed cells {mse_obs} vs 0.5-map {mse_half}"
     );
 }
 

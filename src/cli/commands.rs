@@ -752,15 +752,55 @@ fn eval_cmd(a: EvalArgs) -> Result<()> {
     Ok(())
 }
 
+/// The demo's parts: the default ones, or all with `--full`, or those of `--only`.
+const DEMO_PARTS: [&str; 6] = ["static", "sweeps", "seeds", "dynamic", "table5_5", "detection"];
+
 fn demo(a: DemoArgs) -> Result<()> {
     let t_all = Instant::now();
+    let parts: Vec<String> = match (&a.only, a.full) {
+        (Some(only), _) => {
+            if let Some(bad) = only.iter().find(|p| !DEMO_PARTS.contains(&p.as_str())) {
+                bail!("--only: unknown part `{bad}` (parts: {})", DEMO_PARTS.join(", "));
+            }
+            only.clone()
+        }
+        (None, true) => DEMO_PARTS.iter().map(|p| p.to_string()).collect(),
+        (None, false) => vec!["static".into(), "dynamic".into()],
+    };
+    let part = |p: &str| parts.iter().any(|x| x == p);
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let backend = resolve_backend(a.backend, a.quiet)?;
+    if part("static") || part("sweeps") {
+        demo_static(&a, backend, part("sweeps"))?;
+    }
+    if part("seeds") {
+        demo_seeds(&a.out.join("seeds"), backend, true)?;
+    }
+    if part("dynamic") || part("table5_5") {
+        demo_dynamic(&a.out.join("dynamic"), backend, a.quiet, part("table5_5"))?;
+    }
+    if part("detection") {
+        demo_detection(&a.out.join("detection"), backend, a.quiet)?;
+    }
+    if !a.full && a.only.is_none() {
+        println!(
+            "more: `fieldmap demo --full` adds the thesis's experiments (chapter 4's sweeps, ten \
+             random layouts, Table 5.5, dynamic detection on ten scenes; about 20 minutes on 2 cores)"
+        );
+    }
+    println!("demo total {:.2} s", t_all.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// The static half: the thesis-like scene mapped by every calibrated method beside the baselines
+/// (`ogm` unclamped and its σ = 1-cell blur) and "unknown = 0.5", scored against the truth; with
+/// `full`, also the summed-evidence models of chapter 4 and the parameter sweeps.
+fn demo_static(a: &DemoArgs, backend: Backend, full: bool) -> Result<()> {
     let sim_cfg = sim::SimConfig::default();
     let (scene, scans) = sim::simulate_static(&sim_cfg)?;
     let log = a.out.join("sim.log");
     sim::write_carmen_robotlaser(&log, &scans, sim_cfg.seed)?;
     sim::write_truth(&a.out, &scene)?;
-    let backend = resolve_backend(a.backend, a.quiet)?;
     let g = scene.geometry;
     let mut cfg = StaticConfig::on_grid(&log, &g);
     // Count the fit's two scan parts once for all methods.
@@ -802,15 +842,33 @@ fn demo(a: DemoArgs) -> Result<()> {
     )];
     // The calibrated defaults (B.3b, hyperparameters fitted on the log), then the thesis's
     // summed-evidence models of chapter 4 for comparison.
-    let plans = [
+    let baselines = {
+        let f = |v: &[u32]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+        eval::baselines(
+            &g,
+            &f(&run.counts.hits),
+            &f(&run.counts.misses),
+            run.counts.weight,
+            &cfg.ogm,
+        )
+    };
+    for b in baselines.iter().filter(|b| b.name != "ogm") {
+        let m = eval::eval_truth(&b.probability, &observed, &truth_occ, &inside, 0.05)?;
+        rows.push((b.name.to_string(), m, region_auc(&b.probability), evidence_s));
+    }
+    let mut plans = vec![
         (StaticMethod::Ogm, false),
         (StaticMethod::MrfFilter, false),
         (StaticMethod::MrfPredict, false),
         (StaticMethod::Grf, false),
-        (StaticMethod::MrfFilter, true),
-        (StaticMethod::MrfPredict, true),
-        (StaticMethod::Grf, true),
     ];
+    if full {
+        plans.extend([
+            (StaticMethod::MrfFilter, true),
+            (StaticMethod::MrfPredict, true),
+            (StaticMethod::Grf, true),
+        ]);
+    }
     for (method, summed) in plans {
         let mut r = run.clone();
         let mut mcfg = cfg.clone();
@@ -843,19 +901,23 @@ fn demo(a: DemoArgs) -> Result<()> {
             .expect("every method writes probability");
         let m = eval::eval_truth(p, &observed, &truth_occ, &inside, 0.05)?;
         let auc = region_auc(p);
-        let extra = serde_json::json!({ "demo": { "truth": m, "auc_truth": auc, "unknown_half": prior, "sim": format!("{sim_cfg:?}") } });
+        let extra = serde_json::json!({ "demo": { "truth": m, "auc_truth": auc, "unknown_half": prior, "sim": &sim_cfg } });
         write_static_outputs(&a.out.join(&name), &mcfg, &mut r, extra)?;
         rows.push((name, m, auc, evidence_s + r.timings.method_s));
     }
-    let sweeps = demo_sweeps(
-        &a.out.join("sweeps"),
-        &run.counts,
-        &cfg,
-        backend,
-        &observed,
-        &truth_occ,
-        &inside,
-    )?;
+    let sweeps = if full {
+        demo_sweeps(
+            &a.out.join("sweeps"),
+            &run.counts,
+            &cfg,
+            backend,
+            &observed,
+            &truth_occ,
+            &inside,
+        )?
+    } else {
+        Vec::new()
+    };
     let f = |v: Option<f64>| v.map_or("   –  ".to_string(), |v| format!("{v:.4}"));
     println!(
         "fieldmap demo: simulated static scene ({} scans × {} beams, {}×{} cells at {} m), backend {} ({})",
@@ -884,10 +946,12 @@ fn demo(a: DemoArgs) -> Result<()> {
             t
         );
     }
-    println!(
-        "parameter sweeps (MSE on observed / unobserved cells; panels in {}):",
-        a.out.join("sweeps").display()
-    );
+    if full {
+        println!(
+            "parameter sweeps (MSE on observed / unobserved cells; panels in {}):",
+            a.out.join("sweeps").display()
+        );
+    }
     for (name, rows) in &sweeps {
         let cells: Vec<String> = rows
             .iter()
@@ -902,10 +966,6 @@ fn demo(a: DemoArgs) -> Result<()> {
         evidence_s,
         a.out.display(),
     );
-    demo_seeds(&a.out.join("seeds"), backend, a.full)?;
-    demo_dynamic(&a.out.join("dynamic"), backend, a.quiet)?;
-    demo_detection(&a.out.join("detection"), backend, a.quiet)?;
-    println!("demo total {:.2} s", t_all.elapsed().as_secs_f64());
     Ok(())
 }
 
@@ -1011,7 +1071,7 @@ fn demo_seeds(dir: &Path, backend: Backend, full: bool) -> Result<()> {
 /// The dynamic half of the demo: the simulated dynamic scene (100 laps, one step per lap), `map
 /// dynamic --method hmm` on it, its previews (the thesis's Figs 5.4–5.6 and 5.19: observations,
 /// p01/p10, expected duration, class) and the HMM row of Table 5.5 against the truth.
-fn demo_dynamic(dir: &Path, backend: Backend, quiet: bool) -> Result<()> {
+fn demo_dynamic(dir: &Path, backend: Backend, quiet: bool, table_5_5: bool) -> Result<()> {
     use crate::methods::dynamic::{self, DynamicConfig, DynamicMethod, hmm, sequence::Step};
     let cfg = sim::DynamicConfig::default();
     let (scene, scans) = sim::simulate_dynamic(&cfg)?;
@@ -1078,6 +1138,9 @@ fn demo_dynamic(dir: &Path, backend: Backend, quiet: bool) -> Result<()> {
         "  ({} cells never observed, {} observed in fewer steps); EM {} cells, {:.1} iterations on average",
         m.unobserved, m.sparsely_observed, run.em.cells_estimated, run.em.iterations_mean
     );
+    if !table_5_5 {
+        return Ok(());
+    }
     demo_table_5_5(
         &dir.join("table5_5"),
         &run.sequences,

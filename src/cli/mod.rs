@@ -569,10 +569,17 @@ pub struct DemoArgs {
     /// No progress bar.
     #[arg(long, short)]
     pub quiet: bool,
-    /// Also the longer experiments: `grf` and `mrf-filter` on the ten random layouts (the default
-    /// demo runs `ogm` and `mrf-predict` there).
+    /// Also the thesis's experiments (about 20 minutes on 2 cores): the summed-evidence models and
+    /// the parameter sweeps of chapter 4, the ten random layouts with every method, Table 5.5
+    /// (hmm, hmm-mrf, hmm-grf with traces and parameter maps) and the dynamic-detection table on
+    /// ten random scenes. Without it the demo answers in about a minute: the static methods and
+    /// baselines on the thesis-like scene, and the HMM classification of its dynamic twin.
     #[arg(long)]
     pub full: bool,
+    /// Only these parts (comma-separated: static, sweeps, seeds, dynamic, table5_5, detection);
+    /// for tests.
+    #[arg(long, hide = true, value_delimiter = ',')]
+    pub only: Option<Vec<String>>,
 }
 
 /// `convert` arguments.
