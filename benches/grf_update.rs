@@ -1,4 +1,4 @@
-//! `kernels/grf_update/<input>/<backend>`: the recursive GP update (ALGORITHMS.md E.3) over real
+//! `kernels/grf_update/<input>/<backend>`: the recursive GP update (docs/methods.md E.3) over real
 //! local maps of the Intel lab log at 0.05 m with the default `grf` parameters (Wendland, ℓ = 3r,
 //! margin 3ℓ), at ρ = 1 and ρ = 5 (the 0.01 m map), CPU reference (f64, rayon) vs GPU (f64 WGSL,
 //! one workgroup per local map). Throughput is in observations conditioned on (each one a rank-1

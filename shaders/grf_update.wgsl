@@ -1,4 +1,4 @@
-// grf_update: the recursive, inversion-free Gaussian-process update (ALGORITHMS.md E.3) of one local
+// grf_update: the recursive, inversion-free Gaussian-process update (docs/methods.md E.3) of one local
 // map per workgroup, in f64. Conditioning on one observation at a time: q = S[k,k] + σ_k²,
 // e = y_k − m[k], m += S[:,k]·e/q, S −= S[:,k] S[k,:]/q. Only the rows of training points still to be
 // conditioned on (R = S[train, P], in `scratch`) and the diagonal (`var`) are kept: exactly E.3 for

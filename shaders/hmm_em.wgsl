@@ -1,4 +1,4 @@
-// hmm_em: one Baum–Welch iteration (ALGORITHMS.md F.4) of every cell's 2-state HMM, one invocation
+// hmm_em: one Baum–Welch iteration (docs/methods.md F.4) of every cell's 2-state HMM, one invocation
 // per cell, f32: the E-step of shared/hmm_forward.wgsl (gaps in closed form, forward smoothing; its
 // header has the maths) and the M-step. CPU reference: kernels_ref/src/hmm_em.rs.
 // Inputs: params, codes (params.n_steps × params.words_per_step words).

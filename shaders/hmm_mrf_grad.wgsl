@@ -1,5 +1,5 @@
 // hmm_mrf_grad: gradient and diagonal curvature of hmm-mrf's M-step objective Q_MAP over the
-// log-odds transition maps u = logit(p01), v = logit(p10) (ALGORITHMS.md G.2), one invocation per
+// log-odds transition maps u = logit(p01), v = logit(p10) (docs/methods.md G.2), one invocation per
 // cell, f64: the per-cell Q terms from the E-step's expected counts plus the 8-point stencil of the
 // Gaussian MRF prior. CPU reference: kernels_ref/src/hmm_mrf_grad.rs (finite-difference tested).
 //   ∂Q/∂u_i  = N01 − (N00 + N01) σ(u_i) − [2β Σ_j w_ij (f_i − f_j) + λ (f_i − μ_u)] f'_i

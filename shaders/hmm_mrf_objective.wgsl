@@ -1,4 +1,4 @@
-// hmm_mrf_objective: one line-search evaluation of hmm-mrf's M-step (ALGORITHMS.md G.3–G.4): the
+// hmm_mrf_objective: one line-search evaluation of hmm-mrf's M-step (docs/methods.md G.3–G.4): the
 // terms of Q_MAP at θ + α d, d = g ⊘ |h| the preconditioned ascent direction of the last
 // hmm_mrf_grad, summed per workgroup in f64. CPU reference: kernels_ref/src/hmm_mrf_objective.rs.
 //   data_i  = N01 ln σ(u'_i) + N00 ln(1 − σ(u'_i)) + N10 ln σ(v'_i) + N11 ln(1 − σ(v'_i))

@@ -1,4 +1,4 @@
-// hmm_mrf_step: the accepted line-search step of hmm-mrf's M-step (ALGORITHMS.md G.3),
+// hmm_mrf_step: the accepted line-search step of hmm-mrf's M-step (docs/methods.md G.3),
 // θ ← θ + α d with d = g ⊘ |h| from the last hmm_mrf_grad, one invocation per cell, f64.
 // CPU reference: kernels_ref/src/hmm_mrf_step.rs.
 

@@ -1,4 +1,4 @@
-// hmm_stats: the E-step of hmm-mrf's MAP-EM (ALGORITHMS.md G.3) — every cell's expected transition
+// hmm_stats: the E-step of hmm-mrf's MAP-EM (docs/methods.md G.3) — every cell's expected transition
 // counts, log-likelihood and γ₀(1) at its current log-odds parameters (u, v), one invocation per
 // cell, by the f32 forward smoothing of shared/hmm_forward.wgsl (hmm_em's E-step; its header has
 // the maths). The parameters are read in f64 (the M-step's precision) and rounded once.

@@ -420,7 +420,7 @@ pub fn run_banded(
         "command": std::env::args().collect::<Vec<_>>(),
         "inputs": [{ "path": cfg.input, "bytes": input_size, "format": survey.stats.format }],
         "method": cfg.method,
-        "parameters": cfg,
+        "parameters": cfg.report_parameters(),
         "geometry": geometry,
         "cells": { "total": geometry.len(), "observed": rep.observed_cells },
         "ros": { "occupied_thresh": ros_occupied, "free_thresh": ros_free },

@@ -150,7 +150,7 @@ pub fn run(path: &Path, resolution: f64, repeat: usize) -> Result<()> {
     Ok(())
 }
 
-/// A prediction-like MRF system on an `n × n` grid (ALGORITHMS.md D.1 with coupling 2β = 2): a smooth
+/// A prediction-like MRF system on an `n × n` grid (docs/methods.md D.1 with coupling 2β = 2): a smooth
 /// random field thresholded into observed blobs (d = 1, about 60 % of cells), the rest unobserved
 /// (d = λ = 1e-4) — holes of tens to hundreds of cells that plain Gauss–Seidel is slow to fill.
 pub fn prediction_system(n: u32, seed: u64) -> GridSystem {
@@ -369,7 +369,7 @@ pub fn peak_flops() -> f64 {
     (threads * LANES * STEPS * 2) as f64 / clock.elapsed().as_secs_f64()
 }
 
-/// `fieldmap bench --grf`: the `grf_update` kernel (the recursive GP update of ALGORITHMS.md E.3)
+/// `fieldmap bench --grf`: the `grf_update` kernel (the recursive GP update of docs/methods.md E.3)
 /// on real local maps of `path` at `resolution`, refined `refine` times, with the default `grf`
 /// parameters: local updates/s and flops/s CPU vs GPU in one run, against [`peak_flops`].
 pub fn run_grf(path: &Path, resolution: f64, refine: u32, min_tiles: usize) -> Result<()> {

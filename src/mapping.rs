@@ -58,6 +58,27 @@ pub struct StaticConfig {
 }
 
 impl StaticConfig {
+    /// The parameters as `report.json` records them: the blocks of the method that ran (`mrf`
+    /// for mrf-filter/mrf-predict, `grf` for grf, neither for ogm), not every method's.
+    pub fn report_parameters(&self) -> serde_json::Value {
+        let mut v = serde_json::to_value(self).unwrap_or_default();
+        if let Some(o) = v.as_object_mut() {
+            match self.method {
+                StaticMethod::Ogm => {
+                    o.remove("mrf");
+                    o.remove("grf");
+                }
+                StaticMethod::MrfFilter | StaticMethod::MrfPredict => {
+                    o.remove("grf");
+                }
+                StaticMethod::Grf => {
+                    o.remove("mrf");
+                }
+            }
+        }
+        v
+    }
+
     /// Does the run fit its method's hyperparameters (and so count its scans in two parts)?
     pub fn fits(&self) -> bool {
         self.count_fit_parts
@@ -121,7 +142,7 @@ impl StaticConfig {
 
     /// For a simulated log: exactly the grid of its truth `g` (bounds shrunk by a hair so float
     /// rounding cannot add a row or column), and no-return beams clear their ray (the simulator's
-    /// lidar-like sensor, ALGORITHMS.md A.3).
+    /// lidar-like sensor, docs/methods.md A.3).
     pub fn on_grid(input: impl Into<PathBuf>, g: &GridGeometry) -> Self {
         let (mx, my) = g.max_corner();
         let eps = g.resolution * 1e-3;
@@ -265,7 +286,7 @@ pub fn run_static_surveyed(
         survey_s,
         ..Timings::default()
     };
-    // Sigma points only where there is a pose covariance to integrate over (ALGORITHMS.md I.6):
+    // Sigma points only where there is a pose covariance to integrate over (docs/methods.md I.6):
     // for a log without one they would only repeat every beam six times.
     let sensor = evidence::SensorConfig {
         pose_uncertainty: cfg.sensor.pose_uncertainty && survey.scans_with_pose_cov > 0,
@@ -532,7 +553,7 @@ pub fn write_static_outputs(
         "command": std::env::args().collect::<Vec<_>>(),
         "inputs": [{ "path": cfg.input, "bytes": input_size, "format": run.survey.stats.format }],
         "method": cfg.method,
-        "parameters": cfg,
+        "parameters": cfg.report_parameters(),
         "geometry": g,
         "cells": { "total": g.len(), "observed": observed_cells },
         "ros": { "occupied_thresh": ros_occupied, "free_thresh": ros_free },

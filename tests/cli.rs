@@ -81,7 +81,10 @@ fn cli_demo_runs_and_scores_the_map() {
         t.contains("confusion") && t.contains("demo --full"),
         "demo prints the dynamic scores and where the rest is: {t}"
     );
-    assert!(!out.join("dynamic/table5_5").exists(), "Table 5.5 is --full's");
+    assert!(
+        !out.join("dynamic/table5_5").exists(),
+        "Table 5.5 is --full's"
+    );
     let report = report(&out.join("ogm"));
     assert!(
         report["extra"]["demo"]["sim"]["laps"].is_number(),
@@ -378,6 +381,11 @@ fn cli_intel_map_reloads_in_ros_semantics_and_scores_on_heldout_scans() {
     let o = map_static(&log, &out, &["--holdout", "10", "--quiet"], &[]);
     assert!(o.status.success(), "{}", text(&o));
     assert_ros_reload_matches(&out, ROS_OCCUPIED_THRESH, ROS_FREE_THRESH);
+    let r = report(&out);
+    assert!(
+        r["parameters"]["mrf"].is_null() && r["parameters"]["grf"].is_null(),
+        "ogm's report has no other method's parameters"
+    );
     // `export` rewrites the ROS files at other thresholds from map.exr.
     let o = fieldmap(
         &[
@@ -443,6 +451,13 @@ fn cli_intel_map_reloads_in_ros_semantics_and_scores_on_heldout_scans() {
     let m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(m["scans"], 91, "every 10th of 910 scans");
+    // One beam per reading that contributes (a log without pose covariances is not traversed
+    // at six sigma points), so at most 91 × 180.
+    let beams = m["beams"].as_u64().unwrap();
+    assert!(
+        beams <= 91 * 180 && beams > 91 * 150,
+        "{beams} held-out beams"
+    );
     let auc = m["auc"].as_f64().expect("auc");
     // Measured 0.920 (README); a map from the other 90 % of scans must rank hit cells far above free ones.
     assert!(auc > 0.88, "held-out AUC {auc}");

@@ -1,4 +1,4 @@
-//! Methods end to end on the simulated scene with ground truth (ALGORITHMS.md J.1, K): the claims
+//! Methods end to end on the simulated scene with ground truth (docs/methods.md J.1, K): the claims
 //! the README makes about each static method, measured.
 
 use fieldmap::evidence::Backend;

@@ -1,10 +1,10 @@
 //! Host-side beam preparation shared by both backends: a range reading becomes a [`Beam`] record
 //! (start cell, boundary distances, segment length, hit threshold), following the inverse sensor
-//! model of ALGORITHMS.md A.3 with the mid-parameter rule of A.4.
+//! model of docs/methods.md A.3 with the mid-parameter rule of A.4.
 
 use crate::types::{Beam, T_FAR};
 
-/// How a range reading is interpreted (ALGORITHMS.md A.3).
+/// How a range reading is interpreted (docs/methods.md A.3).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BeamModel {
     /// Obstacle thickness `α` in metres (default: one cell).

@@ -1,5 +1,5 @@
 //! CPU reference of `shaders/grf_update.wgsl`: the recursive, inversion-free Gaussian-process update
-//! (ALGORITHMS.md E.3) of every local map, in f64.
+//! (docs/methods.md E.3) of every local map, in f64.
 //!
 //! E.3 conditions the prior `(m, S)` over all points `P` of a local map on one observation at a time:
 //! `v = S[:, a_k]`, `q = S[a_k, a_k] + σ_k²`, `m += v (y_k − m[a_k]) / q`, `S −= v vᵀ / q`. The outputs

@@ -1,5 +1,5 @@
 //! CPU reference of `shaders/hmm_em.wgsl`: one Baum–Welch (EM) iteration of every cell's 2-state
-//! HMM (ALGORITHMS.md F.2–F.4), one cell per invocation, f64 inside, state stored as the shader's f32.
+//! HMM (docs/methods.md F.2–F.4), one cell per invocation, f64 inside, state stored as the shader's f32.
 //!
 //! # Why not the textbook forward–backward
 //! Rabiner's scaled forward–backward (F.4, [`stats_stepwise`] here, the oracle) stores `α̂_t` for every

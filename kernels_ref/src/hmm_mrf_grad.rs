@@ -1,5 +1,5 @@
 //! CPU reference of `shaders/hmm_mrf_grad.wgsl`: the gradient and diagonal curvature of the M-step
-//! objective of `hmm-mrf` (ALGORITHMS.md §G, the thesis's Algorithm 5) over the log-odds transition
+//! objective of `hmm-mrf` (docs/methods.md §G, the thesis's Algorithm 5) over the log-odds transition
 //! maps `u = logit(p01)`, `v = logit(p10)` with a Gaussian MRF prior (G.2), with the helpers the three
 //! M-step kernels share (the stencil, the preconditioned direction); the objective itself and
 //! Algorithm 7's line search are in [`crate::hmm_mrf_objective`], the step in [`crate::hmm_mrf_step`].

@@ -1,7 +1,7 @@
 //! CPU reference of `shaders/hmm_mrf_objective.wgsl`: one line-search evaluation of `hmm-mrf`'s
 //! M-step — the terms of `Q_MAP` (see [`crate::hmm_mrf_grad`]) at `θ + α d`, `d = g ⊘ |h|` the
 //! preconditioned direction of the last gradient records, with the E-step's log-likelihoods and the
-//! largest gradient component — and Algorithm 7's line search (ALGORITHMS.md G.4) that consumes
+//! largest gradient component — and Algorithm 7's line search (docs/methods.md G.4) that consumes
 //! those evaluations.
 
 use rayon::prelude::*;

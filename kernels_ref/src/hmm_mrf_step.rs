@@ -1,5 +1,5 @@
 //! CPU reference of `shaders/hmm_mrf_step.wgsl`: the accepted step of `hmm-mrf`'s M-step
-//! (ALGORITHMS.md G.3), `θ ← θ + α d` with `d = g ⊘ |h|` the preconditioned direction of the last
+//! (docs/methods.md G.3), `θ ← θ + α d` with `d = g ⊘ |h|` the preconditioned direction of the last
 //! gradient records.
 
 use rayon::prelude::*;

@@ -1,4 +1,4 @@
-//! CPU reference of `shaders/hmm_stats.wgsl`: the E-step of `hmm-mrf`'s MAP-EM (ALGORITHMS.md
+//! CPU reference of `shaders/hmm_stats.wgsl`: the E-step of `hmm-mrf`'s MAP-EM (docs/methods.md
 //! G.3) — every cell's expected transition counts, log-likelihood and `γ₀(1)` at its log-odds
 //! parameters `(u, v)` — by `hmm_em`'s algorithm ([`crate::hmm_em::stats_gaps`]: gaps in closed
 //! form, forward smoothing), in f64. The `hmm-mrf` CPU path calls [`hmm_stats_main`] directly and

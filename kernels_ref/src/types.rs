@@ -37,7 +37,7 @@ pub struct Beam {
     /// Length of the traversed segment (m): `min(z + α/2, z_max)` for a hit, the free length otherwise.
     pub t_end: f32,
     /// `2z − α`: a cell whose entry + exit distances exceed this has its mid-parameter within α/2 of
-    /// the reading, so it is a *hit* (ALGORITHMS.md A.3–A.4); [`T_FAR`] for beams with no return.
+    /// the reading, so it is a *hit* (docs/methods.md A.3–A.4); [`T_FAR`] for beams with no return.
     pub t_hit2: f32,
     /// Upper bound on the cells visited (`|Δcol| + |Δrow| + 2`): a guard against any float surprise.
     pub n_cells: u32,
@@ -65,7 +65,7 @@ pub struct EvidenceParams {
 /// Per-dispatch parameters of the MRF stencil kernels (`mrf_sweep`, `mrf_residual`, `mrf_apply`).
 /// Keep in sync with `struct MrfParams` in `shaders/shared/mrf.wgsl`.
 ///
-/// The system is `H x = b` with `H = diag(d) + c·L_w` (ALGORITHMS.md §C–§D, `c = 2β`), `L_w` the
+/// The system is `H x = b` with `H = diag(d) + c·L_w` (docs/methods.md §C–§D, `c = 2β`), `L_w` the
 /// weighted graph Laplacian of the grid with free boundary: axial pairs weigh 1, diagonal pairs
 /// `w_diag` (0 for a first-order neighbourhood).
 ///
@@ -94,7 +94,7 @@ pub struct MrfParams {
     pub w_diag: f32,
 }
 
-/// Covariance functions of the GRF method (ALGORITHMS.md E.1), `d` in cells, `ℓ` in cells.
+/// Covariance functions of the GRF method (docs/methods.md E.1), `d` in cells, `ℓ` in cells.
 /// The codes are shared with `shaders/shared/grf.wgsl`.
 pub mod grf_kernel {
     /// Squared exponential `s_f² exp(−d²/(2ℓ²))` (default).
@@ -257,7 +257,7 @@ pub struct HmmStats {
 
 /// Parameters of the `hmm-mrf` M-step kernels (`hmm_mrf_grad`, `hmm_mrf_objective`,
 /// `hmm_mrf_step`): the grid, the Gaussian MRF prior over the log-odds transition maps `u`, `v`
-/// (ALGORITHMS.md G.1) and the line-search step `alpha`. f64 throughout: the line search compares
+/// (docs/methods.md G.1) and the line-search step `alpha`. f64 throughout: the line search compares
 /// objective values that differ in their 10th digit. Keep in sync with `struct HmmMrfParams` in
 /// `shaders/shared/hmm.wgsl` (64 bytes).
 #[repr(C)]

@@ -1,4 +1,4 @@
-// The E-step of one cell's 2-state HMM (ALGORITHMS.md F.4), f32, shared by hmm_em (EM per cell)
+// The E-step of one cell's 2-state HMM (docs/methods.md F.4), f32, shared by hmm_em (EM per cell)
 // and hmm_stats (the E-step of hmm-mrf's MAP-EM). Not the textbook forward–backward: runs of "not
 // observed" steps are crossed in closed form (A^g = Π + λ^g (I − Π) for a 2-state chain, and the
 // expected transition counts inside a gap given its end states), and the backward pass is replaced

@@ -1,5 +1,5 @@
 // Shared by the M-step kernels of hmm-mrf (hmm_mrf_grad, hmm_mrf_objective, hmm_mrf_step;
-// ALGORITHMS.md G.2–G.4): the f64 parameters, the prior's space, the stencil of the Gaussian MRF prior, the
+// docs/methods.md G.2–G.4): the f64 parameters, the prior's space, the stencil of the Gaussian MRF prior, the
 // preconditioned ascent direction, and f64 exp / log1p / sigmoid. CPU twins: HmmMrfParams in
 // kernels_ref/src/types.rs, the functions of kernels_ref/src/hmm_mrf_grad.rs.
 //

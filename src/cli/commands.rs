@@ -753,14 +753,24 @@ fn eval_cmd(a: EvalArgs) -> Result<()> {
 }
 
 /// The demo's parts: the default ones, or all with `--full`, or those of `--only`.
-const DEMO_PARTS: [&str; 6] = ["static", "sweeps", "seeds", "dynamic", "table5_5", "detection"];
+const DEMO_PARTS: [&str; 6] = [
+    "static",
+    "sweeps",
+    "seeds",
+    "dynamic",
+    "table5_5",
+    "detection",
+];
 
 fn demo(a: DemoArgs) -> Result<()> {
     let t_all = Instant::now();
     let parts: Vec<String> = match (&a.only, a.full) {
         (Some(only), _) => {
             if let Some(bad) = only.iter().find(|p| !DEMO_PARTS.contains(&p.as_str())) {
-                bail!("--only: unknown part `{bad}` (parts: {})", DEMO_PARTS.join(", "));
+                bail!(
+                    "--only: unknown part `{bad}` (parts: {})",
+                    DEMO_PARTS.join(", ")
+                );
             }
             only.clone()
         }
@@ -854,7 +864,12 @@ fn demo_static(a: &DemoArgs, backend: Backend, full: bool) -> Result<()> {
     };
     for b in baselines.iter().filter(|b| b.name != "ogm") {
         let m = eval::eval_truth(&b.probability, &observed, &truth_occ, &inside, 0.05)?;
-        rows.push((b.name.to_string(), m, region_auc(&b.probability), evidence_s));
+        rows.push((
+            b.name.to_string(),
+            m,
+            region_auc(&b.probability),
+            evidence_s,
+        ));
     }
     let mut plans = vec![
         (StaticMethod::Ogm, false),

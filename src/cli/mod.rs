@@ -92,13 +92,13 @@ pub enum MapCommand {
 /// `simulate` subcommands.
 #[derive(Debug, Subcommand)]
 pub enum SimulateCommand {
-    /// The static scene (ALGORITHMS.md J.1): CARMEN log + ground truth.
+    /// The static scene (docs/methods.md J.1): CARMEN log + ground truth.
     Static(SimStaticArgs),
     /// The dynamic scene: the thesis scene plus a door, boxes and furniture, or a random layout
     /// with boxes, that appear and disappear by known 2-state Markov chains (a step is one or more
     /// laps), and people walking; CARMEN log + per-cell truth.
     Dynamic(SimDynamicArgs),
-    /// A line-following 3pi robot on a track (ALGORITHMS.md J.3): serial frames (run.fmlog),
+    /// A line-following 3pi robot on a track (docs/methods.md J.3): serial frames (run.fmlog),
     /// true poses, the track and the truth grid of its walls.
     Robot(SimRobotArgs),
 }
@@ -123,7 +123,7 @@ pub struct EvidenceArgs {
     #[arg(long)]
     pub max_range_free: bool,
     /// Ignore the scans' pose covariances (`localize` writes them): integrate at the mean poses
-    /// instead of over 6 sigma points of each pose (ALGORITHMS.md I.6).
+    /// instead of over 6 sigma points of each pose (docs/methods.md I.6).
     #[arg(long)]
     pub mean_poses: bool,
     /// How far a no-return beam clears with --max-range-free (m).
@@ -167,7 +167,7 @@ pub struct EvidenceArgs {
     pub grf: GrfArgs,
 }
 
-/// Parameters of the GRF method (ALGORITHMS.md §E); `--sigma2` and `--noise` are shared with the MRF
+/// Parameters of the GRF method (docs/methods.md §E); `--sigma2` and `--noise` are shared with the MRF
 /// methods.
 #[derive(Debug, Clone, Args)]
 pub struct GrfArgs {
@@ -202,7 +202,7 @@ pub struct GrfArgs {
     pub grf_solver: GrfSolver,
 }
 
-/// Parameters of the MRF methods (ALGORITHMS.md §C–§D, B.3b).
+/// Parameters of the MRF methods (docs/methods.md §C–§D, B.3b).
 #[derive(Debug, Clone, Args)]
 pub struct MrfArgs {
     /// Observation model of mrf-filter, mrf-predict and grf: the calibrated beam likelihood of the
@@ -224,11 +224,12 @@ pub struct MrfArgs {
     #[arg(long)]
     pub reg_sigma: Option<f64>,
     /// The sensor's false-hit rate ε_f in the beam likelihood: a beam through free space reports an
-    /// end there with this probability (bernoulli). Default: fitted; 0 with --fit off.
+    /// end there with this probability (bernoulli). Default 0: not fitted (held-out beams do not
+    /// identify it; README, "Sensor rates").
     #[arg(long)]
     pub false_hit: Option<f64>,
     /// The sensor's missed-hit rate ε_m: a beam into an obstacle passes with this probability
-    /// (bernoulli). Default: fitted; 0 with --fit off.
+    /// (bernoulli). Default 0: not fitted (as --false-hit).
     #[arg(long)]
     pub missed_hit: Option<f64>,
     /// Observation noise variance σ² of the summed log-odds observation; under bernoulli evidence

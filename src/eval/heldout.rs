@@ -107,18 +107,33 @@ pub fn heldout_labels(
     let mut n_beams = 0u64;
     let mut batch: Vec<Scan> = Vec::with_capacity(SCAN_BATCH);
     let mut beams: Vec<Beam> = Vec::new();
+    // A scan without a pose covariance is traversed once (as mapping does: it turns pose
+    // uncertainty off for logs without covariances); one with a covariance at its sigma points,
+    // each of its beams then labelling its cells once per point — as many labels as the map's
+    // counts weigh it, and the beam counted once.
+    let single = SensorConfig {
+        pose_uncertainty: false,
+        ..sensor.clone()
+    };
     let mut flush = |batch: &mut Vec<Scan>, beams: &mut Vec<Beam>| {
-        let per_scan: Vec<Vec<Beam>> = batch
+        let per_scan: Vec<(Vec<Beam>, u64)> = batch
             .par_iter()
             .map(|s| {
                 let mut v = Vec::with_capacity(s.ranges.len());
-                scan_beams(s, &frame, sensor, no_return, &mut v);
-                v
+                let (cfg, k) = if sensor.pose_uncertainty && s.pose_cov.is_some() {
+                    (sensor, crate::evidence::POSE_SIGMA_POINTS as u64)
+                } else {
+                    (&single, 1)
+                };
+                scan_beams(s, &frame, cfg, no_return, &mut v);
+                let n = v.len() as u64 / k;
+                (v, n)
             })
             .collect();
         beams.clear();
-        for v in &per_scan {
+        for (v, n) in &per_scan {
             beams.extend_from_slice(v);
+            n_beams += n;
         }
         for chunk in beams.chunks(u32::MAX as usize) {
             let p = EvidenceParams {
@@ -129,7 +144,6 @@ pub fn heldout_labels(
             };
             kernels_ref::beam_evidence(&p, chunk, &occ, &free);
         }
-        n_beams += beams.len() as u64;
         batch.clear();
     };
     for (index, scan) in open_scans(path, read)?.enumerate() {

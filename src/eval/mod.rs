@@ -1,4 +1,4 @@
-//! Metrics of ALGORITHMS.md K for static maps made by any method: against a ground truth
+//! Metrics of docs/methods.md K for static maps made by any method: against a ground truth
 //! ([`eval_truth`]) and against held-out beams of a log ([`eval_heldout`]); and of dynamic maps
 //! against the dynamic simulator's truth ([`eval_dynamic`]).
 //!
@@ -7,7 +7,7 @@
 //! have no truth; there, every N-th scan is left out of the map (`map static --holdout N`) and the
 //! map is asked to predict what those beams saw.
 //!
-//! Conventions (ours where ALGORITHMS.md is open):
+//! Conventions (ours where docs/methods.md is open):
 //! * A probability that is NaN counts as 0.5 (unknown); others are clamped to [0, 1]. Log loss clamps
 //!   further to `[1e-6, 1 − 1e-6]`.
 //! * A cell is *decided* if `|p − 0.5| ≥ τ_u` (B.4); accuracy is over decided cells (`p ≥ 0.5` means

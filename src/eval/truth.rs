@@ -1,5 +1,5 @@
 //! Cell-by-cell comparison of a map with the ground truth over the evaluation region `E`
-//! (ALGORITHMS.md K, static part), split into observed and unobserved cells.
+//! (docs/methods.md K, static part), split into observed and unobserved cells.
 
 use super::{flag, log_loss_term, sanitize};
 use crate::error::{Error, Result};
@@ -90,7 +90,7 @@ impl Sums {
     }
 }
 
-/// Score a map against the truth (ALGORITHMS.md K).
+/// Score a map against the truth (docs/methods.md K).
 ///
 /// Per cell: `probability` (the map's occupancy probability), `observed` (> 0: the map observed
 /// the cell), `truth_occupied` (> 0.5: occupied), `inside` (> 0.5: in the evaluation region `E`).

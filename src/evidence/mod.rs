@@ -99,7 +99,7 @@ pub struct Counts {
     pub misses: Vec<u32>,
     /// Evidence per count: 1, or `1/K` when every scan was split into `K` pose sigma points
     /// ([`SensorConfig::pose_uncertainty`]), so that `weight·hits` and `weight·misses` are the
-    /// sigma-weighted beam counts of ALGORITHMS.md I.6.
+    /// sigma-weighted beam counts of docs/methods.md I.6.
     pub weight: f64,
 }
 
@@ -283,7 +283,7 @@ impl FitPart {
 pub const POSE_SIGMA_POINTS: usize = 6;
 
 /// The `2L = 6` sigma points of a pose `N(m, P)` with α = 1, κ = 0 (λ = 0): `m ± columns of
-/// chol(3P)`, each of weight 1/6 (the centre's weight is 0). These are ALGORITHMS.md I.6's
+/// chol(3P)`, each of weight 1/6 (the centre's weight is 0). These are docs/methods.md I.6's
 /// non-negative weights: the map is an average over poses, which negative weights would break. A
 /// covariance that is not positive definite (e.g. zero) gives the mean six times.
 pub fn pose_sigma_points(m: [f64; 3], cov: &[f64; 9]) -> [[f64; 3]; POSE_SIGMA_POINTS] {
@@ -304,7 +304,7 @@ pub fn pose_sigma_points(m: [f64; 3], cov: &[f64; 9]) -> [[f64; 3]; POSE_SIGMA_P
 /// Turn one scan into beam records against `frame`, appending to `out`. Under
 /// [`SensorConfig::pose_uncertainty`] every scan becomes [`POSE_SIGMA_POINTS`] scans at the sigma
 /// points of its pose covariance (at its pose, repeated, when it has none), so that each count is
-/// worth `1/6` of a beam ([`Counts::weight`]): the "mean log-odds" variant of ALGORITHMS.md I.6,
+/// worth `1/6` of a beam ([`Counts::weight`]): the "mean log-odds" variant of docs/methods.md I.6,
 /// `Δy = Σ_j ω_j (logit p^j − l₀)`, `Δn = Σ_j ω_j 1[touched by X^j]`. Why that variant and not the
 /// expected inverse model `logit(Σ_j ω_j p^j)`: it is linear in the per-sigma-point beams, so it
 /// runs through the same integer counters, the same traversal kernel and both backends unchanged.

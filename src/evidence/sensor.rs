@@ -35,7 +35,7 @@ pub struct SensorConfig {
     pub usable_range: Option<f64>,
     /// Obstacle thickness α in metres (default: one cell).
     pub alpha: Option<f64>,
-    /// Integrate every scan over its pose distribution by sigma points (ALGORITHMS.md I.6; see
+    /// Integrate every scan over its pose distribution by sigma points (docs/methods.md I.6; see
     /// [`super::scan_beams`]). `map static` turns it on when the log carries pose covariances
     /// (unless `--mean-poses`).
     #[serde(default)]

@@ -1,4 +1,4 @@
-//! `hmm-mrf`'s MAP-EM on the GPU (ALGORITHMS.md §G): the state (log-odds parameters, E-step
+//! `hmm-mrf`'s MAP-EM on the GPU (docs/methods.md §G): the state (log-odds parameters, E-step
 //! statistics, gradient records) lives in device buffers for the whole run, and the four kernels
 //! run on it — `hmm_stats` (E-step, in cell ranges whose codes fit one binding), `hmm_mrf_grad`,
 //! `hmm_mrf_objective` (one line-search evaluation: only its per-workgroup partial sums come back)

@@ -1,5 +1,5 @@
 //! The MRF solvers on the GPU: SOR (4-colour) and Jacobi-preconditioned conjugate gradients for
-//! `H x = b`, `H = diag(d) + c·L_w` (ALGORITHMS.md §C–§D), in f32 over row bands with one-row halos —
+//! `H x = b`, `H = diag(d) + c·L_w` (docs/methods.md §C–§D), in f32 over row bands with one-row halos —
 //! the GPU twin of [`crate::solver::cpu::solve`] (f64, one band).
 //!
 //! * **Tiles.** The grid is cut into row bands, each with its own buffers, so every buffer fits one

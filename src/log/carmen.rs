@@ -110,7 +110,7 @@ impl LineSource for GzSource {
     }
 }
 
-#[cfg(test)]
+/// In-memory text (tests, fuzzing).
 impl LineSource for &[u8] {
     fn read_failure(&self, e: io::Error, path: &Path, _line: u64) -> Error {
         Error::io(path, e)

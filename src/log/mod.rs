@@ -17,6 +17,8 @@
 pub mod bag;
 mod carmen;
 pub mod fmlog;
+#[doc(hidden)]
+pub mod fuzzing;
 
 use std::fs::File;
 use std::io::{BufReader, Read, Seek, SeekFrom};

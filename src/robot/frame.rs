@@ -1,4 +1,4 @@
-//! The robot's serial frame, version 1 (ALGORITHMS.md I.7; the thesis's Fig. D.2 layout is not
+//! The robot's serial frame, version 1 (docs/methods.md I.7; the thesis's Fig. D.2 layout is not
 //! recoverable, so this is the project's own robust framing). Little-endian, 24 bytes:
 //!
 //! ```text

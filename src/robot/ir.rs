@@ -1,4 +1,4 @@
-//! The IR range sensor model (ALGORITHMS.md I.2, the thesis's Fig. 6.5) of a Sharp-type
+//! The IR range sensor model (docs/methods.md I.2, the thesis's Fig. 6.5) of a Sharp-type
 //! triangulating distance sensor read by the mbed's 16-bit `AnalogIn::read_u16()`.
 //!
 //! ```text

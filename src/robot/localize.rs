@@ -1,4 +1,4 @@
-//! Offline localisation of a captured run (ALGORITHMS.md I.3–I.5, the thesis's §6.2 and §3.3): dead
+//! Offline localisation of a captured run (docs/methods.md I.3–I.5, the thesis's §6.2 and §3.3): dead
 //! reckoning, a UKF and an unscented RTS smoother over the robot's frames against a known
 //! [`Track`], then the IR readings as one-beam scans with the smoothed poses and their covariances
 //! (what `map static` integrates with pose uncertainty, I.6).

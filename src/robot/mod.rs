@@ -1,4 +1,4 @@
-//! The robot side (ALGORITHMS.md §I, the thesis's chapter 6 and Appendix D): a small
+//! The robot side (docs/methods.md §I, the thesis's chapter 6 and Appendix D): a small
 //! differential-drive robot (Pololu 3pi + mbed, two IR range sensors, XBee serial radio) whose
 //! frames are captured over a serial port, localised offline by a UKF and an unscented RTS
 //! smoother against a known line track, and mapped with its pose uncertainty.

@@ -4,7 +4,7 @@
 //! [`FrameParser::push`] takes each piece and appends every complete valid frame to `out`, so a
 //! frame split across any number of `push` calls is found exactly as if it had come in one piece.
 //!
-//! State machine (ALGORITHMS.md I.7), run over a small buffer of the bytes not yet accounted for
+//! State machine (docs/methods.md I.7), run over a small buffer of the bytes not yet accounted for
 //! (at most one frame, 70 bytes, is ever kept between calls):
 //!
 //! ```text

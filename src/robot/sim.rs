@@ -1,4 +1,4 @@
-//! The robot simulator (ALGORITHMS.md J.3, I.1–I.4, I.7): a simulated 3pi follows the line of a
+//! The robot simulator (docs/methods.md J.3, I.1–I.4, I.7): a simulated 3pi follows the line of a
 //! [`Track`] under the mbed program's PID line follower, and the frames it would send are recorded
 //! beside the truth, so the capture, localisation and mapping pipeline runs without hardware.
 //!

@@ -1,4 +1,4 @@
-//! The known world of the robot experiments (ALGORITHMS.md I.4, J.3; the thesis's Figs. 6.6
+//! The known world of the robot experiments (docs/methods.md I.4, J.3; the thesis's Figs. 6.6
 //! "Track and its size" and 6.9 "Coordinates of the track"): the black line the robot follows, the
 //! cross marks on it, the walls the IR sensors see, the robot's nominal parameters, the IR mounts
 //! and curve, and the grid of maps made there. Stored as TOML (`version = 1`).

@@ -1,4 +1,4 @@
-//! Unscented Kalman filter and unscented Rauch–Tung–Striebel smoother (ALGORITHMS.md I.5; thesis
+//! Unscented Kalman filter and unscented Rauch–Tung–Striebel smoother (docs/methods.md I.5; thesis
 //! eqs. 3.40–3.48; Wan & van der Merwe 2000, Julier 2002, Särkkä 2008), plus the robot's
 //! differential-drive motion model (I.3).
 //!

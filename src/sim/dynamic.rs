@@ -1,7 +1,7 @@
 //! Simulated dynamic scene: the static scene of [`crate::sim`] plus objects that appear and
 //! disappear, each cell a two-state Markov chain, with the true transition rates beside the scans.
 //!
-//! Why: the HMM method (ALGORITHMS.md §F) models every cell as a Markov chain over free (0) and
+//! Why: the HMM method (docs/methods.md §F) models every cell as a Markov chain over free (0) and
 //! occupied (1) with per-step transition probabilities `p01 = P(free → occupied)` and
 //! `p10 = P(occupied → free)`. To judge its estimates we need a log whose cells really follow such
 //! chains, with the rates known. This simulator gives one: the same trajectory, sensor and log format

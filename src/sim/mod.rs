@@ -1,11 +1,11 @@
-//! Simulated static test scene with ground truth (ALGORITHMS.md J.1), deterministic for a seed.
+//! Simulated static test scene with ground truth (docs/methods.md J.1), deterministic for a seed.
 //!
 //! Why: the thesis evaluates its static methods (classical OGM, MRF filter, MRF and GRF prediction) on
 //! a simulated map whose truth is known (Fig. 4.8, Table 4.1). The simulator gives the same kind of
 //! data — scans along a closed trajectory, with the ground truth beside them — as an ordinary CARMEN
 //! `ROBOTLASER1` log plus `truth.{pgm,yaml,exr}`, so every later stage reads it like a real log.
 //!
-//! # The scene (our layout; ALGORITHMS.md only fixes its kind)
+//! # The scene (our layout; docs/methods.md only fixes its kind)
 //!
 //! 100 × 100 cells of 0.1 m (10 × 10 m, origin (0, 0)); north is up:
 //!
@@ -53,7 +53,7 @@
 //! apart from the beam noise's. Because every other room is toured, more is observed than in the
 //! thesis scene: about 80–90 % of the interior wall and box cells (the thesis scene: two thirds).
 //!
-//! # The sensor (ALGORITHMS.md A.2)
+//! # The sensor (docs/methods.md A.2)
 //!
 //! `z*` is the exact distance along the ray to the first occupied cell ([`ray_cast`]), capped at
 //! `z_max`. A reading is drawn from the four-part mixture: a Gaussian around `z*` truncated to
@@ -168,7 +168,7 @@ pub struct SimConfig {
 }
 
 impl Default for SimConfig {
-    /// The defaults of ALGORITHMS.md A.2 and J.1 (seed 1).
+    /// The defaults of docs/methods.md A.2 and J.1 (seed 1).
     fn default() -> Self {
         SimConfig {
             seed: 1,

@@ -1,4 +1,4 @@
-//! Exact ray casting on a ground-truth grid: the true range `z*` of ALGORITHMS.md A.2.
+//! Exact ray casting on a ground-truth grid: the true range `z*` of docs/methods.md A.2.
 //!
 //! Amanatides–Woo traversal in f64, with each boundary distance computed directly from the boundary's
 //! world coordinate (never by accumulating increments), so a wall face on a cell boundary at distance

@@ -1,4 +1,4 @@
-//! The static test scene of ALGORITHMS.md J.1 (ground truth) and the closed-loop trajectory through it.
+//! The static test scene of docs/methods.md J.1 (ground truth) and the closed-loop trajectory through it.
 //!
 //! Everything is laid out in whole cells of 0.1 m, so the truth is exact (no rasterisation) and a wall
 //! face lies exactly on a cell boundary. See the parent module's docs for a picture.
@@ -30,7 +30,7 @@ pub struct StaticScene {
     pub geometry: GridGeometry,
     /// Truth per cell (index `k·width + c`, row 0 south): `true` = occupied (wall or box).
     pub occupied: Vec<bool>,
-    /// The evaluation region `E` of ALGORITHMS.md K: every cell inside the outer walls (interior walls
+    /// The evaluation region `E` of docs/methods.md K: every cell inside the outer walls (interior walls
     /// and boxes included).
     pub inside: Vec<bool>,
 }
@@ -113,7 +113,7 @@ const BOXES: &[CellRect] = &[
     rect(88, 92, 91, 95), // east room, 0.4 × 0.4 m
 ];
 
-/// The static scene of ALGORITHMS.md J.1 (see the module docs of [`crate::sim`] for the layout).
+/// The static scene of docs/methods.md J.1 (see the module docs of [`crate::sim`] for the layout).
 pub fn static_scene() -> StaticScene {
     let solid: Vec<CellRect> = INTERIOR_WALLS.iter().chain(BOXES).copied().collect();
     scene_of_cells(SIDE, SIDE, &solid)

@@ -1,4 +1,4 @@
-//! Exact (direct) solution of the grid systems `H x = b`, `H = diag(d) + c·L_w` (ALGORITHMS.md §C–§D),
+//! Exact (direct) solution of the grid systems `H x = b`, `H = diag(d) + c·L_w` (docs/methods.md §C–§D),
 //! by a sparse Cholesky factorisation `P H Pᵀ = L Lᵀ` from `faer`.
 //!
 //! Why: the iterative solvers of [`super::cpu`] and the GPU path stop at a tolerance; a direct solve

@@ -1,4 +1,4 @@
-//! Solvers of the sparse SPD systems `H x = b` of the MRF methods (ALGORITHMS.md §C–§D):
+//! Solvers of the sparse SPD systems `H x = b` of the MRF methods (docs/methods.md §C–§D):
 //! `H = diag(d) + c·L_w` on a grid, `L_w` the weighted Laplacian of the first- or second-order
 //! neighbourhood with free boundary. The CPU path ([`cpu`]) runs the `kernels_ref` stencil kernels in
 //! f64; the GPU path (`crate::gpu::mrf`) runs their WGSL twins in f32 over row bands with halos.

@@ -5,7 +5,7 @@
 //! moves it across the whole grid in one application, so the iteration count barely grows with the
 //! grid (measured in `fieldmap bench --mrf` and `benches/PERFORMANCE.md`).
 //!
-//! Choices (ALGORITHMS.md leaves the solver open):
+//! Choices (docs/methods.md leaves the solver open):
 //! * **Coarsening by 2×2 aggregation** with piecewise-constant prolongation `P` and restriction `Pᵀ`
 //!   (sums over the aggregate). For `H = diag(d) + c·L_w`, `Pᵀ H P` is again of that form: the coarse
 //!   diagonal is the sum of the four fine `d`, the coarse pair weights are the sums of the fine pair

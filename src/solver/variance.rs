@@ -1,4 +1,4 @@
-//! Posterior marginal variance `diag(H⁻¹)` of the Gaussian MRF (ALGORITHMS.md B.4, D.2 "optional
+//! Posterior marginal variance `diag(H⁻¹)` of the Gaussian MRF (docs/methods.md B.4, D.2 "optional
 //! posterior variance"): `H = diag(d) + c·L_w` is the posterior precision, so `s_i² = (H⁻¹)_ii`.
 //!
 //! Two routes:

@@ -1,4 +1,4 @@
-//! The calibrated static methods (ALGORITHMS.md B.3b) on both backends, on a real log: the Newton
+//! The calibrated static methods (docs/methods.md B.3b) on both backends, on a real log: the Newton
 //! iteration's linear solves run on the GPU in f32 (Jacobi-CG) against the CPU's f64 multigrid-CG
 //! for `mrf-predict`, and the GP regressions of `grf` run the recursion kernel on the GPU against
 //! the CPU's Cholesky local maps.

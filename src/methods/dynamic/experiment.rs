@@ -1,4 +1,4 @@
-//! The thesis's dynamic-map experiments on a scene with ground truth (ALGORITHMS.md §K and §N:
+//! The thesis's dynamic-map experiments on a scene with ground truth (docs/methods.md §K and §N:
 //! Table 5.5, Figs. 5.7–5.18, Tables 5.1–5.3), run by `fieldmap demo`: `hmm`, `hmm-mrf` (with the
 //! default prior on probabilities, and with G.1's log-odds prior) and `hmm-grf` fitted to the same sequences and scored per group of cells — well observed (≥ 20
 //! steps), sparsely observed (1–19), never observed, and **hidden**: truth-dynamic cells whose every

@@ -1,4 +1,4 @@
-//! `hmm` (ALGORITHMS.md §F, the thesis's Algorithm 4): every cell a 2-state Markov chain seen
+//! `hmm` (docs/methods.md §F, the thesis's Algorithm 4): every cell a 2-state Markov chain seen
 //! through the sensor model, its transition probabilities fitted by Baum–Welch EM from the cell's
 //! observation sequence (kernel `hmm_em`: CPU reference `kernels_ref::hmm_em`, WGSL
 //! `shaders/hmm_em.wgsl`), then the derived maps of F.5 and the classes of F.7.

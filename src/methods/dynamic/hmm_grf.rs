@@ -1,4 +1,4 @@
-//! `hmm-grf` (ALGORITHMS.md §H, the thesis's Algorithm 6): the per-cell HMMs of `hmm`, with the
+//! `hmm-grf` (docs/methods.md §H, the thesis's Algorithm 6): the per-cell HMMs of `hmm`, with the
 //! log-odds transition maps `u = logit(p01)`, `v = logit(p10)` regarded as two independent Gaussian
 //! random fields, so that sparsely observed cells borrow from their neighbours and never-observed
 //! cells are predicted from them. Step 1 fits the observed ("training") cells by `hmm`'s EM

@@ -1,4 +1,4 @@
-//! `hmm-mrf` (ALGORITHMS.md §G, the thesis's Algorithm 5), CPU: the per-cell HMMs of `hmm` with a
+//! `hmm-mrf` (docs/methods.md §G, the thesis's Algorithm 5), CPU: the per-cell HMMs of `hmm` with a
 //! Gaussian MRF prior coupling neighbouring cells' transition parameters (on the probabilities or
 //! on their log odds; the iterate is always the log odds `u = logit(p01)`, `v = logit(p10)`), all
 //! estimated jointly by MAP-EM. The E-step is `hmm`'s

@@ -1,4 +1,4 @@
-//! Dynamic-environment methods (ALGORITHMS.md §F–§H): per-cell evidence sequences ([`sequence`],
+//! Dynamic-environment methods (docs/methods.md §F–§H): per-cell evidence sequences ([`sequence`],
 //! from the per-step counts of `evidence::steps` under the count emission of [`emission`]) and the
 //! per-cell HMM ([`hmm`]); `fieldmap map dynamic` runs them and writes the
 //! layers of DESIGN.md with previews and a report.

@@ -1,4 +1,4 @@
-//! Per-cell evidence sequences (ALGORITHMS.md F.1, with counts): the per-step hit and miss counts
+//! Per-cell evidence sequences (docs/methods.md F.1, with counts): the per-step hit and miss counts
 //! of `evidence::steps` turned into one code per cell and step — the step's log-likelihood ratio
 //! under the count emission ([`super::emission`]), one byte, time-major
 //! (`kernels_ref::types::hmm_code`), so a GPU invocation per cell reads coalesced words.

@@ -1,4 +1,4 @@
-//! Optimisation diagnostics of the dynamic methods (ALGORITHMS.md F.6; the thesis's Figs. 5.7–5.12
+//! Optimisation diagnostics of the dynamic methods (docs/methods.md F.6; the thesis's Figs. 5.7–5.12
 //! and Tables 5.1–5.3): for selected cells, the parameters and the log-likelihood's derivatives per
 //! EM iteration, and the counts of the symbols (free / occupied / not observed) they were fitted
 //! from. `hmm`'s traces come from the per-cell EM of the CPU reference run on those cells alone;

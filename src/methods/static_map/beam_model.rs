@@ -1,4 +1,4 @@
-//! The calibrated beam likelihood of ALGORITHMS.md B.3b (`--evidence bernoulli`, the default of
+//! The calibrated beam likelihood of docs/methods.md B.3b (`--evidence bernoulli`, the default of
 //! `mrf-filter`, `mrf-predict` and `grf`): a latent field `x_i`, the log odds that a beam reaching
 //! cell `i` ends there, observed through the cell's counts,
 //!
@@ -14,7 +14,7 @@
 //! * [`BeamCounts`]: per-cell hit/miss counts as reals (sigma-point weights of I.6 give fractions),
 //!   optionally spread by the registration-error model ([`BeamCounts::registered`]).
 //! * The per-cell terms [`neg_log_lik`], [`softplus`] and their derivatives.
-//! * [`occupancy`]: `P(σ(x) > ½)` under the Laplace posterior `x ~ N(x̂, s²)` — the `probability`
+//! * [`occupancy`]: `P(σ(x) > θ)` (θ the break-even share, 0.42 at the defaults) under the Laplace posterior `x ~ N(x̂, s²)` — the `probability`
 //!   layer — and [`predictive`]: the predictive `E[σ(x)]` by the probit approximation — the
 //!   `beam_probability` layer, what held-out beams are scored on.
 //! * [`heldout_log_lik`]: the log likelihood of held-out counts under a probability map: the

@@ -1,5 +1,5 @@
 //! Hyperparameters fitted from the log itself (`--fit auto`, the default of the calibrated
-//! methods; ALGORITHMS.md B.3b): every [`crate::evidence::FIT_EVERY`]-th scan the map is built
+//! methods; docs/methods.md B.3b): every [`crate::evidence::FIT_EVERY`]-th scan the map is built
 //! from is set aside ([`crate::evidence::FitPart`]), candidate maps are made from the rest, and
 //! each is scored by the log likelihood of the set-aside scans' beams
 //! ([`super::beam_model::heldout_log_lik`], per beam-cell incidence). The best candidate's values
@@ -137,7 +137,8 @@ impl FitData {
     }
 }
 
-/// Fit the calibrated MRF method's β, sensor rates and registration spread (module docs).
+/// Fit the calibrated MRF method's β (and λ for mrf-filter) and registration spread (module
+/// docs; the sensor rates are not fitted).
 /// Returns the configuration with the chosen values and the search report.
 pub fn fit_mrf(
     split: &FitSplit,

@@ -1,4 +1,4 @@
-//! `grf` (ALGORITHMS.md §E, the thesis's Algorithm 3): the log-odds field as a Gaussian random field,
+//! `grf` (docs/methods.md §E, the thesis's Algorithm 3): the log-odds field as a Gaussian random field,
 //! observed at the observed cells with independent noise, predicted on local maps by the recursive
 //! inversion-free update (`grf_update`, E.3) — at the evidence resolution or finer.
 //!
@@ -47,7 +47,7 @@ use crate::methods::static_map::ogm::{OgmParams, sigmoid};
 /// Most training points of one local map (the GPU kernel's workgroup staging array).
 pub const MAX_TRAIN: u32 = crate::gpu::grf::GRF_MAX_TRAIN;
 
-/// Covariance function (ALGORITHMS.md E.1).
+/// Covariance function (docs/methods.md E.1).
 #[derive(
     Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
 )]

@@ -1,4 +1,4 @@
-//! The calibrated `grf` (ALGORITHMS.md B.3b with the GRF prior of §E): the latent beam field `x`
+//! The calibrated `grf` (docs/methods.md B.3b with the GRF prior of §E): the latent beam field `x`
 //! as a Gaussian random field `GP(μ₀, C)`, observed through the Bernoulli beam likelihood of every
 //! cell's counts; MAP by Newton (iteratively reweighted GP regression), Laplace posterior.
 //!
@@ -19,7 +19,8 @@
 //! approximations; on one tile covering the grid it is exact (tested).
 //!
 //! At the mode the last regression's variance is the Laplace variance (its `W` is the mode's to
-//! within the step tolerance), and `probability = E[σ(x)]` (probit). With `--query-resolution`
+//! within the step tolerance), `beam_probability = E[σ(x)]` (probit) and `probability =
+//! P(σ(x) > θ)` (θ the inverse model's break-even share). With `--query-resolution`
 //! finer than the evidence, the iteration runs at the evidence resolution and one last regression
 //! from the mode's pseudo-observations predicts the query grid.
 

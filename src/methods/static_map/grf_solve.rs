@@ -1,5 +1,5 @@
 //! The local-map GP solve of `grf` on the CPU by a dense Cholesky factorisation per local map
-//! (faer), the alternative to the recursive update `grf_update` (ALGORITHMS.md E.3) that the thesis
+//! (faer), the alternative to the recursive update `grf_update` (docs/methods.md E.3) that the thesis
 //! proposes and the GPU runs.
 //!
 //! Why: both compute the same posterior (E.2 ≡ E.3 in exact arithmetic; tested to 1e-9), but for

@@ -1,4 +1,4 @@
-//! MAP and Laplace posterior of the latent beam field under the MRF prior (ALGORITHMS.md B.3b with
+//! MAP and Laplace posterior of the latent beam field under the MRF prior (docs/methods.md B.3b with
 //! the prior of C.1/D.1): the calibrated `mrf-predict` and `mrf-filter`.
 //!
 //! Posterior energy (negative log posterior up to a constant), `c = 2β`:
@@ -14,8 +14,9 @@
 //! The inner solve is inexact (forcing term [`forcing`]): early steps need only a direction.
 //!
 //! At the mode `H` is the Laplace posterior precision: `variance = diag(H⁻¹)` (exact or windowed,
-//! [`crate::solver::variance`]) and `probability = E[σ(x)]` under `N(x̂, H⁻¹)`
-//! ([`super::beam_model::predictive`]).
+//! [`crate::solver::variance`]), `beam_probability = E[σ(x)]` under `N(x̂, H⁻¹)`
+//! ([`super::beam_model::predictive`]) and `probability = P(σ(x) > θ)`
+//! ([`super::beam_model::occupancy`], θ the inverse model's break-even share).
 //!
 //! `mrf-predict` puts a weak `λ` on every cell; `mrf-filter` reads C.1's data term on every cell
 //! ("`y = 0`, precision 1/σ², where nothing was seen") as a unit-strength singleton prior

@@ -1,5 +1,5 @@
 //! Static-environment methods. `ogm` is the classical baseline; `mrf-filter`, `mrf-predict` and `grf`
-//! (ALGORITHMS.md §C–§E) plug in here with the same input (counts) and output (layers).
+//! (docs/methods.md §C–§E) plug in here with the same input (counts) and output (layers).
 
 pub mod beam_model;
 pub mod fit;
@@ -14,7 +14,7 @@ pub mod ogm;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum StaticMethod {
-    /// Classical log-odds occupancy grid (ALGORITHMS.md §A).
+    /// Classical log-odds occupancy grid (docs/methods.md §A).
     Ogm,
     /// MRF-based filter of the log-odds field (§C, Algorithm 1).
     MrfFilter,

@@ -1,4 +1,4 @@
-//! `mrf-filter` and `mrf-predict` (ALGORITHMS.md §B–§D, the thesis's Algorithms 1 and 2): the log-odds
+//! `mrf-filter` and `mrf-predict` (docs/methods.md §B–§D, the thesis's Algorithms 1 and 2): the log-odds
 //! occupancy field as a Gaussian MRF, observed through the log-odds evidence of each cell; the MAP is
 //! the solution of one sparse SPD system `H x = b`, solved by [`crate::solver`].
 //!
@@ -36,7 +36,7 @@ use crate::grid::LayerSet;
 use crate::methods::static_map::ogm::{OgmParams, logit, sigmoid};
 use crate::solver::{GridSystem, SolveOptions};
 
-/// Noise model of the log-odds observation (ALGORITHMS.md B.3).
+/// Noise model of the log-odds observation (docs/methods.md B.3).
 #[derive(
     Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
 )]
@@ -250,7 +250,7 @@ impl MrfConfig {
     }
 }
 
-/// Observation `y` and count `n` per cell (ALGORITHMS.md B.2). With sigma-point counts
+/// Observation `y` and count `n` per cell (docs/methods.md B.2). With sigma-point counts
 /// ([`Counts::weight`] < 1) `y` is the weighted sum and `n` the weighted count rounded up to a
 /// whole number of beams (≥ 1 where touched): the MRF systems take integer counts, and rounding
 /// up never makes a touched cell unobserved (it can only overstate a partly-touched cell's

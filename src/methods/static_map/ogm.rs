@@ -1,4 +1,4 @@
-//! `ogm`: the classical log-odds occupancy grid (ALGORITHMS.md §A.1, A.5) from per-cell counts.
+//! `ogm`: the classical log-odds occupancy grid (docs/methods.md §A.1, A.5) from per-cell counts.
 //!
 //! Every beam incidence adds `ISM − l₀` to its cell, and the inverse model (A.3) only ever returns
 //! `l_occ` or `l_free`, so the unclamped map is exactly `l = l₀ + hits·(l_occ − l₀) + misses·(l_free − l₀)`.
@@ -74,7 +74,7 @@ impl OgmParams {
     }
 }
 
-/// `ln(p / (1 − p))`, with `p` clamped to `[1e-12, 1 − 1e-12]` (ALGORITHMS.md conventions).
+/// `ln(p / (1 − p))`, with `p` clamped to `[1e-12, 1 − 1e-12]` (docs/methods.md conventions).
 pub fn logit(p: f64) -> f64 {
     let p = p.clamp(1e-12, 1.0 - 1e-12);
     (p / (1.0 - p)).ln()
