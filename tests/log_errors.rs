@@ -471,3 +471,56 @@ fn log_errors_non_carmen_logs_in_data_are_refused() {
         }
     }
 }
+
+/// Inputs that broke (or would break) a reader, replayed through the fuzz targets' entry points
+/// on stable: each must be read to an error or an end, never a panic or an abort. Found by
+/// reading the readers (a bag whose header points past its end, a chunk or record claiming GiBs,
+/// counts of 2³² − 1) and by `fuzz/` (any crasher goes here, in the folder of its target).
+#[test]
+fn fuzz_regressions_read_without_panicking() {
+    use fieldmap::log::fuzzing;
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fuzz_regressions");
+    let mut n = 0;
+    for target in ["carmen", "fmlog", "frames", "bag_messages", "log_file"] {
+        let Ok(dir) = std::fs::read_dir(root.join(target)) else {
+            continue;
+        };
+        for e in dir {
+            let path = e.unwrap().path();
+            let data = std::fs::read(&path).unwrap();
+            match target {
+                "carmen" => {
+                    fuzzing::carmen_text(&data, false);
+                    fuzzing::carmen_text(&data, true);
+                }
+                "fmlog" => {
+                    fuzzing::fmlog(&data, false);
+                    fuzzing::fmlog(&data, true);
+                }
+                "frames" => {
+                    let mut p = fieldmap::robot::parser::FrameParser::new();
+                    p.push(&data, &mut Vec::new());
+                }
+                "bag_messages" => {
+                    fuzzing::bag_messages(&data);
+                }
+                _ => {
+                    // Through the real reader, by name: the error must name the file.
+                    match open_scans(&path, &ReadOptions::default()) {
+                        Err(e) => assert!(e.to_string().contains(path.to_str().unwrap()), "{e}"),
+                        Ok(r) => {
+                            for s in r {
+                                if let Err(e) = s {
+                                    assert!(e.to_string().contains(path.to_str().unwrap()), "{e}");
+                                }
+                            }
+                        }
+                    }
+                    fuzzing::log_file(&data);
+                }
+            }
+            n += 1;
+        }
+    }
+    assert!(n >= 7, "{n} regression inputs");
+}

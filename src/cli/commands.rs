@@ -1493,7 +1493,7 @@ fn describe_log(input: &Path, a: &InfoArgs) -> Result<()> {
         return Ok(());
     }
     let mut r = crate::log::open_scans(input, &read)?;
-    let scans = (&mut r).try_fold(0u64, |n, s| s.map(|_| n + 1))?;
+    let scans = r.try_fold(0u64, |n, s| s.map(|_| n + 1))?;
     let stats = r.stats();
     if a.json {
         println!("{}", serde_json::to_string_pretty(stats)?);

@@ -53,6 +53,9 @@ pub struct Ros1Reader {
 /// The fields of a record header.
 type Fields<'a> = Vec<(&'a str, &'a [u8])>;
 
+/// A top-level record read from the file: its op, its header fields (owned) and its data.
+type FileRecord = (u8, Vec<(String, Vec<u8>)>, Vec<u8>);
+
 fn fields(h: &[u8]) -> std::result::Result<Fields<'_>, String> {
     let mut out = Vec::new();
     let mut p = 0usize;
@@ -151,7 +154,7 @@ impl Ros1Reader {
     }
 
     /// Read the next top-level record: (op, header fields owned, data).
-    fn next_file_record(&mut self) -> Result<Option<(u8, Vec<(String, Vec<u8>)>, Vec<u8>)>> {
+    fn next_file_record(&mut self) -> Result<Option<FileRecord>> {
         if self.offset >= self.file_len {
             return Ok(None);
         }
