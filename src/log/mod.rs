@@ -189,6 +189,30 @@ pub fn open_scans(path: &Path, opts: &ReadOptions) -> Result<ScanReader> {
     let inner = if let Some(format) = bag::BagFormat::detect(magic) {
         Inner::Bag(Box::new(bag::open_bag(path, format, opts)?))
     } else if magic.starts_with(&[0x1f, 0x8b]) {
+        // The header's fixed bytes (RFC 1952): a bad one is reported where it is, not at the end
+        // of the file where the decoder gives up.
+        if let Some(&cm) = magic.get(2)
+            && cm != 8
+        {
+            return Err(Error::parse(
+                path,
+                Location::Offset(2),
+                format!(
+                    "gzip compression method {cm} is not deflate (8): not a gzip file, or a damaged one"
+                ),
+            ));
+        }
+        if let Some(&flags) = magic.get(3)
+            && flags & 0xe0 != 0
+        {
+            return Err(Error::parse(
+                path,
+                Location::Offset(3),
+                format!(
+                    "gzip header flags {flags:#04x} have reserved bits set: a damaged gzip file"
+                ),
+            ));
+        }
         Inner::Gz(carmen::CarmenReader::new(
             carmen::gz_source(file),
             path,
@@ -480,6 +504,23 @@ mod tests {
         let stats = convert_to_fmlog(&input, &out, &ReadOptions::new(true)).unwrap();
         assert_eq!((stats.scans, stats.bad_records_skipped), (2, 1));
         assert!(out.exists());
+    }
+
+    #[test]
+    fn a_bad_gzip_header_is_reported_where_it_is() {
+        let dir = tempfile::tempdir().unwrap();
+        for (bytes, at, word) in [
+            (&b"\x1f\x8b\xff\x00rest"[..], "byte offset 2", "not deflate"),
+            (&b"\x1f\x8b\x08\xe0rest"[..], "byte offset 3", "reserved"),
+        ] {
+            let p = dir.path().join("x.log.gz");
+            std::fs::write(&p, bytes).unwrap();
+            let err = open_scans(&p, &ReadOptions::default())
+                .err()
+                .unwrap()
+                .to_string();
+            assert!(err.contains(at) && err.contains(word), "{err}");
+        }
     }
 
     #[test]
