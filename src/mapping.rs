@@ -263,6 +263,53 @@ pub fn survey_for(cfg: &StaticConfig) -> Result<(Survey, f64)> {
     Ok((survey, t.elapsed().as_secs_f64()))
 }
 
+/// Bytes per cell a whole-grid static run holds at its peak, by method: measured with
+/// `/usr/bin/time -v` on the Örebro log at 0.05 m (2.0 M cells; `--fit off`): `ogm` 110 MB,
+/// `grf` 226 MB, `mrf-predict` 293 MB, i.e. ≈ 45, 105 and 140 B per cell above the binary's own
+/// ≈ 20 MB — rounded up, and up again for the fit's two extra count layers.
+fn bytes_per_cell(method: StaticMethod) -> u64 {
+    match method {
+        StaticMethod::Ogm => 64,
+        StaticMethod::Grf => 160,
+        StaticMethod::MrfFilter | StaticMethod::MrfPredict => 200,
+    }
+}
+
+/// Refuse, before allocating, a whole-grid run that needs more memory than the machine has
+/// available (`MemAvailable`; no check where it cannot be read), naming the bytes and the flags
+/// that help — instead of dying in the allocator.
+fn check_memory(cfg: &StaticConfig, geometry: &GridGeometry) -> Result<()> {
+    let Some(avail) = crate::grid::available_memory() else {
+        return Ok(());
+    };
+    let cells = geometry.len() as u64;
+    let need = cells.saturating_mul(bytes_per_cell(cfg.method));
+    if need <= avail {
+        return Ok(());
+    }
+    let gib = |b: u64| b as f64 / (1u64 << 30) as f64;
+    Err(Error::Grid(format!(
+        "a {} × {} grid at {} m ({cells} cells) needs about {:.1} GiB for {}, {:.1} GiB are \
+         available: choose --bounds or a coarser --resolution{}{}",
+        geometry.width,
+        geometry.height,
+        geometry.resolution,
+        gib(need),
+        cfg.method.name(),
+        gib(avail),
+        if cfg.method.bands() {
+            ", or --band-rows N (this method runs in row bands)"
+        } else {
+            ""
+        },
+        if cfg.bounds.is_none() {
+            " (the default bounds cover every pose and return of the log)"
+        } else {
+            ""
+        }
+    )))
+}
+
 /// Run the job on `backend`. `progress` is advanced once per scan of pass 2.
 pub fn run_static(
     cfg: &StaticConfig,
@@ -298,6 +345,7 @@ pub fn run_static_surveyed(
         sensor: &sensor,
     };
     let geometry = geometry_for(cfg, &survey)?;
+    check_memory(cfg, &geometry)?;
 
     let weight = if sensor.pose_uncertainty {
         1.0 / evidence::POSE_SIGMA_POINTS as f64

@@ -314,6 +314,28 @@ fn cli_impossible_grid_is_an_error() {
         "says the grid is too big: {}",
         text(&o)
     );
+    // Under the cell limit but over the machine's memory (1.2 G cells × ~200 B for mrf-predict):
+    // refused before allocating, naming the bytes and the flags.
+    let o = map_static(
+        &log,
+        &out,
+        &[
+            "--resolution",
+            "0.002",
+            "--method",
+            "mrf-predict",
+            "--backend",
+            "cpu",
+        ],
+        &[],
+    );
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert!(
+        text(&o).contains("GiB") && text(&o).contains("--resolution"),
+        "{}",
+        text(&o)
+    );
+    assert!(!out.exists(), "nothing written");
     let o = map_static(&log, &out, &["--resolution", "-1"], &[]);
     assert_eq!(
         o.status.code(),
