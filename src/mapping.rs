@@ -403,6 +403,24 @@ pub fn run_static_surveyed(
         (counted.pop().expect("one part"), None)
     };
 
+    // The method stage has no count to show (a fit's search, Newton steps, local maps): a
+    // spinner with its name and the time so far, so a long stage is not a stale scan bar.
+    if cfg.method != StaticMethod::Ogm {
+        progress.set_style(
+            indicatif::ProgressStyle::with_template("{spinner} {msg} ({elapsed})")
+                .expect("static template"),
+        );
+        progress.set_message(format!(
+            "{}: {}",
+            cfg.method.name(),
+            if cfg.fits() {
+                "fitting hyperparameters, then solving"
+            } else {
+                "solving"
+            }
+        ));
+        progress.enable_steady_tick(std::time::Duration::from_millis(250));
+    }
     let t = Instant::now();
     let (layers, method_report) =
         apply_method(cfg.method, &counts, fit_split.as_ref(), cfg, backend)?;

@@ -109,7 +109,7 @@ pub(crate) fn progress(quiet: bool, what: &str) -> ProgressBar {
     }
     let pb = ProgressBar::with_draw_target(Some(0), ProgressDrawTarget::stderr());
     pb.set_style(
-        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} scans ({per_sec}, eta {eta})")
+        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} ({per_sec}, eta {eta})")
             .expect("static template")
             .progress_chars("=> "),
     );
@@ -287,7 +287,7 @@ fn map_dynamic(a: MapDynamicArgs) -> Result<()> {
         bail!("hmm-grf predicts at the evidence resolution: --query-resolution does not apply");
     }
     let backend = resolve_backend(a.evidence.backend, a.evidence.quiet)?;
-    let pb = progress(a.evidence.quiet, "dynamic map");
+    let pb = progress(a.evidence.quiet, "dynamic map: scans");
     let input = cfg.base.input.clone();
     let context = |e| in_input(e, &input);
     let run = dynamic::run_dynamic(&cfg, backend, &pb).map_err(context)?;
@@ -341,7 +341,7 @@ fn map_static(a: MapStaticArgs) -> Result<()> {
     let (occupied, free) = cfg.ros_thresholds();
     output::ros::check_thresholds(occupied, free).context("--ros-occupied / --ros-free")?;
     let backend = resolve_backend(a.evidence.backend, a.evidence.quiet)?;
-    let pb = progress(a.evidence.quiet, "mapping");
+    let pb = progress(a.evidence.quiet, "mapping: scans");
     let input = cfg.input.clone();
     let context = |e| in_input(e, &input);
     let (survey, survey_s) = survey_for(&cfg).map_err(context)?;

@@ -195,6 +195,8 @@ pub fn run_em(
     let p = cfg.params(seqs);
     let mut cells = initial_cells(seqs, cfg);
     progress.set_length(cfg.max_iter as u64);
+    progress.set_position(0);
+    progress.set_message("hmm: EM iterations (at most)");
     {
         match backend {
             Backend::Cpu => {
