@@ -108,13 +108,9 @@ impl StaticConfig {
     /// 0.196 for the classical maps and 0.5 and 0.196 for the calibrated ones
     /// ([`output::ros::ROS_OCCUPIED_THRESH_CALIBRATED`] says why).
     pub fn ros_thresholds(&self) -> (f64, f64) {
-        let occupied = if self.calibrated() {
-            output::ros::ROS_OCCUPIED_THRESH_CALIBRATED
-        } else {
-            output::ros::ROS_OCCUPIED_THRESH
-        };
         (
-            self.ros_occupied.unwrap_or(occupied),
+            self.ros_occupied
+                .unwrap_or_else(|| output::ros::default_occupied_thresh(self.calibrated())),
             self.ros_free.unwrap_or(output::ros::ROS_FREE_THRESH),
         )
     }

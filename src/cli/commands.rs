@@ -572,11 +572,9 @@ fn export_cmd(a: ExportArgs) -> Result<()> {
             a.map.join("report.json").display()
         ),
     };
-    let occupied = a.ros_occupied.unwrap_or(if calibrated {
-        output::ros::ROS_OCCUPIED_THRESH_CALIBRATED
-    } else {
-        output::ros::ROS_OCCUPIED_THRESH
-    });
+    let occupied = a
+        .ros_occupied
+        .unwrap_or_else(|| output::ros::default_occupied_thresh(calibrated));
     let free = a.ros_free.unwrap_or(output::ros::ROS_FREE_THRESH);
     output::ros::check_thresholds(occupied, free).context("--ros-occupied / --ros-free")?;
     let exr = a.map.join("map.exr");

@@ -39,6 +39,16 @@ pub const ROS_FREE_THRESH: f64 = 0.196;
 /// the README's "Which layer for what"). `map static --ros-occupied` overrides it.
 pub const ROS_OCCUPIED_THRESH_CALIBRATED: f64 = 0.5;
 
+/// The default `occupied_thresh` of a map: [`ROS_OCCUPIED_THRESH_CALIBRATED`] for a calibrated
+/// one, map_saver's [`ROS_OCCUPIED_THRESH`] otherwise.
+pub fn default_occupied_thresh(calibrated: bool) -> f64 {
+    if calibrated {
+        ROS_OCCUPIED_THRESH_CALIBRATED
+    } else {
+        ROS_OCCUPIED_THRESH
+    }
+}
+
 /// Preferred pixel value of occupied cells (map_saver's).
 const PIXEL_OCCUPIED: u8 = 0;
 /// Preferred pixel value of free cells (map_saver's).

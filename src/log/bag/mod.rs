@@ -242,10 +242,17 @@ struct Survey {
     /// Pose messages of `--pose-source odom:/pose:` as a track, its frame, the base frame, and
     /// their covariances by stamp.
     poses: Option<PoseTrack>,
-    scan_topic: String,
-    pose_source: PoseSource,
+    /// What `map` reads, or why it cannot choose (no scan topic, several, no pose source): kept
+    /// apart so that `info` can list a bag it cannot map without reading it again.
+    choice: Result<Choice>,
     warnings: Vec<String>,
     bad: Vec<Error>,
+}
+
+/// The scan topic and pose source a run reads.
+struct Choice {
+    scan_topic: String,
+    pose_source: PoseSource,
 }
 
 struct PoseTrack {
@@ -378,132 +385,137 @@ fn survey(path: &Path, format: BagFormat, opts: &ReadOptions) -> Result<Survey> 
             .collect::<Vec<_>>()
             .join(", ")
     };
-    let scan_topic = match &opts.bag.scan_topic {
-        Some(t) => {
-            if !scans.iter().any(|s| s.topic == *t) {
+    let choice = (|| -> Result<Choice> {
+        let scan_topic = match &opts.bag.scan_topic {
+            Some(t) => {
+                if !scans.iter().any(|s| s.topic == *t) {
+                    return Err(Error::parse(
+                        path,
+                        Location::File,
+                        format!(
+                            "--scan-topic {t}: no LaserScan or MultiEchoLaserScan topic of that name; \
+                         the bag has {}",
+                            if scans.is_empty() {
+                                "none".to_owned()
+                            } else {
+                                list(&scans)
+                            }
+                        ),
+                    ));
+                }
+                t.clone()
+            }
+            None => match scans.as_slice() {
+                [one] => one.topic.clone(),
+                [] => {
+                    return Err(Error::parse(
+                        path,
+                        Location::File,
+                        format!(
+                            "no sensor_msgs/LaserScan or MultiEchoLaserScan topic in this bag (topics: {})",
+                            topics
+                                .iter()
+                                .map(|t| format!("{} ({})", t.topic, t.type_name))
+                                .collect::<Vec<_>>()
+                                .join(", ")
+                        ),
+                    ));
+                }
+                many => {
+                    return Err(Error::parse(
+                        path,
+                        Location::File,
+                        format!(
+                            "{} scan topics: choose one with --scan-topic ({})",
+                            many.len(),
+                            list(many)
+                        ),
+                    ));
+                }
+            },
+        };
+        let pose_source = match &opts.bag.pose_source {
+            Some(PoseSource::Tf(f)) => {
+                if !tree.has_frame(f) {
+                    return Err(Error::parse(
+                        path,
+                        Location::File,
+                        format!(
+                            "--pose-source tf:{f}: no transform names frame `{f}` (frames: {})",
+                            tree.frames().join(", ")
+                        ),
+                    ));
+                }
+                PoseSource::Tf(f.clone())
+            }
+            Some(p @ (PoseSource::Odom(t) | PoseSource::Pose(t))) => {
+                let Some(info) = topics.iter().find(|x| x.topic == *t) else {
+                    return Err(Error::parse(
+                        path,
+                        Location::File,
+                        format!("--pose-source {p}: the bag has no topic `{t}`"),
+                    ));
+                };
+                let kind = Kind::of(&info.type_name);
+                let ok = match p {
+                    PoseSource::Odom(_) => kind == Some(Kind::Odometry),
+                    _ => matches!(
+                        kind,
+                        Some(Kind::PoseStamped | Kind::PoseWithCovarianceStamped)
+                    ),
+                };
+                if !ok {
+                    return Err(Error::parse(
+                        path,
+                        Location::File,
+                        format!(
+                            "--pose-source {p}: `{t}` is of type {}, not {}",
+                            info.type_name,
+                            if matches!(p, PoseSource::Odom(_)) {
+                                "nav_msgs/Odometry"
+                            } else {
+                                "geometry_msgs/PoseStamped or PoseWithCovarianceStamped"
+                            }
+                        ),
+                    ));
+                }
+                p.clone()
+            }
+            None if tree.has_frame("map") => PoseSource::Tf("map".into()),
+            None if tree.has_frame("odom") => {
+                warnings.push(
+                    "the bag's TF has no `map` frame: poses are taken in `odom` (dead reckoning, \
+                 drifting); give --pose-source to choose"
+                        .into(),
+                );
+                PoseSource::Tf("odom".into())
+            }
+            None => {
                 return Err(Error::parse(
                     path,
                     Location::File,
                     format!(
-                        "--scan-topic {t}: no LaserScan or MultiEchoLaserScan topic of that name; \
-                         the bag has {}",
-                        if scans.is_empty() {
+                        "no pose source: the bag's TF has neither a `map` nor an `odom` frame \
+                     (frames: {}); give --pose-source tf:FRAME, odom:TOPIC or pose:TOPIC",
+                        if tree.frames().is_empty() {
                             "none".to_owned()
                         } else {
-                            list(&scans)
+                            tree.frames().join(", ")
                         }
                     ),
                 ));
             }
-            t.clone()
-        }
-        None => match scans.as_slice() {
-            [one] => one.topic.clone(),
-            [] => {
-                return Err(Error::parse(
-                    path,
-                    Location::File,
-                    format!(
-                        "no sensor_msgs/LaserScan or MultiEchoLaserScan topic in this bag (topics: {})",
-                        topics
-                            .iter()
-                            .map(|t| format!("{} ({})", t.topic, t.type_name))
-                            .collect::<Vec<_>>()
-                            .join(", ")
-                    ),
-                ));
-            }
-            many => {
-                return Err(Error::parse(
-                    path,
-                    Location::File,
-                    format!(
-                        "{} scan topics: choose one with --scan-topic ({})",
-                        many.len(),
-                        list(many)
-                    ),
-                ));
-            }
-        },
-    };
-    let pose_source = match &opts.bag.pose_source {
-        Some(PoseSource::Tf(f)) => {
-            if !tree.has_frame(f) {
-                return Err(Error::parse(
-                    path,
-                    Location::File,
-                    format!(
-                        "--pose-source tf:{f}: no transform names frame `{f}` (frames: {})",
-                        tree.frames().join(", ")
-                    ),
-                ));
-            }
-            PoseSource::Tf(f.clone())
-        }
-        Some(p @ (PoseSource::Odom(t) | PoseSource::Pose(t))) => {
-            let Some(info) = topics.iter().find(|x| x.topic == *t) else {
-                return Err(Error::parse(
-                    path,
-                    Location::File,
-                    format!("--pose-source {p}: the bag has no topic `{t}`"),
-                ));
-            };
-            let kind = Kind::of(&info.type_name);
-            let ok = match p {
-                PoseSource::Odom(_) => kind == Some(Kind::Odometry),
-                _ => matches!(
-                    kind,
-                    Some(Kind::PoseStamped | Kind::PoseWithCovarianceStamped)
-                ),
-            };
-            if !ok {
-                return Err(Error::parse(
-                    path,
-                    Location::File,
-                    format!(
-                        "--pose-source {p}: `{t}` is of type {}, not {}",
-                        info.type_name,
-                        if matches!(p, PoseSource::Odom(_)) {
-                            "nav_msgs/Odometry"
-                        } else {
-                            "geometry_msgs/PoseStamped or PoseWithCovarianceStamped"
-                        }
-                    ),
-                ));
-            }
-            p.clone()
-        }
-        None if tree.has_frame("map") => PoseSource::Tf("map".into()),
-        None if tree.has_frame("odom") => {
-            warnings.push(
-                "the bag's TF has no `map` frame: poses are taken in `odom` (dead reckoning, \
-                 drifting); give --pose-source to choose"
-                    .into(),
-            );
-            PoseSource::Tf("odom".into())
-        }
-        None => {
-            return Err(Error::parse(
-                path,
-                Location::File,
-                format!(
-                    "no pose source: the bag's TF has neither a `map` nor an `odom` frame \
-                     (frames: {}); give --pose-source tf:FRAME, odom:TOPIC or pose:TOPIC",
-                    if tree.frames().is_empty() {
-                        "none".to_owned()
-                    } else {
-                        tree.frames().join(", ")
-                    }
-                ),
-            ));
-        }
-    };
+        };
+        Ok(Choice {
+            scan_topic,
+            pose_source,
+        })
+    })();
     Ok(Survey {
         topics,
         tf: tree,
         poses: want_pose.map(|_| poses),
-        scan_topic,
-        pose_source,
+        choice,
         warnings,
         bad,
     })
@@ -538,49 +550,25 @@ pub fn bag_info(path: &Path, opts: &ReadOptions) -> Result<BagInfo> {
             "not a ROS bag (no ROS 1, MCAP or sqlite3 magic)",
         )
     })?;
-    match survey(&file, format, opts) {
-        Ok(s) => Ok(BagInfo {
-            format: format.name().into(),
-            frames: s.tf.frames(),
-            topics: s.topics,
-            scan_topic: Some(s.scan_topic),
-            pose_source: Some(s.pose_source.to_string()),
-            problem: None,
-            warnings: s.warnings,
-        }),
-        // A bag `map` cannot use as it is is still worth listing: count its topics without choosing.
-        Err(
-            e @ Error::Parse {
-                location: Location::File,
-                ..
-            },
-        ) => {
-            let mut c = Container::open(&file, format)?;
-            let mut counts: BTreeMap<usize, u64> = BTreeMap::new();
-            let mut tree = tf::TfTree::default();
-            while let Some(m) = c.next_message()? {
-                *counts.entry(m.connection).or_default() += 1;
-                let conn = &c.connections()[m.connection];
-                if Kind::of(&conn.type_name) == Some(Kind::Tf)
-                    && let Ok(ts) = msgs::tf_message(&m.data, conn.wire)
-                {
-                    for t in ts {
-                        tree.add(&t.parent, &t.child, t.stamp_ns, &t.transform, true);
-                    }
-                }
-            }
-            Ok(BagInfo {
-                format: format.name().into(),
-                topics: topic_table(c.connections(), &counts),
-                scan_topic: None,
-                pose_source: None,
-                frames: tree.frames(),
-                problem: Some(e.to_string()),
-                warnings: Vec::new(),
-            })
-        }
-        Err(e) => Err(e),
-    }
+    let s = survey(&file, format, opts)?;
+    let (scan_topic, pose_source, problem) = match &s.choice {
+        Ok(c) => (
+            Some(c.scan_topic.clone()),
+            Some(c.pose_source.to_string()),
+            None,
+        ),
+        // A bag `map` cannot use as it is is still worth listing.
+        Err(e) => (None, None, Some(e.to_string())),
+    };
+    Ok(BagInfo {
+        format: format.name().into(),
+        frames: s.tf.frames(),
+        topics: s.topics,
+        scan_topic,
+        pose_source,
+        problem,
+        warnings: s.warnings,
+    })
 }
 
 /// The bag format of the file at `path`, from its first bytes (`None`: not a bag).
@@ -596,6 +584,7 @@ pub struct BagScans {
     path: PathBuf,
     container: Container,
     survey: Survey,
+    choice: Choice,
     lenient: bool,
     stats: ReadStats,
     done: bool,
@@ -604,7 +593,9 @@ pub struct BagScans {
 /// Open a bag (`path` a `.bag`, `.mcap`, `.db3`, or a rosbag2 folder): the first pass runs here,
 /// so errors of choice (no scan topic, several, no pose source) and of transforms come at once.
 pub fn open_bag(path: &Path, format: BagFormat, opts: &ReadOptions) -> Result<BagScans> {
-    let s = survey(path, format, opts)?;
+    let mut s = survey(path, format, opts)?;
+    // The choice moves out (the survey's placeholder is never read again).
+    let choice = std::mem::replace(&mut s.choice, Err(Error::Param(String::new())))?;
     let mut stats = ReadStats::new(format.name());
     for w in &s.warnings {
         stats.warnings.push(w.clone());
@@ -613,9 +604,9 @@ pub fn open_bag(path: &Path, format: BagFormat, opts: &ReadOptions) -> Result<Ba
         stats.note_bad(e);
     }
     for t in &s.topics {
-        let used = t.topic == s.scan_topic
+        let used = t.topic == choice.scan_topic
             || Kind::of(&t.type_name) == Some(Kind::Tf)
-            || matches!(&s.pose_source, PoseSource::Odom(x) | PoseSource::Pose(x) if *x == t.topic);
+            || matches!(&choice.pose_source, PoseSource::Odom(x) | PoseSource::Pose(x) if *x == t.topic);
         if !used && t.count > 0 {
             stats
                 .unknown
@@ -626,6 +617,7 @@ pub fn open_bag(path: &Path, format: BagFormat, opts: &ReadOptions) -> Result<Ba
         path: path.to_path_buf(),
         container: Container::open(path, format)?,
         survey: s,
+        choice,
         lenient: opts.lenient,
         stats,
         done: false,
@@ -645,7 +637,7 @@ impl BagScans {
         t: i64,
     ) -> std::result::Result<(Isometry3<f64>, Option<[f64; 9]>), tf::LookupError> {
         let s = &self.survey;
-        match (&s.pose_source, &s.poses) {
+        match (&self.choice.pose_source, &s.poses) {
             (PoseSource::Tf(fixed), _) => Ok((s.tf.lookup(fixed, laser_frame, t)?, None)),
             (_, Some(p)) => {
                 let base = p.track.at(t, "pose topic")?;
@@ -740,7 +732,7 @@ impl Iterator for BagScans {
             self.stats.lines += 1;
             // By topic, not connection: a ROS 1 topic may have one connection per publisher.
             let c = &self.container.connections()[m.connection];
-            if c.topic != self.survey.scan_topic
+            if c.topic != self.choice.scan_topic
                 || !Kind::of(&c.type_name).is_some_and(Kind::is_scan)
             {
                 continue;
