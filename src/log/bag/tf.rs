@@ -101,27 +101,22 @@ impl Track {
             return Ok(s);
         }
         let s = &self.samples;
-        let (first, last) = match (s.first(), s.last()) {
-            (Some(f), Some(l)) => (f.0, l.0),
-            _ => {
-                return Err(LookupError::Extrapolation {
-                    child: name.to_owned(),
-                    first: 0,
-                    last: 0,
-                });
-            }
+        let (first, last) = (s.first().map_or(0, |f| f.0), s.last().map_or(0, |l| l.0));
+        let beyond = || LookupError::Extrapolation {
+            child: name.to_owned(),
+            first,
+            last,
         };
+        if s.is_empty() {
+            return Err(beyond());
+        }
         // The last sample at or before t.
         let k = s.partition_point(|x| x.0 <= t);
         if k == 0 {
             return if first - t <= EDGE_SLACK_NS {
                 Ok(s[0].1)
             } else {
-                Err(LookupError::Extrapolation {
-                    child: name.to_owned(),
-                    first,
-                    last,
-                })
+                Err(beyond())
             };
         }
         let (t0, a) = s[k - 1];
@@ -132,11 +127,7 @@ impl Track {
             return if t - last <= EDGE_SLACK_NS {
                 Ok(a)
             } else {
-                Err(LookupError::Extrapolation {
-                    child: name.to_owned(),
-                    first,
-                    last,
-                })
+                Err(beyond())
             };
         }
         let (t1, b) = s[k];
