@@ -369,10 +369,45 @@ pub fn peak_flops() -> f64 {
     (threads * LANES * STEPS * 2) as f64 / clock.elapsed().as_secs_f64()
 }
 
+/// The envelope path's flops over a batch of local maps (the dense count where a local map takes
+/// the dense path), and how many take the envelope: the rule of `grf_solve::tile_cholesky`.
+fn envelope_count(lm: &crate::methods::static_map::grf::LocalMaps) -> (f64, usize) {
+    use crate::methods::static_map::grf_envelope::{envelope, flops, y_support};
+    use crate::methods::static_map::grf_solve::ENVELOPE_SHARE;
+    let mut total = (0.0, 0);
+    for t in lm.tiles.iter().take(lm.params.n_tiles as usize) {
+        let pts = &lm.points[t.point0 as usize..(t.point0 + t.n_points) as usize];
+        let (train, q) = (
+            &pts[..t.n_train as usize],
+            (t.n_points - t.n_train) as usize,
+        );
+        let (m, qf) = (t.n_train as f64, q as f64);
+        let dense = m * m * m / 3.0 + m * m + m * m * qf + 4.0 * m * qf;
+        let env = y_support(&lm.params).and_then(|s| {
+            let mut sorted = train.to_vec();
+            sorted.sort_by(|a, b| (a[1], a[0]).partial_cmp(&(b[1], b[0])).unwrap());
+            let first = envelope(&sorted, s, |i, j| {
+                kernels_ref::grf_update::grf_covariance(&lm.params, sorted[i], sorted[j])
+            });
+            let (e, d) = flops(&first, q);
+            (e <= ENVELOPE_SHARE * d).then_some(e)
+        });
+        total.0 += env.unwrap_or(dense);
+        total.1 += env.is_some() as usize;
+    }
+    total
+}
+
 /// `fieldmap bench --grf`: the `grf_update` kernel (the recursive GP update of docs/methods.md E.3)
 /// on real local maps of `path` at `resolution`, refined `refine` times, with the default `grf`
 /// parameters: local updates/s and flops/s CPU vs GPU in one run, against [`peak_flops`].
-pub fn run_grf(path: &Path, resolution: f64, refine: u32, min_tiles: usize) -> Result<()> {
+pub fn run_grf(
+    path: &Path,
+    resolution: f64,
+    refine: u32,
+    min_tiles: usize,
+    ell_cells: Option<f64>,
+) -> Result<()> {
     use crate::methods::static_map::grf::{GrfConfig, local_maps};
     let mut cfg = StaticConfig::new(path);
     cfg.resolution = resolution;
@@ -380,6 +415,7 @@ pub fn run_grf(path: &Path, resolution: f64, refine: u32, min_tiles: usize) -> R
         .with_context(|| format!("mapping {}", path.display()))?;
     let grf_cfg = GrfConfig {
         refine,
+        ell: ell_cells.map(|c| c * resolution),
         ..GrfConfig::default()
     };
     let lm = local_maps(&run.counts, &cfg.ogm, &grf_cfg, min_tiles)?;
@@ -433,6 +469,7 @@ pub fn run_grf(path: &Path, resolution: f64, refine: u32, min_tiles: usize) -> R
             m * m * m / 3.0 + m * m + m * m * q + 4.0 * m * q
         })
         .sum();
+    let (env_flops, env_tiles) = envelope_count(&lm);
     let (mut mean, mut var) = (vec![0.0f32; n], vec![0.0f32; n]);
     let cpu_s = median(3, || {
         kernels_ref::grf_update(
@@ -441,29 +478,47 @@ pub fn run_grf(path: &Path, resolution: f64, refine: u32, min_tiles: usize) -> R
         Ok(())
     })?;
     row("cpu", cpu_s, r.flops);
-    // The same local maps by Cholesky (the CPU's default solver).
-    let (mut cm, mut cv) = (vec![0.0f32; n], vec![0.0f32; n]);
-    let chol_s = median(3, || {
-        crate::methods::static_map::grf_solve::grf_update_cholesky(
-            &lm.params,
-            &lm.tiles,
-            &lm.points,
-            &lm.obs,
-            &mut cm,
-            &mut cv,
-            Some(refine),
-        );
-        Ok(())
-    })?;
-    row("chol", chol_s, chol_flops);
-    let chol_diff = mean
-        .iter()
-        .zip(&cm)
-        .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+    // The same local maps by dense Cholesky, and by the CPU's default (the envelope factorisation
+    // where the compact kernel makes it cheaper, grf_envelope.rs).
+    use crate::methods::static_map::grf_solve::{Layout, grf_update_cholesky_with};
+    let by_layout = |layout: Layout| -> Result<(f64, Vec<f32>)> {
+        let (mut cm, mut cv) = (vec![0.0f32; n], vec![0.0f32; n]);
+        let s = median(3, || {
+            grf_update_cholesky_with(
+                &lm.params,
+                &lm.tiles,
+                &lm.points,
+                &lm.obs,
+                &mut cm,
+                &mut cv,
+                Some(refine),
+                layout,
+            );
+            Ok(())
+        })?;
+        Ok((s, cm))
+    };
+    let (chol_s, cm) = by_layout(Layout::Dense)?;
+    row("dense", chol_s, chol_flops);
+    let (env_s, em) = by_layout(Layout::Auto)?;
+    row("envel.", env_s, env_flops);
+    let max_diff = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()))
+    };
     println!(
-        "Cholesky / recursion speed-up on the CPU: {:.2}× (max |mean difference| {chol_diff:.2e}; \
-         Cholesky's own count {chol_flops:.3e} flops: M³/3 + M² + M²Q + 4MQ per local map)",
-        cpu_s / chol_s
+        "dense Cholesky / recursion speed-up on the CPU: {:.2}× (max |mean difference| {:.2e}; \
+         its own count {chol_flops:.3e} flops: M³/3 + M² + M²Q + 4MQ per local map)",
+        cpu_s / chol_s,
+        max_diff(&mean, &cm)
+    );
+    println!(
+        "default (envelope where it pays, {env_share:.0} % of local maps) / dense: {:.2}× \
+         (max |mean difference| {:.2e}; own count {env_flops:.3e} flops: Σ len² + 2Q·Σ len)",
+        chol_s / env_s,
+        max_diff(&cm, &em),
+        env_share = 100.0 * env_tiles as f64 / lm.params.n_tiles.max(1) as f64
     );
     match Backend::resolve(crate::evidence::BackendChoice::Gpu) {
         Ok((Backend::Gpu(gpu), _)) if gpu.try_kernel(crate::gpu::KernelId::GrfUpdate).is_ok() => {

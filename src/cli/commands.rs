@@ -68,6 +68,7 @@ pub fn run(cli: Cli) -> Result<()> {
             a.resolution,
             a.grf_refine.clamp(1, 64),
             a.grf_tiles.max(1),
+            a.grf_ell,
         ),
         Command::Bench(a) => match a.mrf {
             Some(n) if (2..=16384).contains(&n) => {

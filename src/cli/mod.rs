@@ -711,6 +711,10 @@ pub struct BenchArgs {
     /// With --grf: local maps in the timed batch.
     #[arg(long, default_value_t = 256)]
     pub grf_tiles: usize,
+    /// With --grf: the kernel's length scale ℓ in cells (default the kernel's default, 3; the
+    /// calibrated `grf` fits ~6 on the real logs, where local maps are 4× larger).
+    #[arg(long)]
+    pub grf_ell: Option<f64>,
     /// Instead: benchmark one EM iteration of the per-cell HMM (`hmm_em`) on this many cells of
     /// random sequences (e.g. 1000000).
     #[arg(long, conflicts_with_all = ["mrf", "grf"])]

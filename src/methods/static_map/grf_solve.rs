@@ -24,6 +24,8 @@ use kernels_ref::grf_update::{grf_covariance, grf_update_main};
 use kernels_ref::types::{GrfParams, GrfTile};
 use rayon::prelude::*;
 
+use super::grf_envelope::{envelope, flops as envelope_flops, posterior, y_support};
+
 /// Which solver runs the local maps on the CPU (`--grf-solver`; the GPU always runs the recursion).
 #[derive(
     Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
@@ -49,6 +51,30 @@ pub fn grf_update_cholesky(
     var: &mut [f32],
     rho: Option<u32>,
 ) {
+    grf_update_cholesky_with(p, tiles, points, obs, mean, var, rho, Layout::Auto)
+}
+
+/// Which factorisation [`tile_cholesky`] uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Layout {
+    /// The envelope where the kernel is compact and it saves at least half the flops, else dense.
+    Auto,
+    /// Always the dense factorisation (the bench's and tests' comparison).
+    Dense,
+}
+
+/// [`grf_update_cholesky`] with the factorisation chosen.
+#[allow(clippy::too_many_arguments)]
+pub fn grf_update_cholesky_with(
+    p: &GrfParams,
+    tiles: &[GrfTile],
+    points: &[[f32; 2]],
+    obs: &[[f32; 2]],
+    mean: &mut [f32],
+    var: &mut [f32],
+    rho: Option<u32>,
+    layout: Layout,
+) {
     let tiles = &tiles[..(p.n_tiles as usize).min(tiles.len())];
     // One table for the batch: offsets up to the widest local map.
     let table = rho.and_then(|r| {
@@ -60,7 +86,7 @@ pub fn grf_update_cholesky(
     });
     let results: Vec<(Vec<f64>, Vec<f64>)> = tiles
         .par_iter()
-        .map(|t| tile_cholesky(p, t, points, obs, table.as_ref()))
+        .map(|t| tile_cholesky(p, t, points, obs, table.as_ref(), layout))
         .collect();
     for (t, (m, v)) in tiles.iter().zip(results) {
         let first = (t.point0 + t.n_train) as usize;
@@ -147,13 +173,20 @@ impl CovTable {
     }
 }
 
-/// One local map by Cholesky (module docs); the recursion where `K + Σ` does not factor.
+/// The envelope path pays when it needs at most this share of the dense path's flops: its loops
+/// run at roughly half faer's dense rate (`fieldmap bench --grf`, benches/PERFORMANCE.md).
+pub const ENVELOPE_SHARE: f64 = 0.5;
+
+/// One local map by Cholesky (module docs) — by the envelope factorisation
+/// ([`super::grf_envelope`]) where the kernel is compact and that saves enough flops, else dense;
+/// the recursion where `K + Σ` does not factor.
 pub fn tile_cholesky(
     p: &GrfParams,
     t: &GrfTile,
     points: &[[f32; 2]],
     obs: &[[f32; 2]],
     table: Option<&CovTable>,
+    layout: Layout,
 ) -> (Vec<f64>, Vec<f64>) {
     let (m, n) = (t.n_train as usize, t.n_points as usize);
     let pts = &points[t.point0 as usize..t.point0 as usize + n];
@@ -176,6 +209,34 @@ pub fn tile_cholesky(
         None => grf_covariance(p, train[i], test[j]),
     };
     let ob = &obs[t.point0 as usize..t.point0 as usize + m];
+    let c0 = grf_covariance(p, [0.0, 0.0], [0.0, 0.0]);
+    if let (Some(support), Layout::Auto) = (y_support(p), layout) {
+        // Row-major order (the local maps list their cells so unless truncated to MAX_TRAIN).
+        let key = |q: &[f32; 2]| (q[1], q[0]);
+        let mut order: Vec<usize> = (0..m).collect();
+        if !train.is_sorted_by(|a, b| key(a) <= key(b)) {
+            order.sort_by(|&a, &b| key(&train[a]).partial_cmp(&key(&train[b])).unwrap());
+        }
+        let sorted: Vec<[f32; 2]> = order.iter().map(|&i| train[i]).collect();
+        let first = envelope(&sorted, support, |i, j| cov_tt(order[i], order[j]));
+        let (env, dense) = envelope_flops(&first, test.len());
+        if env <= ENVELOPE_SHARE * dense {
+            let a = |i: usize, j: usize| {
+                let c = cov_tt(order[i], order[j]);
+                if i == j {
+                    c + ob[order[i]][1] as f64
+                } else {
+                    c
+                }
+            };
+            let resid: Vec<f64> = order.iter().map(|&i| ob[i][0] as f64 - mu0).collect();
+            let kts = |i: usize, j: usize| cov_ts(order[i], j);
+            return match posterior(&first, a, &resid, test.len(), kts, c0) {
+                Some((dm, var)) => (dm.into_iter().map(|d| mu0 + d).collect(), var),
+                None => grf_update_main(p, t, points, obs),
+            };
+        }
+    }
     let mut a = Mat::<f64>::zeros(m, m);
     for j in 0..m {
         for i in j..m {
@@ -211,7 +272,6 @@ pub fn tile_cholesky(
     }
     solve_lower_triangular_in_place(l, r.as_mut(), Par::Seq);
     solve_lower_triangular_in_place(l, v.as_mut(), Par::Seq);
-    let c0 = grf_covariance(p, [0.0, 0.0], [0.0, 0.0]);
     let rc = r.col(0);
     let mean = (0..test.len())
         .map(|j| {
@@ -271,7 +331,7 @@ mod tests {
             scratch0: 0,
         };
         let table = CovTable::for_lattice(&p, 3, extent(&pts)).unwrap();
-        let (ml, vl) = tile_cholesky(&p, &tile, &pts, &obs, Some(&table));
+        let (ml, vl) = tile_cholesky(&p, &tile, &pts, &obs, Some(&table), Layout::Auto);
         let (mr, vr) = grf_update_main(&p, &tile, &pts, &obs);
         // Not 1e-9: the kernel on f32 positions sees the sub-cell centres (k + ½)/3 rounded to f32
         // (~1e-7 relative); the table evaluates the exact lattice offsets.
@@ -320,19 +380,103 @@ mod tests {
                     n_points: (m + t) as u32,
                     scratch0: 0,
                 };
-                let (mc, vc) = tile_cholesky(&p, &tile, &pts, &obs, None);
                 let (mr, vr) = grf_update_main(&p, &tile, &pts, &obs);
-                for j in 0..t {
-                    assert!(
-                        (mc[j] - mr[j]).abs() < 1e-9 * (1.0 + mr[j].abs())
-                            && (vc[j] - vr[j]).abs() < 1e-9 * 6.0,
-                        "kernel {kernel}, M {m}, point {j}: mean {} vs {}, var {} vs {}",
-                        mc[j],
-                        mr[j],
-                        vc[j],
-                        vr[j]
-                    );
+                for layout in [Layout::Auto, Layout::Dense] {
+                    let (mc, vc) = tile_cholesky(&p, &tile, &pts, &obs, None, layout);
+                    for j in 0..t {
+                        assert!(
+                            (mc[j] - mr[j]).abs() < 1e-9 * (1.0 + mr[j].abs())
+                                && (vc[j] - vr[j]).abs() < 1e-9 * 6.0,
+                            "kernel {kernel}, M {m}, {layout:?}, point {j}: mean {} vs {}, var {} vs {}",
+                            mc[j],
+                            mr[j],
+                            vc[j],
+                            vr[j]
+                        );
+                    }
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn the_envelope_factorisation_equals_the_dense_one_on_grf_like_local_maps() {
+        // The calibrated grf's local maps on a real log: Wendland ℓ = 6 cells, margin 9, core 8
+        // (a 26 × 26 window), partly observed, ρ = 1 and 3; one of them listed out of row order
+        // (as a truncated local map is). Envelope (Auto) against dense: 1e-9.
+        let mut rng = SplitMix64::new(2024);
+        for (rho, shuffle, density) in [(1u32, false, 0.9), (3, false, 0.5), (1, true, 0.7)] {
+            let p = GrfParams {
+                n_tiles: 1,
+                kernel: grf_kernel::WENDLAND,
+                ell: 6.0,
+                sf2: 2.4,
+                mu0: -2.7,
+                ..GrfParams::default()
+            };
+            let mut cells = Vec::new();
+            for r in -9..17 {
+                for c in -9..17 {
+                    if rng.uniform() < density {
+                        cells.push([c as f32 + 0.5, r as f32 + 0.5]);
+                    }
+                }
+            }
+            if shuffle {
+                for i in (1..cells.len()).rev() {
+                    let j = (rng.uniform() * (i + 1) as f64) as usize;
+                    cells.swap(i, j.min(i));
+                }
+            }
+            let m = cells.len();
+            let mut pts = cells.clone();
+            // Noise from 1/W: 1e-2 (a busy cell) to 1e6 (the floor W_MIN).
+            let mut obs: Vec<[f32; 2]> = (0..m)
+                .map(|_| {
+                    [
+                        rng.range(-8.0, 6.0) as f32,
+                        10f64.powf(rng.range(-2.0, 6.0)) as f32,
+                    ]
+                })
+                .collect();
+            for qr in 0..8 * rho {
+                for qc in 0..8 * rho {
+                    pts.push([
+                        (qc as f32 + 0.5) / rho as f32,
+                        (qr as f32 + 0.5) / rho as f32,
+                    ]);
+                    obs.push([0.0, 0.0]);
+                }
+            }
+            let tile = GrfTile {
+                point0: 0,
+                n_train: m as u32,
+                n_points: pts.len() as u32,
+                scratch0: 0,
+            };
+            let mut sorted = cells.clone();
+            sorted.sort_by(|a, b| (a[1], a[0]).partial_cmp(&(b[1], b[0])).unwrap());
+            let first = envelope(&sorted, 6.0, |i, j| {
+                grf_covariance(&p, sorted[i], sorted[j])
+            });
+            let (env, dense) = envelope_flops(&first, pts.len() - m);
+            assert!(
+                env <= ENVELOPE_SHARE * dense,
+                "the envelope path is taken: {env} vs {dense}"
+            );
+            let table = CovTable::for_lattice(&p, rho, extent(&pts));
+            let (me, ve) = tile_cholesky(&p, &tile, &pts, &obs, table.as_ref(), Layout::Auto);
+            let (md, vd) = tile_cholesky(&p, &tile, &pts, &obs, table.as_ref(), Layout::Dense);
+            for j in 0..me.len() {
+                assert!(
+                    (me[j] - md[j]).abs() < 1e-9 * (1.0 + md[j].abs())
+                        && (ve[j] - vd[j]).abs() < 1e-9 * 2.4,
+                    "ρ {rho}, point {j}: mean {} vs {}, var {} vs {}",
+                    me[j],
+                    md[j],
+                    ve[j],
+                    vd[j]
+                );
             }
         }
     }
