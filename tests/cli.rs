@@ -295,6 +295,19 @@ fn cli_bad_log_fails_with_file_and_line_and_leaves_no_output() {
         report["read_stats"]["bad_records_skipped"], 1,
         "one record skipped and reported"
     );
+    // Not quiet: the skipped record is named by file and line, as plain text (no `Some("…")`).
+    let o = map_static(&bad, &out, &["--backend", "cpu", "--lenient"], &[]);
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    let note = t
+        .lines()
+        .skip_while(|l| !l.starts_with("--lenient: skipped 1 malformed record(s):"))
+        .nth(1)
+        .unwrap_or_else(|| panic!("no skipped-record note: {t}"));
+    assert!(
+        note.contains("bad.log") && note.contains("line 2") && !t.contains("Some("),
+        "{t}"
+    );
 }
 
 #[test]

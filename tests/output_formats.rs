@@ -8,7 +8,7 @@ use std::path::Path;
 
 use fieldmap::Error;
 use fieldmap::grid::{GridGeometry, LayerSet};
-use fieldmap::output::png::UNKNOWN_RGB;
+use fieldmap::output::png::{UNKNOWN_RGB, upscale_factor};
 use fieldmap::output::ros::map_server_cell;
 use fieldmap::output::{
     ColorScale, ROS_FREE_THRESH, ROS_OCCUPIED_THRESH, RosCell, read_exr, read_ros_map,
@@ -173,21 +173,40 @@ fn probability_png_is_north_up_with_unknown_distinct_from_half() {
     write_probability_png(&path, &g, &p, &observed).unwrap();
 
     let (w, h, rgb) = decode_png(&path);
-    assert_eq!((w, h), (5, 3), "one pixel per cell");
+    // A small grid is drawn 8 × 8 pixels per cell, the legend strip below it.
+    let s = upscale_factor(&g);
+    assert_eq!(s, 8);
+    assert!(w >= 5 * s && h > 3 * s, "{w} x {h}");
+    // The centre pixel of cell (column x, image row y from the top).
+    let cell = |x: u32, y: u32| pixel(&rgb, w, x * s + s / 2, y * s + s / 2);
     assert_eq!(
-        pixel(&rgb, w, 0, 2),
+        [pixel(&rgb, w, 0, 2 * s), pixel(&rgb, w, s - 1, 3 * s - 1)],
+        [[0; 3]; 2],
+        "the cell's whole block"
+    );
+    assert_eq!(
+        cell(0, 2),
         [0, 0, 0],
         "occupied south-west cell is the bottom-left pixel"
     );
     assert_eq!(
-        pixel(&rgb, w, 4, 0),
+        cell(4, 0),
         UNKNOWN_RGB,
         "unobserved north-east cell is the top-right pixel"
     );
-    let half = pixel(&rgb, w, 2, 1);
+    let half = cell(2, 1);
     assert_eq!(half, [128, 128, 128], "p = 0.5 is mid grey");
     assert_ne!(half, UNKNOWN_RGB, "unknown is distinguishable from p = 0.5");
-    assert_eq!(pixel(&rgb, w, 0, 0), [255, 255, 255], "free is white");
+    assert_eq!(cell(0, 0), [255, 255, 255], "free is white");
+    // The legend: its ramp runs white (free) to black (occupied), and the unknown swatch is there.
+    let legend: Vec<[u8; 3]> = (3 * s..h)
+        .flat_map(|y| (0..w).map(move |x| (x, y)))
+        .map(|(x, y)| pixel(&rgb, w, x, y))
+        .collect();
+    assert!(
+        legend.contains(&[0; 3]) && legend.contains(&UNKNOWN_RGB),
+        "legend drawn"
+    );
     assert_eq!(dir_entries(dir.path()), ["p.png"], "no temp file left");
 }
 
@@ -208,14 +227,15 @@ fn layer_png_colours_range_ends_and_nan() {
     )
     .unwrap();
     let (w, _, rgb) = decode_png(&path);
+    let s = upscale_factor(&g);
     assert_eq!(
         pixel(&rgb, w, 0, 0),
         [68, 1, 84],
         "min is viridis' dark purple"
     );
-    assert_eq!(pixel(&rgb, w, 1, 0), UNKNOWN_RGB, "NaN is unknown");
+    assert_eq!(pixel(&rgb, w, s, 0), UNKNOWN_RGB, "NaN is unknown");
     assert_eq!(
-        pixel(&rgb, w, 2, 0),
+        pixel(&rgb, w, 2 * s, 0),
         [253, 231, 37],
         "max is viridis' yellow"
     );
@@ -232,7 +252,7 @@ fn layer_png_colours_range_ends_and_nan() {
     .unwrap();
     let (w, _, rgb) = decode_png(&path);
     assert_eq!(
-        [pixel(&rgb, w, 0, 0), pixel(&rgb, w, 2, 0)],
+        [pixel(&rgb, w, 0, 0), pixel(&rgb, w, 2 * s, 0)],
         [[0; 3], [255; 3]],
         "grey ramp black → white"
     );
@@ -274,14 +294,18 @@ fn oversized_png_is_max_pooled_and_keeps_a_lone_obstacle() {
     p[g.index(16384, 0)] = 1.0; // alone in its partial block at the east edge, south row
     write_probability_png(&path, &g, &p, &observed).unwrap();
     let (w, h, rgb) = decode_png(&path);
-    assert_eq!((w, h), (8193, 2), "ceil(16385 / 2) x ceil(3 / 2)");
+    assert_eq!(w, 8193, "ceil(16385 / 2)");
+    assert!(h > 2, "ceil(3 / 2) map rows, then the legend");
     assert_eq!(
         pixel(&rgb, w, 8192, 1),
         [0, 0, 0],
-        "max pooling keeps the obstacle, bottom-right"
+        "max pooling keeps the obstacle, bottom-right of the map"
     );
-    let black = rgb.chunks_exact(3).filter(|px| *px == [0, 0, 0]).count();
-    assert_eq!(black, 1, "exactly one occupied pixel");
+    let black = rgb[..3 * 2 * w as usize]
+        .chunks_exact(3)
+        .filter(|px| *px == [0, 0, 0])
+        .count();
+    assert_eq!(black, 1, "exactly one occupied pixel in the map");
 }
 
 // ---------------------------------------------------------------- ROS

@@ -409,13 +409,8 @@ fn map_static(a: MapStaticArgs) -> Result<()> {
             run.accumulate.tiles,
             run.survey.no_return.source
         );
-        let skipped = &run.survey.stats;
-        if skipped.bad_records_skipped > 0 {
-            eprintln!(
-                "--lenient: skipped {} malformed record(s), e.g. {:?}",
-                skipped.bad_records_skipped,
-                skipped.bad_record_examples.first()
-            );
+        if let Some(note) = run.survey.stats.skipped_summary() {
+            eprintln!("{note}");
         }
         eprintln!(
             "time: survey {:.3} s, setup {:.3} s, prepare {:.3} s, traverse {:.3} s, method {:.3} s, write {:.3} s → {}",
@@ -547,6 +542,9 @@ fn convert(a: ConvertArgs) -> Result<()> {
         stats.unknown.values().sum::<u64>(),
         stats.bad_records_skipped
     );
+    if let Some(note) = stats.skipped_summary() {
+        eprintln!("{note}");
+    }
     Ok(())
 }
 
@@ -1300,6 +1298,19 @@ fn demo_backend(method: StaticMethod, backend: Backend) -> Backend {
     }
 }
 
+/// The label of one panel of a sweep's PNG: the method and the swept value.
+fn sweep_label(sweep: &str, value: &str) -> String {
+    match sweep {
+        "mrf_filter_j" => format!("mrf-filter J = {value}"),
+        "mrf_filter_sigma2" => format!("mrf-filter sigma2 = {value}"),
+        "mrf_predict_sigma2" => format!("mrf-predict sigma2 = {value}"),
+        "grf_kernel" => format!("grf kernel {value}"),
+        "grf_ell_se" => format!("grf se ell = {value}"),
+        "grf_ell_wendland" => format!("grf wendland ell = {value}"),
+        other => format!("{other} {value}"),
+    }
+}
+
 /// One parameter sweep: `(setting, MSE observed, MSE unobserved)` per setting.
 type Sweep = (&'static str, Vec<(String, f64, f64)>);
 
@@ -1419,6 +1430,7 @@ fn demo_sweeps(
     for (name, settings) in plans {
         let mut maps = Vec::new();
         let mut rows = Vec::new();
+        let mut labels = Vec::new();
         for (label, c) in settings {
             let b = demo_backend(c.method, backend);
             let (layers, _) = crate::mapping::apply_method(c.method, counts, None, &c, b)?;
@@ -1427,6 +1439,7 @@ fn demo_sweeps(
                 .expect("every method writes probability")
                 .to_vec();
             let m = eval::eval_truth(&p, observed, truth, inside, 0.05)?;
+            labels.push(sweep_label(name, &label));
             rows.push((
                 label,
                 m.mse_observed.unwrap_or(f64::NAN),
@@ -1439,6 +1452,7 @@ fn demo_sweeps(
             &dir.join(format!("{name}.png")),
             &counts.geometry,
             &refs,
+            &labels,
             refs.len(),
         )?;
         out.push((name, rows));

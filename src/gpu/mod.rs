@@ -44,7 +44,13 @@ impl Gpu {
     /// picks an adapter when several exist; `WGPU_BACKEND` is honoured by wgpu itself.
     pub fn shared() -> Result<&'static Gpu> {
         SHARED
-            .get_or_init(|| pollster::block_on(Gpu::create()).map_err(|e| e.to_string()))
+            .get_or_init(|| {
+                // Keep the reason only: the error is rebuilt below, and its prefix must not repeat.
+                pollster::block_on(Gpu::create()).map_err(|e| match e {
+                    Error::NoAdapter(why) => why,
+                    other => other.to_string(),
+                })
+            })
             .as_ref()
             .map_err(|e| Error::NoAdapter(e.clone()))
     }

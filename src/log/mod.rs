@@ -96,6 +96,29 @@ impl ReadStats {
     }
 
     /// Count one skipped bad record, keeping its message if it is among the first few.
+    /// What `--lenient` skipped, for the user: the count and the first few records' errors, one
+    /// per line; `None` when nothing was skipped.
+    pub fn skipped_summary(&self) -> Option<String> {
+        (self.bad_records_skipped > 0).then(|| {
+            let mut s = format!(
+                "--lenient: skipped {} malformed record(s)",
+                self.bad_records_skipped
+            );
+            if !self.bad_record_examples.is_empty() {
+                s += if self.bad_record_examples.len() as u64 == self.bad_records_skipped {
+                    ":"
+                } else {
+                    "; the first:"
+                };
+            }
+            for e in &self.bad_record_examples {
+                s += "\n  ";
+                s += e;
+            }
+            s
+        })
+    }
+
     fn note_bad(&mut self, error: &Error) {
         self.bad_records_skipped += 1;
         if self.bad_record_examples.len() < MAX_BAD_EXAMPLES {

@@ -1,7 +1,10 @@
 //! PNG previews of maps: for looking at, not for exchanging numbers (use [`super::exr`] for that).
 //!
-//! All images are 8-bit RGB, north up (image row 0 = the grid's northern row), one pixel per cell.
-//! Cells with no value — unobserved cells of an occupancy map, NaN cells of any layer — get the
+//! All images are 8-bit RGB, north up (image row 0 = the grid's northern row), the map in the top
+//! left and a legend strip below it: the colour ramp with its end values (and what the layer is),
+//! the colour of cells without a value, and a scale bar in metres. Small grids are drawn with
+//! `s × s` pixels per cell (`s` up to 8, so that the map is about [`MIN_PREVIEW_SIDE`] pixels on
+//! its longer side); others one pixel per cell. Cells with no value — unobserved cells of an occupancy map, NaN cells of any layer — get the
 //! light blue-grey [`UNKNOWN_RGB`], so that "never seen" is visibly different from an observed
 //! p = 0.5 (mid grey).
 //!
@@ -23,6 +26,9 @@ pub const UNKNOWN_RGB: [u8; 3] = [160, 170, 185];
 
 /// The largest image side written; larger grids are downsampled (see the module docs).
 pub const MAX_PNG_SIDE: u32 = 16384;
+
+/// Grids smaller than this on their longer side are scaled up (whole pixels per cell, at most 8).
+pub const MIN_PREVIEW_SIDE: u32 = 512;
 
 /// How [`write_layer_png`] maps values to colours. Values outside `[min, max]` are clamped.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -161,18 +167,176 @@ fn png_error(path: &Path, e: ::png::EncodingError) -> Error {
     }
 }
 
-/// Write a north-up RGB image of the grid, atomically. `value(i)` is the value of cell `i` (row 0
-/// south) or `None` for no value; blocks are max-pooled (see the module docs) and the pooled value
-/// coloured by `colour`; a block without values is [`UNKNOWN_RGB`].
+/// Pixels per cell side of a grid drawn without downsampling ([`MIN_PREVIEW_SIDE`]).
+pub fn upscale_factor(g: &GridGeometry) -> u32 {
+    (MIN_PREVIEW_SIDE / g.width.max(g.height).max(1)).clamp(1, 8)
+}
+
+/// What the legend strip below a preview explains.
+struct Legend {
+    /// What the colours show, e.g. "p(occupied)" or "variance".
+    title: String,
+    /// The ramp: colour at position `t ∈ [0, 1]`.
+    ramp: Box<dyn Fn(f32) -> [u8; 3]>,
+    /// Labels under the ramp's start, middle (if any) and end.
+    ticks: [String; 3],
+}
+
+/// Text height of the legend font at scale `ts`, and the strip's height.
+fn legend_height(ts: usize) -> usize {
+    36 * ts
+}
+
+/// A label with 3 significant digits and no trailing zeros ("0.25", "1200", "3e-05").
+fn short_number(v: f32) -> String {
+    if v == 0.0 || !v.is_finite() {
+        return format!("{v}");
+    }
+    let a = v.abs();
+    if (1e-3..1e5).contains(&a) {
+        let digits = (2 - a.log10().floor() as i32).max(0) as usize;
+        let t = format!("{v:.digits$}");
+        if t.contains('.') {
+            t.trim_end_matches('0').trim_end_matches('.').to_string()
+        } else {
+            t
+        }
+    } else {
+        format!("{v:.1e}")
+    }
+}
+
+/// A scale bar length (1, 2 or 5 × 10^k m) about a fifth of `width_px` and its pixel length.
+fn scale_bar(metres_per_px: f64, width_px: usize) -> (f64, usize) {
+    let target = metres_per_px * (width_px as f64 / 5.0).max(40.0);
+    let k = 10f64.powf(target.log10().floor());
+    let len = [5.0, 2.0, 1.0]
+        .into_iter()
+        .map(|m| m * k)
+        .find(|&l| l <= target)
+        .unwrap_or(k);
+    (len, (len / metres_per_px).round().max(1.0) as usize)
+}
+
+/// The legend strip, `width` pixels wide (at least [`legend_width`]), as RGB rows.
+/// `metres_per_px`: the map's scale, for the scale bar.
+fn legend_strip(l: &Legend, metres_per_px: f64, width: usize, ts: usize) -> Vec<u8> {
+    let h = legend_height(ts);
+    let mut img = vec![255u8; 3 * width * h];
+    let mut put = |x: usize, y: usize, rgb: [u8; 3]| {
+        if x < width && y < h {
+            let o = 3 * (y * width + x);
+            img[o..o + 3].copy_from_slice(&rgb);
+        }
+    };
+    let text = |put: &mut dyn FnMut(usize, usize, [u8; 3]), x: usize, y: usize, s: &str| {
+        for (k, ch) in s.chars().enumerate() {
+            for (gy, bits) in glyph(ch).iter().enumerate() {
+                for gx in 0..5 {
+                    if bits & (16 >> gx) != 0 {
+                        for sy in 0..ts {
+                            for sx in 0..ts {
+                                put(x + (k * 6 + gx) * ts + sx, y + gy * ts + sy, [40, 40, 40]);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    };
+    let text_w = |s: &str| s.chars().count() * 6 * ts;
+    let (x0, bar_w) = (8 * ts, 200 * ts);
+    text(&mut put, x0, 4 * ts, &l.title);
+    let (by, bh) = (14 * ts, 8 * ts);
+    for x in 0..bar_w {
+        let rgb = (l.ramp)(x as f32 / (bar_w - 1) as f32);
+        for y in by..by + bh {
+            put(x0 + x, y, rgb);
+        }
+    }
+    for x in x0 - 1..=x0 + bar_w {
+        put(x, by - 1, [60, 60, 60]);
+        put(x, by + bh, [60, 60, 60]);
+    }
+    for y in by - 1..=by + bh {
+        put(x0 - 1, y, [60, 60, 60]);
+        put(x0 + bar_w, y, [60, 60, 60]);
+    }
+    let ty = by + bh + 3 * ts;
+    text(&mut put, x0, ty, &l.ticks[0]);
+    text(
+        &mut put,
+        x0 + bar_w / 2 - text_w(&l.ticks[1]) / 2,
+        ty,
+        &l.ticks[1],
+    );
+    text(
+        &mut put,
+        (x0 + bar_w).saturating_sub(text_w(&l.ticks[2])),
+        ty,
+        &l.ticks[2],
+    );
+    // The colour of cells without a value.
+    let sx = x0 + bar_w + 16 * ts;
+    for y in by..by + bh {
+        for x in sx..sx + bh {
+            let edge = y == by || x == sx || y == by + bh - 1 || x == sx + bh - 1;
+            put(x, y, if edge { [60, 60, 60] } else { UNKNOWN_RGB });
+        }
+    }
+    text(&mut put, sx + bh + 4 * ts, by + ts / 2, "unknown");
+    // Scale bar.
+    let bx = sx + bh + 4 * ts + text_w("unknown") + 20 * ts;
+    let (metres, px) = scale_bar(metres_per_px, width);
+    if bx + px < width {
+        for x in bx..bx + px {
+            for y in by + bh / 2 - ts..by + bh / 2 + ts {
+                put(x, y, [40, 40, 40]);
+            }
+        }
+        for y in by..by + bh {
+            for w in 0..ts {
+                put(bx + w, y, [40, 40, 40]);
+                put(bx + px - 1 - w, y, [40, 40, 40]);
+            }
+        }
+        text(
+            &mut put,
+            bx,
+            ty,
+            &format!("{} m", short_number(metres as f32)),
+        );
+    }
+    img
+}
+
+/// The narrowest strip that holds the legend with a 40-pixel scale bar.
+fn legend_width(ts: usize) -> usize {
+    8 * ts + 200 * ts + 16 * ts + 8 * ts + 4 * ts + 7 * 6 * ts + 20 * ts + 40 * ts + 8 * ts
+}
+
+/// Write a north-up RGB image of the grid with its legend below, atomically. `value(i)` is the
+/// value of cell `i` (row 0 south) or `None` for no value; blocks are max-pooled (see the module
+/// docs) and the pooled value coloured by `colour`; a block without values is [`UNKNOWN_RGB`].
 fn render(
     path: &Path,
     g: &GridGeometry,
     value: impl Fn(usize) -> Option<f32>,
     colour: impl Fn(f32) -> [u8; 3],
+    legend: &Legend,
 ) -> Result<()> {
     let f = downsample_factor(g) as usize;
+    let s = if f == 1 {
+        upscale_factor(g) as usize
+    } else {
+        1
+    };
     let (w, h) = (g.width as usize, g.height as usize);
-    let (out_w, out_h) = (w.div_ceil(f), h.div_ceil(f));
+    let (map_w, map_h) = (w.div_ceil(f) * s, h.div_ceil(f) * s);
+    let ts = (map_w / 600).clamp(1, 4);
+    let out_w = map_w.max(legend_width(ts));
+    let out_h = map_h + legend_height(ts);
+    let metres_per_px = g.resolution * f as f64 / s as f64;
     write_atomic(path, |file| {
         let mut encoder = ::png::Encoder::new(&mut *file, out_w as u32, out_h as u32);
         encoder.set_color(::png::ColorType::Rgb);
@@ -180,10 +344,10 @@ fn render(
         encoder.set_compression(::png::Compression::Fast);
         let mut writer = encoder.write_header().map_err(|e| png_error(path, e))?;
         let mut stream = writer.stream_writer().map_err(|e| png_error(path, e))?;
-        let mut pooled: Vec<Option<f32>> = vec![None; out_w];
-        let mut row = vec![0u8; 3 * out_w];
-        for out_k in (0..out_h).rev() {
-            // Output row `out_h - 1 - out_k` (counted from the top) covers grid rows of block out_k.
+        let mut pooled: Vec<Option<f32>> = vec![None; map_w / s];
+        let mut row = vec![255u8; 3 * out_w];
+        for out_k in (0..map_h / s).rev() {
+            // Output row `map_h/s - 1 - out_k` (counted from the top) covers grid rows of block out_k.
             pooled.fill(None);
             for k in out_k * f..((out_k + 1) * f).min(h) {
                 for c in 0..w {
@@ -193,11 +357,19 @@ fn render(
                     }
                 }
             }
-            for (px, v) in row.chunks_exact_mut(3).zip(&pooled) {
-                px.copy_from_slice(&v.map_or(UNKNOWN_RGB, &colour));
+            for (px, v) in row.chunks_exact_mut(3 * s).zip(&pooled) {
+                let rgb = v.map_or(UNKNOWN_RGB, &colour);
+                for p in px.chunks_exact_mut(3) {
+                    p.copy_from_slice(&rgb);
+                }
             }
-            stream.write_all(&row).map_err(|e| Error::io(path, e))?;
+            for _ in 0..s {
+                stream.write_all(&row).map_err(|e| Error::io(path, e))?;
+            }
         }
+        stream
+            .write_all(&legend_strip(legend, metres_per_px, out_w, ts))
+            .map_err(|e| Error::io(path, e))?;
         stream.finish().map_err(|e| png_error(path, e))?;
         writer.finish().map_err(|e| png_error(path, e))
     })
@@ -216,11 +388,17 @@ pub fn write_probability_png(
 ) -> Result<()> {
     check_len(path, "probability", probability.len(), geometry)?;
     check_len(path, "observed", observed.len(), geometry)?;
+    let legend = Legend {
+        title: "p(occupied)".into(),
+        ramp: Box::new(probability_grey),
+        ticks: ["0 free".into(), "0.5".into(), "1 occupied".into()],
+    };
     render(
         path,
         geometry,
         |i| Some(probability[i]).filter(|p| observed[i] > 0.0 && !p.is_nan()),
         probability_grey,
+        &legend,
     )
 }
 
@@ -238,28 +416,59 @@ pub fn write_layer_png(
 ) -> Result<()> {
     check_len(path, "layer", data.len(), geometry)?;
     scale.validate()?;
+    // The file's stem names the layer ("variance", "expected_duration").
+    let name = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().replace('_', " "))
+        .unwrap_or_default();
+    let (min, max, log) = match scale {
+        ColorScale::Gray { min, max } => (min, max, false),
+        ColorScale::Viridis { min, max, log } => (min, max, log),
+    };
+    let mid = if log {
+        (min * max).sqrt()
+    } else {
+        0.5 * (min + max)
+    };
+    let legend = Legend {
+        title: if log {
+            format!("{name} (log scale)")
+        } else {
+            name
+        },
+        ramp: Box::new(move |t| match scale {
+            ColorScale::Gray { .. } => [(255.0 * t).round() as u8; 3],
+            ColorScale::Viridis { .. } => viridis(t),
+        }),
+        ticks: [short_number(min), short_number(mid), short_number(max)],
+    };
     render(
         path,
         geometry,
         |i| Some(data[i]).filter(|v| !v.is_nan()),
         |v| scale.colour(v),
+        &legend,
     )
 }
 
 /// Write several probability maps of one small grid side by side (`cols` per row, 4-pixel white
 /// gaps, each cell drawn as an `s × s` block with `s` chosen so a panel is about 200 pixels wide),
-/// north up, free white, occupied black, NaN [`UNKNOWN_RGB`]. For parameter sweeps (the thesis's
-/// Figs 4.10–4.12); grids larger than 2048 cells on a side are refused.
+/// north up, free white, occupied black, NaN [`UNKNOWN_RGB`], each under its label (`labels[n]`,
+/// e.g. the swept value; cut to the panel's width), with the probability legend below. For
+/// parameter sweeps (the thesis's Figs 4.10–4.12); grids larger than 2048 cells on a side are
+/// refused.
 pub fn write_panel_png(
     path: &Path,
     geometry: &GridGeometry,
     maps: &[&[f32]],
+    labels: &[String],
     cols: usize,
 ) -> Result<()> {
     let (w, h) = (geometry.width as usize, geometry.height as usize);
-    if maps.is_empty() || cols == 0 || w.max(h) > 2048 {
+    if maps.is_empty() || cols == 0 || w.max(h) > 2048 || labels.len() != maps.len() {
         return Err(Error::Param(format!(
-            "{}: a panel needs at least one map, cols ≥ 1 and a grid ≤ 2048 cells a side",
+            "{}: a panel needs at least one map with one label each, cols ≥ 1 and a grid ≤ 2048 \
+             cells a side",
             path.display()
         )));
     }
@@ -268,13 +477,28 @@ pub fn write_panel_png(
     }
     let s = (200 / w.max(h)).max(1);
     let gap = 4;
+    let label_h = 12;
     let cols = cols.min(maps.len());
     let rows = maps.len().div_ceil(cols);
     let (pw, ph) = (w * s, h * s);
-    let (out_w, out_h) = (cols * pw + (cols - 1) * gap, rows * ph + (rows - 1) * gap);
-    let mut img = vec![255u8; 3 * out_w * out_h];
+    let map_w = cols * pw + (cols - 1) * gap;
+    let map_h = rows * (label_h + ph) + (rows - 1) * gap;
+    let out_w = map_w.max(legend_width(1));
+    let mut img = vec![255u8; 3 * out_w * map_h];
     for (n, m) in maps.iter().enumerate() {
-        let (x0, y0) = ((n % cols) * (pw + gap), (n / cols) * (ph + gap));
+        let (x0, y0) = ((n % cols) * (pw + gap), (n / cols) * (label_h + ph + gap));
+        let fits = (pw / 6).max(1);
+        for (k, ch) in labels[n].chars().take(fits).enumerate() {
+            for (gy, bits) in glyph(ch).iter().enumerate() {
+                for gx in 0..5 {
+                    if bits & (16 >> gx) != 0 {
+                        let o = 3 * ((y0 + 2 + gy) * out_w + x0 + k * 6 + gx);
+                        img[o..o + 3].copy_from_slice(&[40, 40, 40]);
+                    }
+                }
+            }
+        }
+        let y0 = y0 + label_h;
         for k in 0..h {
             for c in 0..w {
                 let p = m[k * w + c];
@@ -294,7 +518,18 @@ pub fn write_panel_png(
             }
         }
     }
-    write_rgb(path, out_w, out_h, &img)
+    let legend = Legend {
+        title: "p(occupied)".into(),
+        ramp: Box::new(probability_grey),
+        ticks: ["0 free".into(), "0.5".into(), "1 occupied".into()],
+    };
+    img.extend(legend_strip(
+        &legend,
+        geometry.resolution / s as f64,
+        out_w,
+        1,
+    ));
+    write_rgb(path, out_w, map_h + legend_height(1), &img)
 }
 
 /// Write a whole RGB image (`3·w·h` bytes, top row first) as a PNG, atomically.

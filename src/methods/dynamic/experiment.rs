@@ -270,18 +270,26 @@ pub fn run(
     let truth01: Vec<f32> = t01.to_vec();
     let truth10: Vec<f32> = t10.to_vec();
     let mut panels: Vec<&[f32]> = vec![&truth01];
-    for (_, l) in &maps {
+    let mut labels = vec!["truth p01".to_string()];
+    let cli_name = |m: &super::DynamicMethod| {
+        clap::ValueEnum::to_possible_value(m).map_or(format!("{m:?}"), |v| v.get_name().to_owned())
+    };
+    for (name, l) in &maps {
         panels.push(l.get("p01").unwrap_or(&[]));
+        labels.push(format!("{} p01", cli_name(name)));
     }
     panels.push(&truth10);
-    for (_, l) in &maps {
+    labels.push("truth p10".into());
+    for (name, l) in &maps {
         panels.push(l.get("p10").unwrap_or(&[]));
+        labels.push(format!("{} p10", cli_name(name)));
     }
     if panels.iter().all(|p| p.len() == seqs.geometry.len()) {
         crate::output::png::write_panel_png(
             &dir.join("parameter_maps.png"),
             &seqs.geometry,
             &panels,
+            &labels,
             4,
         )?;
     }
