@@ -17,6 +17,7 @@ pub mod log;
 pub mod mapping;
 pub mod methods;
 pub mod output;
+pub mod progress;
 pub mod robot;
 pub mod scan;
 pub mod sim;

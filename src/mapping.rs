@@ -399,14 +399,11 @@ pub fn run_static_surveyed(
         (counted.pop().expect("one part"), None)
     };
 
-    // The method stage has no count to show (a fit's search, Newton steps, local maps): a
-    // spinner with its name and the time so far, so a long stage is not a stale scan bar.
+    // The method stage: its fits, Newton steps and local-map passes report on the run's bar
+    // (crate::progress); until the first does, a spinner with the stage's name.
+    let _attached = crate::progress::attach(progress);
     if cfg.method != StaticMethod::Ogm {
-        progress.set_style(
-            indicatif::ProgressStyle::with_template("{spinner} {msg} ({elapsed})")
-                .expect("static template"),
-        );
-        progress.set_message(format!(
+        crate::progress::stage(format!(
             "{}: {}",
             cfg.method.name(),
             if cfg.fits() {
@@ -415,7 +412,6 @@ pub fn run_static_surveyed(
                 "solving"
             }
         ));
-        progress.enable_steady_tick(std::time::Duration::from_millis(250));
     }
     let t = Instant::now();
     let (layers, method_report) =
@@ -516,6 +512,12 @@ pub fn apply_method(
                 }
                 (FitMode::Off, _) => None,
             };
+            crate::progress::stage(format!(
+                "{}: the map (Newton on {} cells, β {:.3})",
+                method.name(),
+                counts.geometry.len(),
+                mcfg.j
+            ));
             let (layers, mut rep) = mrf::calibrated_map(
                 counts,
                 &mcfg,

@@ -163,6 +163,13 @@ pub fn fit_mrf(
         }
         let clock = Instant::now();
         let reg = c.reg_sigma;
+        crate::progress::stage(format!(
+            "fit, candidate {} (β {:.3}, λ {:.0e}, spread {:.3} m)",
+            rep.curve.len() + 1,
+            c.j,
+            c.lambda,
+            reg
+        ));
         let beams = beams0.registered(reg / res);
         let x0 = warm.iter().find(|(r, _)| *r == reg).map(|(_, x)| x.clone());
         let opts = NewtonOptions {
@@ -289,7 +296,14 @@ pub fn fit_grf(
             .as_ref()
             .filter(|(r, _)| *r == cand.reg_sigma)
             .map(|(_, x)| x.clone());
-        let mode = grf_laplace::newton_grf(&beams, &s, x0.as_deref(), &mut grep)?;
+        let what = format!(
+            "grf fit, candidate {} (ℓ {:.2} m, s_f² {:.2}, spread {:.3} m)",
+            rep.curve.len() + 1,
+            s.params.ell as f64 * res,
+            s.params.sf2,
+            cand.reg_sigma
+        );
+        let mode = grf_laplace::newton_grf(&beams, &s, x0.as_deref(), &mut grep, &what)?;
         let p: Vec<f64> = mode
             .mean
             .par_iter()

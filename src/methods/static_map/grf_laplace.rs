@@ -177,19 +177,31 @@ pub(crate) struct GrfMode {
 }
 
 /// Damped Newton to the mode (module docs) on the evidence grid of `beams`.
+/// `what` names the run on the progress bar (`crate::progress`), e.g. "grf fit, candidate 3".
 pub(crate) fn newton_grf(
     beams: &BeamCounts,
     setup: &Setup,
     x0: Option<&[f64]>,
     rep: &mut GrfReport,
+    what: &str,
 ) -> Result<GrfMode> {
     let t = Instant::now();
     let mu0 = setup.mu0;
     let g = beams.geometry;
-    let hidden = indicatif::ProgressBar::hidden();
-    let regress = |x: &[f64], rep: &mut GrfReport| -> Result<(Vec<f64>, Vec<f64>, Vec<f64>)> {
+    let tile_rows = g.height.div_ceil(setup.plan.tile) as u64;
+    let mut passes = 0;
+    let mut regress = |x: &[f64], rep: &mut GrfReport| -> Result<(Vec<f64>, Vec<f64>, Vec<f64>)> {
+        passes += 1;
+        let bar = crate::progress::pass(
+            format!(
+                "{what}: Newton regression {passes} (at most {})",
+                MAX_STEPS + 1
+            ),
+            tile_rows,
+            "local-map rows",
+        );
         let (data, w) = pseudo(beams, &setup.rates, x);
-        let (m, v) = predict_tiles(&g, &data, setup.params, &setup.plan, rep, &hidden)?;
+        let (m, v) = predict_tiles(&g, &data, setup.params, &setup.plan, rep, &bar)?;
         let m: Vec<f64> = m.into_iter().map(f64::from).collect();
         // Representer a = W (ỹ − x⁺) on training cells.
         let a = data
@@ -285,7 +297,7 @@ pub(crate) fn grf_calibrated_field(
         tile: s.plan.tile,
         ..GrfReport::default()
     };
-    let mode = newton_grf(&beams, &s, None, &mut rep)?;
+    let mode = newton_grf(&beams, &s, None, &mut rep, "grf")?;
     rep.mu0 = s.mu0;
     let g = counts.geometry;
     let (q, mean, var) = if cfg.refine == 1 {
@@ -305,14 +317,12 @@ pub(crate) fn grf_calibrated_field(
         )?;
         let (data, _) = pseudo(&beams, &s.rates, &mode.mean);
         let plan = TilePlan { rho, ..s.plan };
-        let (m, v) = predict_tiles(
-            &g,
-            &data,
-            s.params,
-            &plan,
-            &mut rep,
-            &indicatif::ProgressBar::hidden(),
-        )?;
+        let bar = crate::progress::pass(
+            format!("grf: the query grid at {rho}× the evidence resolution"),
+            g.height.div_ceil(plan.tile) as u64,
+            "local-map rows",
+        );
+        let (m, v) = predict_tiles(&g, &data, s.params, &plan, &mut rep, &bar)?;
         (q, m, v)
     };
     rep.newton = Some(mode.report);
@@ -346,7 +356,7 @@ mod tests {
         let s = setup(&beams, &cfg, Backend::Cpu);
         assert!(s.plan.tile >= 9, "one tile");
         let mut rep = GrfReport::default();
-        let mode = newton_grf(&beams, &s, None, &mut rep).unwrap();
+        let mode = newton_grf(&beams, &s, None, &mut rep, "test").unwrap();
         let r = &mode.report;
         assert!(r.converged, "{r:?}");
         assert!(
