@@ -15,6 +15,9 @@
 //! `μ₀ + Vᵀ r`, variance `C(s, s) − ‖V_:j‖²` (clamped at 0, as the recursion clamps). A local map
 //! whose `A` is not positive definite in floating point (the Euclidean triangle kernel is not
 //! positive definite in 2-D) falls back to the recursion, which clamps its variances.
+//!
+//! Under the compactly supported kernels (Wendland, the default) most local maps take the envelope
+//! factorisation of [`super::grf_envelope`] instead: the same posterior at a fraction of the flops.
 
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::linalg::cholesky::llt::factor::{cholesky_in_place, cholesky_in_place_scratch};
@@ -32,7 +35,8 @@ use super::grf_envelope::{envelope, flops as envelope_flops, posterior, y_suppor
 )]
 #[serde(rename_all = "lowercase")]
 pub enum GrfSolver {
-    /// Dense Cholesky per local map (faer): the CPU default.
+    /// Cholesky per local map: the envelope factorisation under compact kernels where it saves
+    /// flops (grf_envelope.rs), else dense (faer). The CPU default.
     Cholesky,
     /// The thesis's recursive, inversion-free update (`kernels_ref::grf_update`).
     Recursive,
