@@ -385,7 +385,7 @@ fn envelope_count(lm: &crate::methods::static_map::grf::LocalMaps) -> (f64, usiz
         let dense = m * m * m / 3.0 + m * m + m * m * qf + 4.0 * m * qf;
         let env = y_support(&lm.params).and_then(|s| {
             let mut sorted = train.to_vec();
-            sorted.sort_by(|a, b| (a[1], a[0]).partial_cmp(&(b[1], b[0])).unwrap());
+            sorted.sort_by(|a, b| a[1].total_cmp(&b[1]).then(a[0].total_cmp(&b[0])));
             let first = envelope(&sorted, s, |i, j| {
                 kernels_ref::grf_update::grf_covariance(&lm.params, sorted[i], sorted[j])
             });

@@ -264,13 +264,11 @@ mod tests {
         }
         let cov = |i: usize, j: usize| kernels_ref::grf_update::grf_covariance(&p, pts[i], pts[j]);
         let first = envelope(&pts, y_support(&p).unwrap(), cov);
-        for i in 0..pts.len() {
-            for j in 0..i {
-                if j < first[i] {
-                    assert_eq!(cov(i, j), 0.0, "({i}, {j}) left of the envelope");
-                }
+        for (i, &f) in first.iter().enumerate() {
+            for j in 0..f {
+                assert_eq!(cov(i, j), 0.0, "({i}, {j}) left of the envelope");
             }
-            assert!(first[i] == i || cov(i, first[i]) != 0.0);
+            assert!(f == i || cov(i, f) != 0.0);
         }
         // Narrower than the dense triangle: ~2.5 rows of 7 columns of 2/3 density, not 63.
         let (env, dense) = flops(&first, 16);

@@ -68,7 +68,10 @@ pub enum Layout {
 }
 
 /// [`grf_update_cholesky`] with the factorisation chosen.
-#[allow(clippy::too_many_arguments)]
+#[allow(
+    clippy::too_many_arguments,
+    reason = "grf_update_cholesky's arguments plus the layout"
+)]
 pub fn grf_update_cholesky_with(
     p: &GrfParams,
     tiles: &[GrfTile],
@@ -219,7 +222,10 @@ pub fn tile_cholesky(
         let key = |q: &[f32; 2]| (q[1], q[0]);
         let mut order: Vec<usize> = (0..m).collect();
         if !train.is_sorted_by(|a, b| key(a) <= key(b)) {
-            order.sort_by(|&a, &b| key(&train[a]).partial_cmp(&key(&train[b])).unwrap());
+            order.sort_by(|&a, &b| {
+                let (ka, kb) = (key(&train[a]), key(&train[b]));
+                ka.0.total_cmp(&kb.0).then(ka.1.total_cmp(&kb.1))
+            });
         }
         let sorted: Vec<[f32; 2]> = order.iter().map(|&i| train[i]).collect();
         let first = envelope(&sorted, support, |i, j| cov_tt(order[i], order[j]));
