@@ -157,13 +157,25 @@ pub fn fit_mrf(
     };
     // Warm starts per registration spread (the data change with it).
     let mut warm: Vec<(f64, Vec<f64>)> = Vec::new();
+    // The candidate count depends on the curve; the bar's length is the typical count (β grid,
+    // ~5 golden steps, the spread's 2–3; λ's grid and golden steps and a β recheck for the
+    // filter) and grows if a search takes more.
+    let typical = BETA_GRID.len()
+        + 5
+        + 3
+        + if cfg.fixed.lambda {
+            0
+        } else {
+            LAMBDA_GRID.len() + 5 + 3
+        };
+    let bar = crate::progress::pass("fit", typical as u64, "candidates");
     let mut eval = |c: &MrfConfig, rep: &mut FitReport| -> Result<f64> {
         if let Some(p) = rep.curve.iter().find(|p| same(p, c)) {
             return Ok(p.heldout_log_lik);
         }
         let clock = Instant::now();
         let reg = c.reg_sigma;
-        crate::progress::stage(format!(
+        bar.set_message(format!(
             "fit, candidate {} (β {:.3}, λ {:.0e}, spread {:.3} m)",
             rep.curve.len() + 1,
             c.j,
@@ -197,6 +209,10 @@ pub fn fit_mrf(
             Some(w) => w.1 = x,
             None => warm.push((reg, x)),
         }
+        if bar.position() + 1 >= bar.length().unwrap_or(0) {
+            bar.inc_length(1);
+        }
+        bar.inc(1);
         rep.curve.push(FitPoint {
             beta: c.j,
             reg_sigma: reg,
