@@ -123,11 +123,35 @@ fn every_pose_source_and_the_static_laser_offset_give_the_lasers_pose() {
                 .max(fieldmap::scan::wrap_angle(a.sensor_pose.theta - b.sensor_pose.theta).abs());
             worst = worst.max(d);
             assert_eq!(a.ranges, b.ranges, "{file}: ranges");
-            // Odometry / pose messages carry a covariance: its (x, y, yaw) block reaches the scan.
-            let cov = b.pose_cov.map(|c| [c[0], c[4], c[8]]);
+            // Odometry / pose messages carry a covariance: its (x, y, yaw) block reaches the scan,
+            // carried through the lever arm where the laser is offset (a heading error of the base
+            // moves the laser sideways by the arm: var = var_base + var_yaw · arm_⊥²).
+            let cov = b.pose_cov.map(|c| [c[0], c[1], c[4], c[8]]);
             match source {
                 Some(s) if !s.starts_with("tf:") => {
-                    assert_eq!(cov, Some([0.01, 0.01, 0.0025]), "{file} {s}")
+                    let (ax, ay) = if file.contains("offset") {
+                        (0.25, -0.10)
+                    } else {
+                        (0.0, 0.0)
+                    };
+                    let yaw = b.sensor_pose.theta - if file.contains("offset") { 0.2 } else { 0.0 };
+                    let (dx, dy) = (
+                        -yaw.sin() * ax - yaw.cos() * ay,
+                        yaw.cos() * ax - yaw.sin() * ay,
+                    );
+                    let want = [
+                        0.01 + 0.0025 * dx * dx,
+                        0.0025 * dx * dy,
+                        0.01 + 0.0025 * dy * dy,
+                        0.0025,
+                    ];
+                    let got = cov.unwrap_or_else(|| panic!("{file} {s}: no covariance"));
+                    for k in 0..4 {
+                        assert!(
+                            (got[k] - want[k]).abs() < 1e-12,
+                            "{file} {s}: {got:?} vs {want:?}"
+                        );
+                    }
                 }
                 _ => assert_eq!(cov, None, "{file} {source:?}"),
             }

@@ -11,8 +11,8 @@
 //!   `map` frame (poses then are dead reckoning);
 //! - `odom:TOPIC` / `pose:TOPIC`: the base's pose from those messages (interpolated the same way)
 //!   composed with the static-or-sampled TF `base ← laser` (base = `Odometry.child_frame_id`, for
-//!   pose messages `base_link`), and their covariance's (x, y, yaw) block as the scan's pose
-//!   covariance, which pose-uncertain mapping uses.
+//!   pose messages `base_link`), and their covariance's (x, y, yaw) block, carried to the laser
+//!   through its lever arm, as the scan's pose covariance, which pose-uncertain mapping uses.
 //!
 //! Ranges follow REP 117: `+inf` and readings above `range_max` are no return (they become
 //! `range_max`, the scan's `sensor_max`), NaN, `−inf` and readings below `range_min` are invalid
@@ -267,6 +267,31 @@ fn decode_err(path: &Path, m: &RawMessage, c: &Connection, e: String) -> Error {
         Location::Message(m.index),
         format!("{} ({}): {e}", c.topic, c.type_name),
     )
+}
+
+/// The covariance of the laser's planar pose from its base's (`cov`, row-major x, y, yaw) when
+/// the laser sits at `(ax, ay)` in the base frame and the base heads `yaw`: `J Σ Jᵀ`, with `J` the
+/// Jacobian of `laser = base ⊕ arm` (a heading error swings the laser around the base by the arm).
+fn through_lever_arm(cov: &[f64; 9], yaw: f64, ax: f64, ay: f64) -> [f64; 9] {
+    let (s, c) = yaw.sin_cos();
+    let j = [
+        [1.0, 0.0, -s * ax - c * ay],
+        [0.0, 1.0, c * ax - s * ay],
+        [0.0, 0.0, 1.0],
+    ];
+    let mut out = [0.0; 9];
+    for r in 0..3 {
+        for q in 0..3 {
+            out[3 * r + q] = (0..3)
+                .map(|a| {
+                    (0..3)
+                        .map(|b| j[r][a] * cov[3 * a + b] * j[q][b])
+                        .sum::<f64>()
+                })
+                .sum();
+        }
+    }
+    out
 }
 
 /// `(x, y, yaw)` block of a 6×6 row-major (x, y, z, roll, pitch, yaw) covariance.
@@ -648,9 +673,14 @@ impl BagScans {
                         Err(e)
                     }
                 })?;
-                // The covariance of the nearest pose message at or before t.
+                // The covariance of the nearest pose message at or before t, carried to the
+                // laser through its lever arm.
                 let k = p.covariances.partition_point(|c| c.0 <= t);
-                let cov = p.covariances.get(k.saturating_sub(1)).map(|c| c.1);
+                let cov = p.covariances.get(k.saturating_sub(1)).map(|c| {
+                    let yaw = base.rotation.euler_angles().2;
+                    let arm = offset.translation.vector;
+                    through_lever_arm(&c.1, yaw, arm.x, arm.y)
+                });
                 Ok((base * offset, cov))
             }
             (_, None) => unreachable!("odom/pose sources always have a pose track"),
