@@ -5,7 +5,7 @@
 
 use std::path::Path;
 
-use super::png::{glyph, write_rgb};
+use super::png::{draw_text, write_rgb};
 use crate::error::Result;
 
 /// One panel of [`write_line_plots`].
@@ -48,15 +48,14 @@ impl Canvas {
     }
 
     fn text(&mut self, x: usize, y: usize, s: &str, rgb: [u8; 3]) {
-        for (k, ch) in s.chars().enumerate() {
-            for (gy, bits) in glyph(ch).iter().enumerate() {
-                for gx in 0..5 {
-                    if bits & (16 >> gx) != 0 {
-                        self.put((x + k * 6 + gx) as i64, (y + gy) as i64, rgb);
-                    }
-                }
-            }
-        }
+        draw_text(
+            &mut |x, y, c| self.put(x as i64, y as i64, c),
+            x,
+            y,
+            s,
+            1,
+            rgb,
+        );
     }
 
     /// Bresenham's line, two pixels thick.

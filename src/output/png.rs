@@ -230,19 +230,7 @@ fn legend_strip(l: &Legend, metres_per_px: f64, width: usize, ts: usize) -> Vec<
         }
     };
     let text = |put: &mut dyn FnMut(usize, usize, [u8; 3]), x: usize, y: usize, s: &str| {
-        for (k, ch) in s.chars().enumerate() {
-            for (gy, bits) in glyph(ch).iter().enumerate() {
-                for gx in 0..5 {
-                    if bits & (16 >> gx) != 0 {
-                        for sy in 0..ts {
-                            for sx in 0..ts {
-                                put(x + (k * 6 + gx) * ts + sx, y + gy * ts + sy, [40, 40, 40]);
-                            }
-                        }
-                    }
-                }
-            }
-        }
+        draw_text(put, x, y, s, ts, [40, 40, 40]);
     };
     let text_w = |s: &str| s.chars().count() * 6 * ts;
     let (x0, bar_w) = (8 * ts, 200 * ts);
@@ -488,16 +476,14 @@ pub fn write_panel_png(
     for (n, m) in maps.iter().enumerate() {
         let (x0, y0) = ((n % cols) * (pw + gap), (n / cols) * (label_h + ph + gap));
         let fits = (pw / 6).max(1);
-        for (k, ch) in labels[n].chars().take(fits).enumerate() {
-            for (gy, bits) in glyph(ch).iter().enumerate() {
-                for gx in 0..5 {
-                    if bits & (16 >> gx) != 0 {
-                        let o = 3 * ((y0 + 2 + gy) * out_w + x0 + k * 6 + gx);
-                        img[o..o + 3].copy_from_slice(&[40, 40, 40]);
-                    }
-                }
+        let label: String = labels[n].chars().take(fits).collect();
+        let mut put = |x: usize, y: usize, rgb: [u8; 3]| {
+            if x < out_w && y < map_h {
+                let o = 3 * (y * out_w + x);
+                img[o..o + 3].copy_from_slice(&rgb);
             }
-        }
+        };
+        draw_text(&mut put, x0, y0 + 2, &label, 1, [40, 40, 40]);
         let y0 = y0 + label_h;
         for k in 0..h {
             for c in 0..w {
@@ -605,6 +591,31 @@ pub(crate) fn glyph(ch: char) -> [u8; 7] {
     }
 }
 
+/// Draw `text` in the 5 × 7 font of [`glyph`] with its top left at `(x, y)`, each font pixel
+/// `ts × ts` image pixels, through `put` (which clips to its image).
+pub(crate) fn draw_text(
+    put: &mut dyn FnMut(usize, usize, [u8; 3]),
+    x: usize,
+    y: usize,
+    text: &str,
+    ts: usize,
+    rgb: [u8; 3],
+) {
+    for (k, ch) in text.chars().enumerate() {
+        for (gy, bits) in glyph(ch).iter().enumerate() {
+            for gx in 0..5 {
+                if bits & (16 >> gx) != 0 {
+                    for sy in 0..ts {
+                        for sx in 0..ts {
+                            put(x + (k * 6 + gx) * ts + sx, y + gy * ts + sy, rgb);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
 /// Write a class map (`class[i]` indexes `colours`; codes past the end are [`UNKNOWN_RGB`]) as a
 /// north-up PNG with a legend strip below it: one swatch and label per `(name, colour)`. Each cell
 /// is drawn as an `s × s` block so that the map is at least ~400 pixels wide; grids over
@@ -666,23 +677,7 @@ pub fn write_class_png(
                 put(4 + dx, y0 + dy, if edge { [60, 60, 60] } else { *rgb });
             }
         }
-        for (k, ch) in name.chars().enumerate() {
-            for (gy, bits) in glyph(ch).iter().enumerate() {
-                for gx in 0..5 {
-                    if bits & (16 >> gx) != 0 {
-                        for sy in 0..text_scale {
-                            for sx in 0..text_scale {
-                                put(
-                                    24 + (k * 6 + gx) * text_scale + sx,
-                                    y0 + gy * text_scale + sy,
-                                    [0, 0, 0],
-                                );
-                            }
-                        }
-                    }
-                }
-            }
-        }
+        draw_text(&mut put, 24, y0, name, text_scale, [0, 0, 0]);
     }
     write_rgb(path, out_w, out_h, &img)
 }
