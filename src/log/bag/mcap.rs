@@ -7,7 +7,7 @@ use std::fs::File;
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
-use mcap::records::Record;
+use mcap::records::{Record, op};
 use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
 
 use super::msgs::Wire;
@@ -105,6 +105,14 @@ impl McapReader {
                     self.read += got as u64;
                 }
                 LinearReadEvent::Record { opcode, data } => {
+                    // Only the records a map needs are parsed: the others are skipped unread.
+                    // Besides saving work, this keeps corrupt records of other kinds away from
+                    // `mcap::parse_record`, which panics on an attachment record shorter than its
+                    // own header (mcap 0.26, read.rs:176, `&body[header_len..body.len() - 4]`;
+                    // found by the `log_file` fuzz target, tests/fuzz_regressions/log_file/).
+                    if !matches!(opcode, op::SCHEMA | op::CHANNEL | op::MESSAGE) {
+                        continue;
+                    }
                     let rec = match mcap::parse_record(opcode, data) {
                         Ok(r) => r,
                         Err(e) => {
