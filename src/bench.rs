@@ -372,8 +372,8 @@ pub fn peak_flops() -> f64 {
 /// The envelope path's flops over a batch of local maps (the dense count where a local map takes
 /// the dense path), and how many take the envelope: the rule of `grf_solve::tile_cholesky`.
 fn envelope_count(lm: &crate::methods::static_map::grf::LocalMaps) -> (f64, usize) {
-    use crate::methods::static_map::grf_envelope::{envelope, flops, y_support};
-    use crate::methods::static_map::grf_solve::ENVELOPE_SHARE;
+    use crate::methods::static_map::grf_envelope::flops;
+    use crate::methods::static_map::grf_solve::envelope_choice;
     let mut total = (0.0, 0);
     for t in lm.tiles.iter().take(lm.params.n_tiles as usize) {
         let pts = &lm.points[t.point0 as usize..(t.point0 + t.n_points) as usize];
@@ -383,15 +383,10 @@ fn envelope_count(lm: &crate::methods::static_map::grf::LocalMaps) -> (f64, usiz
         );
         let (m, qf) = (t.n_train as f64, q as f64);
         let dense = m * m * m / 3.0 + m * m + m * m * qf + 4.0 * m * qf;
-        let env = y_support(&lm.params).and_then(|s| {
-            let mut sorted = train.to_vec();
-            sorted.sort_by(|a, b| a[1].total_cmp(&b[1]).then(a[0].total_cmp(&b[0])));
-            let first = envelope(&sorted, s, |i, j| {
-                kernels_ref::grf_update::grf_covariance(&lm.params, sorted[i], sorted[j])
-            });
-            let (e, d) = flops(&first, q);
-            (e <= ENVELOPE_SHARE * d).then_some(e)
-        });
+        let env = envelope_choice(&lm.params, train, q, |i, j| {
+            kernels_ref::grf_update::grf_covariance(&lm.params, train[i], train[j])
+        })
+        .map(|(_, first)| flops(&first, q).0);
         total.0 += env.unwrap_or(dense);
         total.1 += env.is_some() as usize;
     }
@@ -480,11 +475,11 @@ pub fn run_grf(
     row("cpu", cpu_s, r.flops);
     // The same local maps by dense Cholesky, and by the CPU's default (the envelope factorisation
     // where the compact kernel makes it cheaper, grf_envelope.rs).
-    use crate::methods::static_map::grf_solve::{Layout, grf_update_cholesky_with};
+    use crate::methods::static_map::grf_solve::{Layout, grf_update_cholesky};
     let by_layout = |layout: Layout| -> Result<(f64, Vec<f32>)> {
         let (mut cm, mut cv) = (vec![0.0f32; n], vec![0.0f32; n]);
         let s = median(3, || {
-            grf_update_cholesky_with(
+            grf_update_cholesky(
                 &lm.params,
                 &lm.tiles,
                 &lm.points,

@@ -40,7 +40,7 @@ use crate::error::{Error, Result};
 use crate::evidence::{Backend, Counts};
 use crate::grid::{GridGeometry, LayerSet};
 use crate::methods::static_map::beam_model::{EvidenceModel, SensorRates};
-use crate::methods::static_map::grf_solve::{GrfSolver, grf_update_cholesky};
+use crate::methods::static_map::grf_solve::{GrfSolver, Layout, grf_update_cholesky};
 use crate::methods::static_map::mrf::{FitMode, NoiseModel, observations};
 use crate::methods::static_map::ogm::{OgmParams, sigmoid};
 
@@ -527,6 +527,7 @@ pub(crate) fn predict_tiles(
                 &mut mean,
                 &mut var,
                 Some(rho),
+                Layout::Auto,
             ),
             (Backend::Gpu(gpu), _) => crate::gpu::grf::grf_update_gpu(
                 gpu,

@@ -46,18 +46,6 @@ pub enum GrfSolver {
 /// (indexed like `points`), by [`tile_cholesky`] per tile in parallel. `rho`: the tiles are
 /// `grf`'s local maps (training points at cell centres, test points at the centres of cells split
 /// `ρ × ρ`), so covariances come from a lattice table; `None` for arbitrary points.
-pub fn grf_update_cholesky(
-    p: &GrfParams,
-    tiles: &[GrfTile],
-    points: &[[f32; 2]],
-    obs: &[[f32; 2]],
-    mean: &mut [f32],
-    var: &mut [f32],
-    rho: Option<u32>,
-) {
-    grf_update_cholesky_with(p, tiles, points, obs, mean, var, rho, Layout::Auto)
-}
-
 /// Which factorisation [`tile_cholesky`] uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Layout {
@@ -67,12 +55,11 @@ pub enum Layout {
     Dense,
 }
 
-/// [`grf_update_cholesky`] with the factorisation chosen.
 #[allow(
     clippy::too_many_arguments,
-    reason = "grf_update_cholesky's arguments plus the layout"
+    reason = "grf_update's arguments plus the lattice and the layout"
 )]
-pub fn grf_update_cholesky_with(
+pub fn grf_update_cholesky(
     p: &GrfParams,
     tiles: &[GrfTile],
     points: &[[f32; 2]],
@@ -180,6 +167,32 @@ impl CovTable {
     }
 }
 
+/// Whether local map `train` (with `q` test points) takes the envelope path, and if so its
+/// training points in row-major order and their envelope (`cov(i, j)`: the kernel between
+/// training points `i` and `j` in the given order). `None` for global kernels or when the dense
+/// path is cheaper. The rule of [`tile_cholesky`], shared with `fieldmap bench --grf`.
+pub fn envelope_choice(
+    p: &GrfParams,
+    train: &[[f32; 2]],
+    q: usize,
+    cov: impl Fn(usize, usize) -> f64,
+) -> Option<(Vec<usize>, Vec<usize>)> {
+    let support = y_support(p)?;
+    // Row-major order (the local maps list their cells so unless truncated to MAX_TRAIN).
+    let key = |q: &[f32; 2]| (q[1], q[0]);
+    let mut order: Vec<usize> = (0..train.len()).collect();
+    if !train.is_sorted_by(|a, b| key(a) <= key(b)) {
+        order.sort_by(|&a, &b| {
+            let (ka, kb) = (key(&train[a]), key(&train[b]));
+            ka.0.total_cmp(&kb.0).then(ka.1.total_cmp(&kb.1))
+        });
+    }
+    let sorted: Vec<[f32; 2]> = order.iter().map(|&i| train[i]).collect();
+    let first = envelope(&sorted, support, |i, j| cov(order[i], order[j]));
+    let (env, dense) = envelope_flops(&first, q);
+    (env <= ENVELOPE_SHARE * dense).then_some((order, first))
+}
+
 /// The envelope path pays when it needs at most this share of the dense path's flops: its loops
 /// run at roughly half faer's dense rate (`fieldmap bench --grf`, benches/PERFORMANCE.md).
 pub const ENVELOPE_SHARE: f64 = 0.5;
@@ -217,35 +230,23 @@ pub fn tile_cholesky(
     };
     let ob = &obs[t.point0 as usize..t.point0 as usize + m];
     let c0 = grf_covariance(p, [0.0, 0.0], [0.0, 0.0]);
-    if let (Some(support), Layout::Auto) = (y_support(p), layout) {
-        // Row-major order (the local maps list their cells so unless truncated to MAX_TRAIN).
-        let key = |q: &[f32; 2]| (q[1], q[0]);
-        let mut order: Vec<usize> = (0..m).collect();
-        if !train.is_sorted_by(|a, b| key(a) <= key(b)) {
-            order.sort_by(|&a, &b| {
-                let (ka, kb) = (key(&train[a]), key(&train[b]));
-                ka.0.total_cmp(&kb.0).then(ka.1.total_cmp(&kb.1))
-            });
-        }
-        let sorted: Vec<[f32; 2]> = order.iter().map(|&i| train[i]).collect();
-        let first = envelope(&sorted, support, |i, j| cov_tt(order[i], order[j]));
-        let (env, dense) = envelope_flops(&first, test.len());
-        if env <= ENVELOPE_SHARE * dense {
-            let a = |i: usize, j: usize| {
-                let c = cov_tt(order[i], order[j]);
-                if i == j {
-                    c + ob[order[i]][1] as f64
-                } else {
-                    c
-                }
-            };
-            let resid: Vec<f64> = order.iter().map(|&i| ob[i][0] as f64 - mu0).collect();
-            let kts = |i: usize, j: usize| cov_ts(order[i], j);
-            return match posterior(&first, a, &resid, test.len(), kts, c0) {
-                Some((dm, var)) => (dm.into_iter().map(|d| mu0 + d).collect(), var),
-                None => grf_update_main(p, t, points, obs),
-            };
-        }
+    if layout == Layout::Auto
+        && let Some((order, first)) = envelope_choice(p, train, test.len(), cov_tt)
+    {
+        let a = |i: usize, j: usize| {
+            let c = cov_tt(order[i], order[j]);
+            if i == j {
+                c + ob[order[i]][1] as f64
+            } else {
+                c
+            }
+        };
+        let resid: Vec<f64> = order.iter().map(|&i| ob[i][0] as f64 - mu0).collect();
+        let kts = |i: usize, j: usize| cov_ts(order[i], j);
+        return match posterior(&first, a, &resid, test.len(), kts, c0) {
+            Some((dm, var)) => (dm.into_iter().map(|d| mu0 + d).collect(), var),
+            None => grf_update_main(p, t, points, obs),
+        };
     }
     let mut a = Mat::<f64>::zeros(m, m);
     for j in 0..m {
