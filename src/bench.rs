@@ -198,7 +198,7 @@ pub fn prediction_system(n: u32, seed: u64) -> GridSystem {
 /// GPU in one run, bytes per cell update against the copy bandwidth, and the work (stencil passes)
 /// that Gauss–Seidel, Jacobi-CG and MG-preconditioned CG need to reach a relative residual of 1e-6.
 pub fn run_mrf(n: u32, gs_budget_factor: usize, passes: usize) -> Result<()> {
-    use crate::solver::{SolveOptions, SolverKind, cpu, solve_on};
+    use crate::solver::{SolveOptions, SolverKind, cpu};
     let sys = prediction_system(n, 7);
     let cells = sys.len() as f64;
     let observed = sys.d.iter().filter(|&&d| d >= 1.0).count() as f64 / cells;
@@ -211,67 +211,11 @@ pub fn run_mrf(n: u32, gs_budget_factor: usize, passes: usize) -> Result<()> {
     let gpu = Backend::resolve(crate::evidence::BackendChoice::Gpu)
         .ok()
         .map(|(g, _)| g);
-    // Bytes per cell update, logical: SOR reads d, b and x (neighbours come from cache) and writes x;
-    // a CG iteration streams d, p (read), q (write), then x, r, p, z/minv in the updates: ~10 values.
-    println!(
-        "{:<10} {:<6} {:>12} {:>16} {:>10} {:>10}",
-        "pass", "backend", "ms/pass", "cell updates/s", "GB/s", "of copy bw"
-    );
     // Past 8192² the f64 CG vectors (8 arrays of 8 B per cell) no longer fit next to the GPU's copy
-    // in 24 GiB: measure the SOR sweep only, which is what shows tiling across storage bindings.
+    // in 24 GiB: measure the sweeps only, which is what shows tiling across storage bindings.
     let big = n > 8192;
-    let plan: &[(&str, SolverKind, f64)] = if big {
-        &[("SOR sweep", SolverKind::Sor, 4.0)]
-    } else {
-        &[
-            ("SOR sweep", SolverKind::Sor, 4.0),
-            ("CG iter", SolverKind::Cg, 10.0),
-        ]
-    };
-    let repeat = if big { 1 } else { 3 };
-    for &(name, kind, words) in plan {
-        let opts = SolveOptions {
-            kind,
-            omega: 1.0,
-            tol: 0.0,
-            max_iters: passes,
-            check_every: passes,
-        };
-        let mut rows: Vec<(&str, f64, f64)> = Vec::new();
-        let cpu_s = median(repeat, || {
-            std::hint::black_box(cpu::solve(&sys, None, &opts)?);
-            Ok(())
-        })?;
-        rows.push(("cpu", cpu_s, 8.0 * words));
-        if let Some(g) = gpu {
-            let gpu_s = median(repeat, || {
-                std::hint::black_box(solve_on(g, &sys, None, &opts, None)?);
-                Ok(())
-            })?;
-            rows.push(("gpu", gpu_s, 4.0 * words));
-        }
-        for (b, s, bytes) in &rows {
-            let per = s / passes as f64;
-            let gbs = bytes * cells / per;
-            println!(
-                "{:<10} {:<6} {:>12.2} {:>16.3e} {:>10.2} {:>9.1}%",
-                name,
-                b,
-                per * 1e3,
-                cells / per,
-                gbs / 1e9,
-                100.0 * gbs / bw
-            );
-        }
-        if rows.len() == 2 {
-            println!(
-                "{:<10} GPU/CPU throughput ratio {:.2} ({})",
-                name,
-                rows[0].1 / rows[1].1,
-                gpu.map(|g| g.device_name()).unwrap_or_default()
-            );
-        }
-    }
+    let repeat = if n >= 4096 { 1 } else { 3 };
+    mrf_kernel_table(&sys, gpu, passes, repeat, big, bw)?;
     if big {
         println!(
             "(grids over 8192²: SOR passes only; the work-to-convergence comparison runs up to 8192²)"
@@ -341,6 +285,151 @@ pub fn run_mrf(n: u32, gs_budget_factor: usize, passes: usize) -> Result<()> {
             gs.rel_residual
         );
     }
+    Ok(())
+}
+
+/// Seconds per pass of `f(passes)`, from the difference of `2·passes` and `passes` runs: what a
+/// call costs once (upload, allocation, read-back, the residual checks at its ends) cancels.
+fn per_pass(repeat: usize, passes: usize, mut f: impl FnMut(usize) -> Result<()>) -> Result<f64> {
+    let once = median(repeat, || f(passes))?;
+    let twice = median(repeat, || f(2 * passes))?;
+    Ok(((twice - once) / passes as f64).max(1e-9))
+}
+
+/// The MRF kernels' per-pass rates: the production CPU kernels (`crate::cpu`, f32 and f64), the
+/// `kernels_ref` oracles they replace, and the GPU's sweep and CG iteration; logical bytes per cell
+/// update against the copy bandwidth, and the GPU/CPU ratios at equal precision.
+fn mrf_kernel_table(
+    sys: &GridSystem,
+    gpu: Option<Backend>,
+    passes: usize,
+    repeat: usize,
+    big: bool,
+    bw: f64,
+) -> Result<()> {
+    use crate::cpu::{self as prod, Order};
+    use crate::solver::{SolveOptions, SolverKind, cpu, solve_on};
+    let cells = sys.len() as f64;
+    let w = sys.width as usize;
+    let p = sys.params(0, 1.0);
+    let d32: Vec<f32> = sys.d.iter().map(|&v| v as f32).collect();
+    let b32: Vec<f32> = sys.b.iter().map(|&v| v as f32).collect();
+    let mut x64 = vec![0.0f64; sys.len() + 2 * w];
+    let mut x32 = vec![0.0f32; sys.len() + 2 * w];
+    let mut r64 = vec![0.0f64; sys.len()];
+    let mut r32 = vec![0.0f32; sys.len()];
+    println!(
+        "{:<13} {:<22} {:>10} {:>16} {:>8} {:>10}",
+        "kernel", "backend", "ms/pass", "cell updates/s", "GB/s", "of copy bw"
+    );
+    let row = |kernel: &str, backend: &str, s: f64, bytes: f64| {
+        let gbs = bytes * cells / s;
+        println!(
+            "{kernel:<13} {backend:<22} {:>10.2} {:>16.3e} {:>8.2} {:>9.1}%",
+            s * 1e3,
+            cells / s,
+            gbs / 1e9,
+            100.0 * gbs / bw
+        );
+        s
+    };
+    // mrf_sweep: d, b, x read and x written per cell (neighbours from cache): 4 words.
+    let timed = |f: &mut dyn FnMut()| -> Result<f64> {
+        f(); // pages in, caches warm
+        Ok(median(repeat, || {
+            for _ in 0..passes {
+                f();
+            }
+            Ok(())
+        })? / passes as f64)
+    };
+    let sweep32 = timed(&mut || prod::mrf_sweep(&p, Order::Forward, &d32, &b32, &mut x32))?;
+    let sweep32 = row("mrf_sweep", "cpu f32", sweep32, 16.0);
+    let sweep64 = timed(&mut || prod::mrf_sweep(&p, Order::Forward, &sys.d, &sys.b, &mut x64))?;
+    row("mrf_sweep", "cpu f64", sweep64, 32.0);
+    let reference = |f: &mut dyn FnMut()| -> Result<f64> {
+        // The oracle is slow: one timed pass.
+        f();
+        median(1, || {
+            f();
+            Ok(())
+        })
+    };
+    let ref_sweep = reference(&mut || {
+        for colour in 0..4 {
+            kernels_ref::mrf_sweep(&sys.params(colour, 1.0), &sys.d, &sys.b, &mut x64);
+        }
+    })?;
+    row("mrf_sweep", "kernels_ref f64", ref_sweep, 32.0);
+    // mrf_residual: d, b, x read, r written: 4 words; mrf_apply: d, p read, q written: 3 words.
+    let res32 = timed(&mut || {
+        prod::mrf_residual(&p, &d32, &b32, &x32, &mut r32);
+    })?;
+    row("mrf_residual", "cpu f32", res32, 16.0);
+    let res64 = timed(&mut || {
+        prod::mrf_residual(&p, &sys.d, &sys.b, &x64, &mut r64);
+    })?;
+    row("mrf_residual", "cpu f64", res64, 32.0);
+    let app32 = timed(&mut || {
+        prod::mrf_apply(&p, &d32, &x32, &mut r32);
+    })?;
+    row("mrf_apply", "cpu f32", app32, 12.0);
+    let app64 = timed(&mut || {
+        prod::mrf_apply(&p, &sys.d, &x64, &mut r64);
+    })?;
+    row("mrf_apply", "cpu f64", app64, 24.0);
+    drop((x32, r32, d32, b32));
+    let solver = |kind| {
+        move |k: usize| SolveOptions {
+            kind,
+            omega: 1.0,
+            tol: 0.0,
+            max_iters: k,
+            check_every: k,
+        }
+    };
+    // A CG iteration: the product (d, p read; q written) and the updates of x, r, z, p: ~10 words.
+    let cg_opts = solver(SolverKind::Cg);
+    let cg64 = (!big)
+        .then(|| {
+            per_pass(repeat, passes, |k| {
+                std::hint::black_box(cpu::solve(sys, None, &cg_opts(k))?);
+                Ok(())
+            })
+        })
+        .transpose()?;
+    if let Some(s) = cg64 {
+        row("CG iteration", "cpu f64 (solver)", s, 80.0);
+    }
+    if let Some(g) = gpu {
+        let name = g.device_name();
+        let sor_opts = solver(SolverKind::Sor);
+        let gs = per_pass(repeat, passes, |k| {
+            std::hint::black_box(solve_on(g, sys, None, &sor_opts(k), None)?);
+            Ok(())
+        })?;
+        row("mrf_sweep", "gpu f32", gs, 16.0);
+        println!(
+            "mrf_sweep     GPU/CPU (f32 both) {:.2} ({name})",
+            sweep32 / gs
+        );
+        if let Some(cg64) = cg64 {
+            let gc = per_pass(repeat, passes, |k| {
+                std::hint::black_box(solve_on(g, sys, None, &cg_opts(k), None)?);
+                Ok(())
+            })?;
+            row("CG iteration", "gpu f32 (solver)", gc, 40.0);
+            println!(
+                "CG iteration  GPU (f32) / CPU (f64) {:.2} ({name})",
+                cg64 / gc
+            );
+        }
+    }
+    println!(
+        "(production = crate::cpu, in place; kernels_ref = the oracles; gpu rows from the difference of {} and {} passes, so upload and read-back cancel)",
+        passes,
+        2 * passes
+    );
     Ok(())
 }
 

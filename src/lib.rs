@@ -8,6 +8,7 @@
 //! the serial capture, localisation and pose-uncertain input of a small robot.
 
 pub mod banded;
+pub mod cpu;
 pub mod error;
 pub mod eval;
 pub mod evidence;

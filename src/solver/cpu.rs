@@ -1,9 +1,10 @@
-//! The CPU solvers, in f64, built on the `kernels_ref` stencil kernels (`mrf_sweep`, `mrf_residual`,
-//! `mrf_apply`) over the whole grid as one band.
+//! The CPU solvers, in f64, built on the production stencil kernels of [`crate::cpu`] (`mrf_sweep`,
+//! `mrf_residual`, `mrf_apply`: in place, bit-identical to the `kernels_ref` oracles) over the whole
+//! grid as one band.
 
 use std::time::Instant;
 
-use kernels_ref::{mrf_apply, mrf_residual, mrf_sweep};
+use crate::cpu::{Order, mrf_apply, mrf_residual, mrf_sweep};
 use rayon::prelude::*;
 
 use super::{GridSystem, SolveOptions, SolveReport, SolverKind};
@@ -49,10 +50,9 @@ fn sor(sys: &GridSystem, x0: Option<&[f64]>, opts: &SolveOptions) -> (Vec<f64>, 
     let mut history = vec![(0, rel)];
     let mut it = 0;
     let every = opts.check_every.max(1);
+    let params = sys.params(0, opts.omega);
     while rel >= opts.tol && it < opts.max_iters {
-        for colour in 0..4 {
-            mrf_sweep(&sys.params(colour, opts.omega), &sys.d, &sys.b, &mut x);
-        }
+        mrf_sweep(&params, Order::Forward, &sys.d, &sys.b, &mut x);
         it += 1;
         if it % every == 0 || it == opts.max_iters {
             rel = residual(sys, &x, &mut r);

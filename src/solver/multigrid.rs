@@ -29,10 +29,10 @@
 
 use std::time::Instant;
 
+use crate::cpu::{Order, mrf_apply, mrf_residual, mrf_sweep};
 use faer::linalg::solvers::Solve;
 use faer::sparse::linalg::solvers::Llt;
 use faer::{MatMut, Side};
-use kernels_ref::{mrf_apply, mrf_residual, mrf_sweep};
 use rayon::prelude::*;
 
 use super::{GridSystem, SolveOptions, SolveReport, SolverKind, exact};
@@ -150,9 +150,13 @@ fn cycle(levels: &mut [Level], coarsest: &Llt<usize, f64>) {
         return;
     }
     let sys = &this.sys;
-    for colour in 0..4 {
-        mrf_sweep(&sys.params(colour, 1.0), &sys.d, &sys.b, &mut this.x);
-    }
+    mrf_sweep(
+        &sys.params(0, 1.0),
+        Order::Forward,
+        &sys.d,
+        &sys.b,
+        &mut this.x,
+    );
     mrf_residual(&sys.params(0, 1.0), &sys.d, &sys.b, &this.x, &mut this.r);
     // Restrict: the coarse right-hand side is the sum of the residual over each aggregate.
     let coarse = &mut rest[0];
@@ -184,9 +188,13 @@ fn cycle(levels: &mut [Level], coarsest: &Llt<usize, f64>) {
             }
         });
     let sys = &this.sys;
-    for colour in (0..4).rev() {
-        mrf_sweep(&sys.params(colour, 1.0), &sys.d, &sys.b, &mut this.x);
-    }
+    mrf_sweep(
+        &sys.params(0, 1.0),
+        Order::Backward,
+        &sys.d,
+        &sys.b,
+        &mut this.x,
+    );
 }
 
 /// Solve `H x = b` by V-cycle-preconditioned CG from `x0` (zeros if `None`).
