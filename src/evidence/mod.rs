@@ -7,7 +7,6 @@ pub mod sensor;
 pub mod steps;
 
 use std::path::Path;
-use std::sync::atomic::AtomicU32;
 use std::time::Instant;
 
 use kernels_ref::beams::{BeamFrame, prepare_beam};
@@ -125,16 +124,16 @@ impl Counts {
 
 /// Accumulates beams into counts on a backend.
 pub enum Accumulator {
-    /// CPU counters (atomics, like the GPU's).
+    /// CPU counters (plain: `crate::cpu::beam_evidence` counts without atomics).
     Cpu {
         /// Geometry of the whole grid (beams are prepared against it).
         geometry: GridGeometry,
         /// The rows counted.
         window: RowBand,
         /// Hit counters.
-        hits: Vec<AtomicU32>,
+        hits: Vec<u32>,
         /// Miss counters.
-        misses: Vec<AtomicU32>,
+        misses: Vec<u32>,
     },
     /// GPU counters.
     Gpu(GpuEvidence),
@@ -174,12 +173,11 @@ impl Accumulator {
         Ok(match backend {
             Backend::Cpu => {
                 let n = geometry.rows(window).len();
-                let zeros = |n: usize| (0..n).map(|_| AtomicU32::new(0)).collect::<Vec<_>>();
                 Accumulator::Cpu {
                     geometry,
                     window,
-                    hits: zeros(n),
-                    misses: zeros(n),
+                    hits: vec![0; n],
+                    misses: vec![0; n],
                 }
             }
             Backend::Gpu(g) => {
@@ -203,7 +201,7 @@ impl Accumulator {
                     rows: window.rows,
                     n_beams: beams.len() as u32,
                 };
-                kernels_ref::beam_evidence(&p, beams, hits, misses);
+                crate::cpu::beam_evidence(&p, beams, hits, misses);
                 Ok(())
             }
             Accumulator::Gpu(g) => g.add(beams),
@@ -228,8 +226,8 @@ impl Accumulator {
                 misses,
             } => Ok(Counts {
                 geometry: geometry.rows(window),
-                hits: hits.into_iter().map(AtomicU32::into_inner).collect(),
-                misses: misses.into_iter().map(AtomicU32::into_inner).collect(),
+                hits,
+                misses,
                 weight: 1.0,
             }),
             Accumulator::Gpu(g) => {
