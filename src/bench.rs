@@ -314,8 +314,14 @@ fn mrf_kernel_table(
     let p = sys.params(0, 1.0);
     let d32: Vec<f32> = sys.d.iter().map(|&v| v as f32).collect();
     let b32: Vec<f32> = sys.b.iter().map(|&v| v as f32).collect();
-    let mut x64 = vec![0.0f64; sys.len() + 2 * w];
-    let mut x32 = vec![0.0f32; sys.len() + 2 * w];
+    // Iterates of order one (as CG directions and late sweeps are): from zeros the first sweeps
+    // leave values decaying into the holes, which reach f32's subnormal range and run ~10× slower
+    // in every kernel that touches them — a property of those iterates, not of the kernels.
+    let mut rng = kernels_ref::rng::SplitMix64::new(11);
+    let mut x64: Vec<f64> = (0..sys.len() + 2 * w)
+        .map(|_| rng.range(-1.0, 1.0))
+        .collect();
+    let mut x32: Vec<f32> = x64.iter().map(|&v| v as f32).collect();
     let mut r64 = vec![0.0f64; sys.len()];
     let mut r32 = vec![0.0f32; sys.len()];
     println!(

@@ -5,7 +5,7 @@ use kernels_ref::types::MrfParams;
 use rayon::prelude::*;
 
 use super::Real;
-use super::stencil::{Rows, border_sum, interior_sum, interior_weight, neighbours};
+use super::stencil::{Rows, border_sum, dot, interior_sum, interior_weight, neighbours};
 
 /// Write `q = H p` for the band's cells (`p` in halo layout, `q` without) and return `Σ p_i q_i`.
 pub fn mrf_apply<T: Real>(params: &MrfParams, d: &[T], p: &[T], q: &mut [T]) -> f64 {
@@ -22,11 +22,30 @@ pub fn mrf_apply<T: Real>(params: &MrfParams, d: &[T], p: &[T], q: &mut [T]) -> 
         .map(|(k, qq)| {
             let nb = neighbours(params, p, k);
             let mid = &p[(k + 1) * w..(k + 2) * w];
-            row(params, mid, nb, &d[k * w..(k + 1) * w], qq)
+            row_fast(params, mid, nb, &d[k * w..(k + 1) * w], qq)
         })
         .sum()
 }
 
+/// [`row`], compiled for AVX2 where the CPU has it (no FMA: the reference's operations stay).
+fn row_fast<T: Real>(params: &MrfParams, mid: &[T], n: Rows<'_, T>, d: &[T], out: &mut [T]) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            return unsafe { row_avx2(params, mid, n, d, out) };
+        }
+    }
+    row(params, mid, n, d, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn row_avx2<T: Real>(params: &MrfParams, mid: &[T], n: Rows<'_, T>, d: &[T], out: &mut [T]) -> f64 {
+    row(params, mid, n, d, out)
+}
+
+#[inline(always)]
 fn row<T: Real>(params: &MrfParams, mid: &[T], n: Rows<'_, T>, d: &[T], out: &mut [T]) -> f64 {
     let w = mid.len();
     let c64 = params.coupling as f64;
@@ -48,12 +67,7 @@ fn row<T: Real>(params: &MrfParams, mid: &[T], n: Rows<'_, T>, d: &[T], out: &mu
             (None, None) => interior::<T, false, false>(params, mid, e, e, n, d, out),
         }
     }
-    let mut acc = 0.0;
-    for (pi, qi) in mid.iter().zip(&out[..w]) {
-        let (pi, qi): (f64, f64) = ((*pi).into(), (*qi).into());
-        acc += pi * qi;
-    }
-    acc
+    dot(mid, &out[..w])
 }
 
 #[inline(always)]

@@ -7,7 +7,7 @@ use kernels_ref::types::MrfParams;
 use rayon::prelude::*;
 
 use super::Real;
-use super::stencil::{Rows, border_sum, interior_sum, interior_weight, neighbours};
+use super::stencil::{Rows, border_sum, dot, interior_sum, interior_weight, neighbours};
 
 /// Write `r = b − H x` for the band's cells (`x` in halo layout, `r` without) and return
 /// `(Σ r², Σ b²)` over them.
@@ -26,13 +26,46 @@ pub fn mrf_residual<T: Real>(p: &MrfParams, d: &[T], b: &[T], x: &[T], r: &mut [
             let nb = neighbours(p, x, k);
             let mid = &x[(k + 1) * w..(k + 2) * w];
             let (d, b) = (&d[k * w..(k + 1) * w], &b[k * w..(k + 1) * w]);
-            row(p, mid, nb, d, b, rr)
+            row_fast(p, mid, nb, d, b, rr)
         })
         .reduce(|| (0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1))
 }
 
+/// [`row`], compiled for AVX2 where the CPU has it (no FMA: the reference's operations stay).
+fn row_fast<T: Real>(
+    p: &MrfParams,
+    mid: &[T],
+    n: Rows<'_, T>,
+    d: &[T],
+    b: &[T],
+    out: &mut [T],
+) -> (f64, f64) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            return unsafe { row_avx2(p, mid, n, d, b, out) };
+        }
+    }
+    row(p, mid, n, d, b, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn row_avx2<T: Real>(
+    p: &MrfParams,
+    mid: &[T],
+    n: Rows<'_, T>,
+    d: &[T],
+    b: &[T],
+    out: &mut [T],
+) -> (f64, f64) {
+    row(p, mid, n, d, b, out)
+}
+
 /// One row of residuals; returns the row's `(Σ r², Σ b²)`.
-pub(crate) fn row<T: Real>(
+#[inline(always)]
+fn row<T: Real>(
     p: &MrfParams,
     mid: &[T],
     n: Rows<'_, T>,
@@ -61,14 +94,7 @@ pub(crate) fn row<T: Real>(
             (None, None) => interior::<T, false, false>(p, mid, e, e, n, d, b, out),
         }
     }
-    // The sums in column order, in f64.
-    let mut acc = (0.0, 0.0);
-    for (ri, bi) in out[..w].iter().zip(&b[..w]) {
-        let (ri, bi): (f64, f64) = ((*ri).into(), (*bi).into());
-        acc.0 += ri * ri;
-        acc.1 += bi * bi;
-    }
-    acc
+    (dot(&out[..w], &out[..w]), dot(&b[..w], &b[..w]))
 }
 
 #[expect(

@@ -80,3 +80,23 @@ pub(crate) fn interior_sum<T: Real, const UP: bool, const DOWN: bool>(
     }
     s
 }
+
+/// `Σ a_i b_i` in f64 with four running sums (one chain of dependent adds would bound the loop by
+/// the add latency, not by memory).
+#[inline(always)]
+pub(crate) fn dot<T: Real>(a: &[T], b: &[T]) -> f64 {
+    let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
+    let tail: f64 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| (*x).into() * (*y).into())
+        .sum();
+    let mut acc = [0.0f64; 4];
+    for (x, y) in ca.zip(cb) {
+        for l in 0..4 {
+            acc[l] += x[l].into() * y[l].into();
+        }
+    }
+    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
+}

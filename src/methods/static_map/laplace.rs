@@ -94,6 +94,12 @@ pub struct NewtonReport {
     pub max_step: Vec<f64>,
     /// Linear-solver iterations per step.
     pub solver_iterations: Vec<usize>,
+    /// The linear solver of each step.
+    pub solver: Option<SolverKind>,
+    /// Whether every step's linear solve reached its forcing tolerance (relative residual).
+    pub solver_converged: bool,
+    /// Relative residual each step's linear solve ended at, and the tolerance it was given.
+    pub solver_residuals: Vec<(f64, f64)>,
     /// Fine-grid stencil passes in all (solves and energy evaluations).
     pub stencil_passes: usize,
     /// Wall-clock seconds.
@@ -237,6 +243,7 @@ pub fn newton_mrf(
     let mut e = energy(counts, model, &x);
     let mut rep = NewtonReport {
         energy: vec![e],
+        solver_converged: true,
         ..NewtonReport::default()
     };
     // The GPU has no multigrid (yet): its fast solver is Jacobi-CG.
@@ -259,6 +266,10 @@ pub fn newton_mrf(
         };
         let (dx, srep) = solver::solve_on(backend, &sys, None, &step_opts, max_tile_cells)?;
         rep.solver_iterations.push(srep.iterations);
+        rep.solver = Some(srep.kind);
+        rep.solver_converged &= srep.converged;
+        rep.solver_residuals
+            .push((srep.rel_residual, step_opts.tol));
         rep.stencil_passes += srep.stencil_passes + 1;
         // Directional derivative ∇E·Δ = −b·Δ (< 0 for any CG iterate of an SPD system from 0).
         let slope: f64 = -sys.b.par_iter().zip(&dx).map(|(b, d)| b * d).sum::<f64>();
