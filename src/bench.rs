@@ -800,13 +800,20 @@ pub fn run_hmm(cells: u32, steps: u32, gpu_iters: u32) -> Result<()> {
         );
     };
     let mut cpu = init();
-    kernels_ref::hmm_em(&p, &codes, &mut cpu); // warm-up: pages, thread pool
+    crate::cpu::hmm_em(&p, &codes, &mut cpu); // warm-up: pages, thread pool
     let mut cpu = init();
     let cpu_s = median(3, || {
-        kernels_ref::hmm_em(&p, &codes, &mut cpu);
+        crate::cpu::hmm_em(&p, &codes, &mut cpu);
         Ok(())
     })?;
     row("cpu", cpu_s);
+    // The oracle the production kernel replaced (`kernels_ref::hmm_em`), for the ratio.
+    let mut reference = init();
+    let ref_s = median(1, || {
+        kernels_ref::hmm_em(&p, &codes, &mut reference);
+        Ok(())
+    })?;
+    row("ref", ref_s);
     match Backend::resolve(crate::evidence::BackendChoice::Gpu) {
         Ok((Backend::Gpu(gpu), _)) => {
             let mut g = init();

@@ -72,6 +72,11 @@ pub fn emissions_of(l: f64) -> [f64; 2] {
     if l >= 0.0 { [small, big] } else { [big, small] }
 }
 
+/// The table of [`emission`]: `[σ(−ℓ), σ(ℓ)]` of every code.
+pub fn emission_table() -> &'static [[f64; 2]; 256] {
+    &EMISSIONS
+}
+
 /// [`emissions_of`] every code, once: the E-step reads a table instead of computing
 /// transcendentals per observation (codes take 256 values).
 static EMISSIONS: std::sync::LazyLock<[[f64; 2]; 256]> = std::sync::LazyLock::new(|| {
@@ -84,7 +89,7 @@ static EMISSIONS: std::sync::LazyLock<[[f64; 2]; 256]> = std::sync::LazyLock::ne
 
 /// `λ^g` and `S = Σ_{u<g} λ^u` for `λ = 1 − s`, accurate when `s` is tiny (static cells): through
 /// `log1p`/`expm1`, as the shader does with its series.
-fn lambda_powers(s: f64, g: u64) -> (f64, f64) {
+pub fn lambda_powers(s: f64, g: u64) -> (f64, f64) {
     if g == 0 {
         (1.0, 0.0)
     } else if g == 1 {
@@ -126,7 +131,7 @@ pub fn gap_counts(a: f64, b: f64, g: u64, x: usize, y: usize) -> [[f64; 2]; 2] {
 }
 
 /// [`gap_counts`] with `(λ^{g−1}, Σ_{u<g} λ^u)` given (computed once per gap, not per end pair).
-fn gap_counts_with(
+pub fn gap_counts_with(
     a: f64,
     b: f64,
     g: u64,
@@ -153,7 +158,7 @@ fn gap_counts_with(
 
 /// `H[i][k] = A_ik · Σ_{u=0}^{g−1} (A^u)_xi`: expected `i → k` transitions in `g` free-running
 /// steps from state `x` (the tail after the last observation).
-fn tail_counts(a: f64, b: f64, g: u64, x: usize) -> [[f64; 2]; 2] {
+pub fn tail_counts(a: f64, b: f64, g: u64, x: usize) -> [[f64; 2]; 2] {
     let s = a + b;
     let pi = [b / s, a / s];
     let (_, sum) = lambda_powers(s, g);
@@ -246,7 +251,7 @@ pub fn stats_gaps(a: f64, b: f64, rho1: f64, n_steps: u32, code: impl Fn(u32) ->
 }
 
 /// Statistics carried per state by the forward smoothing of [`stats_gaps`].
-const Q: usize = 6;
+pub const Q: usize = 6;
 
 /// The oracle: Rabiner's scaled forward–backward step by step (F.4), `O(ζ)` memory.
 pub fn stats_stepwise(a: f64, b: f64, rho1: f64, codes: &[u32]) -> Stats {
@@ -368,13 +373,20 @@ pub fn hmm_em_main(p: &HmmParams, codes: &[u32], i: u32, cell: &mut HmmCell) -> 
     let st = stats_gaps(a, b, rho1, p.n_steps, |t| {
         code_at(codes, p.words_per_step, i, t)
     });
+    m_step_update(p, &st, cell)
+}
+
+/// What follows the E-step in [`hmm_em_main`]: the M-step from `st` into `cell`, its flags and
+/// the convergence test; returns whether the cell is still active.
+pub fn m_step_update(p: &HmmParams, st: &Stats, cell: &mut HmmCell) -> bool {
+    let (a, b) = (cell.a as f64, cell.b as f64);
     cell.n_obs = st.n_obs;
     if st.n_obs == 0 {
         cell.flags |= hmm_flag::UNOBSERVED;
         return false;
     }
     let prior = (p.prior_move as f64, p.prior_stay as f64);
-    let (a1, b1, r1) = m_step(a, b, &st, prior);
+    let (a1, b1, r1) = m_step(a, b, st, prior);
     let (a1, b1, r1) = (a1 as f32, b1 as f32, r1 as f32);
     let ll = st.loglik as f32;
     // The first iteration has no previous log-likelihood to compare with.

@@ -9,11 +9,13 @@ mod real;
 mod stencil;
 
 pub mod beam_evidence;
+pub mod hmm_em;
 pub mod mrf_apply;
 pub mod mrf_residual;
 pub mod mrf_sweep;
 
 pub use beam_evidence::beam_evidence;
+pub use hmm_em::hmm_em;
 pub use mrf_apply::mrf_apply;
 pub use mrf_residual::mrf_residual;
 pub use mrf_sweep::{Order, mrf_sweep};

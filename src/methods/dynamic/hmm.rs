@@ -201,7 +201,7 @@ pub fn run_em(
         match backend {
             Backend::Cpu => {
                 for _ in 0..cfg.max_iter {
-                    let active = kernels_ref::hmm_em(&p, &seqs.codes, &mut cells);
+                    let active = crate::cpu::hmm_em(&p, &seqs.codes, &mut cells);
                     progress.inc(1);
                     if active == 0 {
                         break;
