@@ -7,8 +7,8 @@
 //! fit [`PRIVATE_BUDGET`]; past that (huge windows) each thread owns a band of rows instead and walks
 //! the beams that touch its band. Both give the reference's counts exactly: the sums are of
 //! integers, and [`walk`] does the reference traversal's float operations (`min`, `+`, `<`) in the
-//! same order, only without branches on the direction of each step (which a CPU mispredicts about
-//! half the time on a diagonal beam).
+//! same order, with the integer part of each step as conditional moves and without `f32::min`'s NaN
+//! handling (benches/PERFORMANCE.md has what else was tried and measured).
 
 use kernels_ref::types::{Beam, EvidenceParams};
 use std::hint::select_unpredictable;
@@ -16,7 +16,7 @@ use std::sync::Mutex;
 
 use rayon::prelude::*;
 
-/// Most bytes of per-thread counters (beyond the output) before switching to row bands.
+/// Most bytes of per-thread pair counters (8 B per cell per thread) before switching to row bands.
 pub const PRIVATE_BUDGET: usize = 512 << 20;
 
 /// Fewer beams than this run on one thread (no split, no sum).
@@ -48,20 +48,18 @@ pub fn beam_evidence(
     }
 }
 
-/// Traverse `beams` on this thread into `hits` / `misses`.
+/// Traverse `beams` on this thread into `hits` / `misses` directly (no extra counters: a small
+/// batch on a huge window costs no allocation).
 fn count(p: &EvidenceParams, beams: &[Beam], hits: &mut [u32], misses: &mut [u32]) {
-    let both = count_pairs(p, beams, hits.len());
-    add_pairs(hits, misses, &[both]);
-}
-
-/// Traverse `beams` on this thread into fresh `[hits, misses]` pairs, one per cell: the two
-/// counters of a cell side by side, so a visit touches one cache line, not two.
-fn count_pairs(p: &EvidenceParams, beams: &[Beam], n: usize) -> Vec<[u32; 2]> {
-    let mut both = vec![[0u32; 2]; n];
     for b in beams {
-        walk(p, b, &mut both);
+        walk(p, b, |ix, hit| {
+            if hit {
+                hits[ix] += 1;
+            } else {
+                misses[ix] += 1;
+            }
+        });
     }
-    both
 }
 
 /// `hits[i] += Σ parts[·][i][0]`, `misses[i] += Σ parts[·][i][1]`, in parallel over cells.
@@ -82,10 +80,10 @@ fn add_pairs(hits: &mut [u32], misses: &mut [u32], parts: &[Vec<[u32; 2]>]) {
         });
 }
 
-/// `kernels_ref::beam_evidence::traverse` of one beam with the counting inlined (`[hits, misses]`
-/// per cell): the same cells, in the same order, classified the same way.
+/// `kernels_ref::beam_evidence::traverse` of one beam, `visit(index, hit)` per cell of the tile:
+/// the same cells, in the same order, classified the same way.
 #[inline]
-fn walk(p: &EvidenceParams, b: &Beam, counts: &mut [[u32; 2]]) {
+fn walk(p: &EvidenceParams, b: &Beam, mut visit: impl FnMut(usize, bool)) {
     let row0 = p.row0 as i32;
     if b.row_max < row0 || b.row_min >= row0 + p.rows as i32 {
         return;
@@ -101,7 +99,7 @@ fn walk(p: &EvidenceParams, b: &Beam, counts: &mut [[u32; 2]]) {
         if (cx as u32) < width && (r as u32) < rows {
             let ix = r as usize * width as usize + cx as usize;
             let hit = t + t_next > b.t_hit2;
-            counts[ix][usize::from(!hit)] += 1;
+            visit(ix, hit);
         }
         if t_next >= b.t_end {
             break;
@@ -126,7 +124,8 @@ fn min(a: f32, b: f32) -> f32 {
 }
 
 /// Chunks of beams taken by whichever thread is free (so a share of long beams does not hold the
-/// others up), each thread counting into pairs of its own; the pairs are summed at the end.
+/// others up), each thread counting into `[hits, misses]` pairs of its own — the two counters of a
+/// cell side by side, so a visit touches one cache line, not two; the pairs are summed at the end.
 fn private_counters(
     p: &EvidenceParams,
     beams: &[Beam],
@@ -144,7 +143,7 @@ fn private_counters(
             *pairs = vec![[0u32; 2]; n];
         }
         for b in chunk {
-            walk(p, b, &mut pairs);
+            walk(p, b, |ix, hit| pairs[ix][usize::from(!hit)] += 1);
         }
     });
     let parts: Vec<Vec<[u32; 2]>> = slots
