@@ -158,7 +158,7 @@ pub fn gap_counts_with(
 
 /// `H[i][k] = A_ik · Σ_{u=0}^{g−1} (A^u)_xi`: expected `i → k` transitions in `g` free-running
 /// steps from state `x` (the tail after the last observation).
-pub fn tail_counts(a: f64, b: f64, g: u64, x: usize) -> [[f64; 2]; 2] {
+fn tail_counts(a: f64, b: f64, g: u64, x: usize) -> [[f64; 2]; 2] {
     let s = a + b;
     let pi = [b / s, a / s];
     let (_, sum) = lambda_powers(s, g);
@@ -229,7 +229,21 @@ pub fn stats_gaps(a: f64, b: f64, rho1: f64, n_steps: u32, code: impl Fn(u32) ->
         n_obs += 1;
         last = step;
     }
-    let tail = (n_steps - 1 - last) as u64;
+    finish_stats(a, b, (alpha, t), n_steps - 1 - last, loglik, n_obs)
+}
+
+/// The end of the forward smoothing: the free-running tail of `tail` steps after the last
+/// observation, and `E[stat | O] = Σ_j α̂(j)·T(j)`, from the filtered `alpha` and the per-state
+/// statistics `t` of [`stats_gaps`].
+pub fn finish_stats(
+    a: f64,
+    b: f64,
+    (alpha, t): ([f64; 2], [[f64; Q]; 2]),
+    tail: u32,
+    loglik: f64,
+    n_obs: u32,
+) -> Stats {
+    let tail = tail as u64;
     let mut st = Stats {
         loglik,
         n_obs,

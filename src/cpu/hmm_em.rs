@@ -16,7 +16,7 @@
 //! own (`kernels_ref::hmm_em::m_step_update`).
 
 use kernels_ref::hmm_em::{
-    Q, Stats, emission_table, gap_counts_with, lambda_powers, m_step_update, tail_counts,
+    Q, Stats, emission_table, finish_stats, gap_counts_with, lambda_powers, m_step_update,
     transition_power,
 };
 use kernels_ref::types::{HmmCell, HmmParams, hmm_code, hmm_flag};
@@ -144,25 +144,7 @@ pub fn stats_gaps(a: f64, b: f64, rho1: f64, n_steps: u32, code: impl Fn(u32) ->
         last = step;
     }
     loglik += product.ln();
-    let tail = (n_steps - 1 - last) as u64;
-    let mut st = Stats {
-        loglik,
-        n_obs,
-        ..Stats::default()
-    };
-    for j in 0..2 {
-        let h = if tail > 0 {
-            tail_counts(a, b, tail, j)
-        } else {
-            [[0.0; 2]; 2]
-        };
-        for (q, v) in h.iter().flatten().enumerate() {
-            st.n[q / 2][q % 2] += alpha[j] * (t[j][q] + v);
-        }
-        st.gamma0[0] += alpha[j] * t[j][4];
-        st.gamma0[1] += alpha[j] * t[j][5];
-    }
-    st
+    finish_stats(a, b, (alpha, t), n_steps - 1 - last, loglik, n_obs)
 }
 
 #[cfg(test)]
