@@ -70,7 +70,7 @@ fn beam_evidence_bindings_match_rust_structs() {
 fn mrf_bindings_match_rust_structs() {
     use kernels_ref::mrf_cg_scalars::{CgParams, CgState};
     use kernels_ref::reduce_sum::{ReduceParams, WG_SIZE};
-    use kernels_ref::types::MrfParams;
+    use kernels_ref::types::{MgParams, MrfParams};
     let kernel = |name: &str| {
         KERNELS
             .iter()
@@ -98,6 +98,14 @@ fn mrf_bindings_match_rust_structs() {
         ("reduce_sum", 0, size_of::<ReduceParams>() as u32),
         ("reduce_sum", 1, 8),
         ("reduce_sum", 2, 8),
+        ("mg_restrict", 0, size_of::<MgParams>() as u32),
+        ("mg_restrict", 3, 4),
+        ("mg_prolong", 0, size_of::<MgParams>() as u32),
+        ("mg_coarse_solve", 0, size_of::<MgParams>() as u32),
+        ("mg_dot", 0, mrf),
+        ("mg_dot", 3, 8),
+        ("mg_direction", 0, mrf),
+        ("mg_direction", 1, size_of::<CgState>() as u32),
     ];
     for &(name, binding, size) in checks {
         assert_eq!(
@@ -108,6 +116,7 @@ fn mrf_bindings_match_rust_structs() {
         );
     }
     assert_eq!(size_of::<MrfParams>(), 32, "MrfParams is 8 words");
+    assert_eq!(size_of::<MgParams>(), 32, "MgParams is 8 words");
     assert_eq!(
         kernel("mrf_sweep").bindings[0].kind,
         BindKind::Uniform,

@@ -336,3 +336,39 @@ pub mod hmm_flag {
     /// Never observed: not estimated.
     pub const UNOBSERVED: u32 = 2;
 }
+
+/// The grids of the multigrid kernels (`mg_restrict`, `mg_prolong`, `mg_coarse_solve`): a row band of
+/// a fine grid and the whole grid one level down, whose cell `(cc, kc)` is the aggregate of fine cells
+/// `(2cc .. 2cc + 2) × (2kc .. 2kc + 2)` clipped to the grid (`crate::mg_restrict`). Keep in sync with
+/// `struct MgParams` in `shaders/shared/mg.wgsl` (32 bytes).
+///
+/// Layout as [`MrfParams`]: fine `r` holds the band's `rows × width` values, fine `x` the halo layout
+/// `(rows + 2) × width`; the coarse grid is one band (`b`: `coarse_width × coarse rows`, `x`: halo
+/// layout with `coarse_width`-wide halo rows).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct MgParams {
+    /// Fine grid width (cells).
+    pub width: u32,
+    /// Fine grid height (all bands).
+    pub height: u32,
+    /// First fine row of this band: even, so that every aggregate lies in one band.
+    pub row0: u32,
+    /// Fine rows of this band.
+    pub rows: u32,
+    /// Coarse grid width, `width.div_ceil(2)` (for `mg_coarse_solve`: the coarsest grid's width).
+    pub coarse_width: u32,
+    /// `mg_prolong`: the scale of the coarse correction.
+    pub scale: f32,
+    /// `mg_coarse_solve`: cells of the coarsest grid (the order of its dense inverse).
+    pub cells: u32,
+    /// Padding (uniform structs are 16-byte multiples).
+    pub pad: u32,
+}
+
+impl MgParams {
+    /// Coarse rows `kc0 .. kc1` that the band's aggregates cover.
+    pub fn coarse_rows(&self) -> (u32, u32) {
+        (self.row0 / 2, (self.row0 + self.rows).div_ceil(2))
+    }
+}

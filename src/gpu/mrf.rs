@@ -38,6 +38,8 @@ use kernels_ref::types::MrfParams;
 use wgpu::util::DeviceExt as _;
 
 use super::{Gpu, KernelId, readback};
+
+mod mg;
 use crate::error::{Error, Result};
 use crate::solver::{GridSystem, SolveOptions, SolveReport, SolverKind};
 
@@ -71,13 +73,6 @@ pub fn solve_gpu(
     max_tile_cells: Option<u64>,
 ) -> Result<(Vec<f64>, SolveReport)> {
     let t = Instant::now();
-    if opts.kind == SolverKind::Mg {
-        return Err(Error::Param(
-            "--solver mg runs on the CPU backend only (--backend cpu); the GPU's fast solver is \
-             --solver cg"
-                .into(),
-        ));
-    }
     let solver = Solver::new(gpu, sys, x0, opts, max_tile_cells)?;
     let mut report = match opts.kind {
         SolverKind::Sor => solver.sor(opts)?,
@@ -95,6 +90,7 @@ fn plan_bands(
     height: u32,
     cap_words: u64,
     max_tile_cells: Option<u64>,
+    even: bool,
 ) -> Result<Vec<(u32, u32)>> {
     let w = width as u64;
     let fit = cap_words / w;
@@ -105,7 +101,17 @@ fn plan_bands(
         )));
     }
     let tile = max_tile_cells.map_or(cap_words, |m| m.min(cap_words));
-    let rows_per = (tile / w).clamp(1, (fit - 2).min(height as u64)) as u32;
+    let mut rows_per = (tile / w).clamp(1, (fit - 2).min(height as u64)) as u32;
+    if even && rows_per < height {
+        // Multigrid: bands start at even rows, so no 2×2 aggregate straddles two bands.
+        if fit < 4 {
+            return Err(Error::Param(format!(
+                "grid width {width} is too wide for the GPU multigrid (a band of 2 rows in halo \
+                 layout exceeds one storage binding of {cap_words} words); use --solver cg"
+            )));
+        }
+        rows_per = (rows_per & !1).max(2);
+    }
     let mut out = Vec::new();
     let mut row0 = 0;
     while row0 < height {
@@ -212,6 +218,11 @@ struct Band {
     sweep_bg: Vec<wgpu::BindGroup>,
     residual_bg: wgpu::BindGroup,
     cg: Option<CgBand>,
+    /// Precisions and CG's residual (rows × width), kept for the multigrid's bind groups.
+    d: wgpu::Buffer,
+    r: wgpu::Buffer,
+    /// The V-cycle's part (`--solver mg`).
+    mg: Option<mg::MgBand>,
 }
 
 /// The reduction chain: level 0 holds every band's partials, each level ÷256, the last one value.
@@ -279,6 +290,8 @@ struct Solver {
     bands: Vec<Band>,
     reduction: Reduction,
     cg: Option<CgGlobal>,
+    /// The multigrid hierarchy (`--solver mg`).
+    mg: Option<mg::Hierarchy>,
 }
 
 impl Solver {
@@ -314,6 +327,7 @@ impl Solver {
             sys.height,
             gpu.max_binding_words(),
             max_tile_cells,
+            opts.kind == SolverKind::Mg,
         )?;
         let cell_kernel = gpu.kernel(KernelId::MrfResidual);
         for id in [
@@ -341,7 +355,7 @@ impl Solver {
         }
         let level0 = storage_zeroed(device, "fieldmap.mrf.partials", end);
 
-        let is_cg = opts.kind == SolverKind::Cg;
+        let is_cg = matches!(opts.kind, SolverKind::Cg | SolverKind::Mg);
         let hist_len = opts.check_every.clamp(1, 1 << 20) as u32;
         let cg_state = is_cg.then(|| {
             (
@@ -464,6 +478,9 @@ impl Solver {
                 sweep_bg,
                 residual_bg,
                 cg,
+                d,
+                r,
+                mg: None,
             });
         }
         let reduction = Reduction::new(gpu, &level0, (end / 8) as u32);
@@ -502,12 +519,36 @@ impl Solver {
                 report,
             }
         });
+        let mut mg = None;
+        if opts.kind == SolverKind::Mg {
+            let state = &cg.as_ref().expect("CG state").state;
+            let io: Vec<mg::BandIo<'_>> = bands
+                .iter()
+                .zip(&offsets)
+                .map(|(b, &off)| mg::BandIo {
+                    row0: b.row0,
+                    rows: b.rows,
+                    d: &b.d,
+                    r: &b.r,
+                    p: &b.cg.as_ref().expect("CG band").p,
+                    state,
+                    partials: (off, (b.groups.0 * b.groups.1) as u64 * 8),
+                })
+                .collect();
+            let (h, parts) = mg::Hierarchy::build(gpu, sys, &io, &level0)?;
+            drop(io);
+            for (band, part) in bands.iter_mut().zip(parts) {
+                band.mg = Some(part);
+            }
+            mg = Some(h);
+        }
         Ok(Solver {
             gpu,
             width: sys.width,
             bands,
             reduction,
             cg,
+            mg,
         })
     }
 
@@ -549,39 +590,49 @@ impl Solver {
 
     /// `sweeps` SOR sweeps: 4 colours × bands, with the halo copies after every colour.
     fn encode_sweeps(&self, enc: &mut wgpu::CommandEncoder, sweeps: usize) {
+        for _ in 0..sweeps {
+            self.encode_band_sweeps(enc, |b| &b.sweep_bg, |b| &b.x, &[0, 1, 2, 3]);
+        }
+    }
+
+    /// One sweep over the colours in `order` on every band (`bgs`: a band's `mrf_sweep` bind group
+    /// per colour, updating `field`), with the halo copies of `field` after every colour.
+    fn encode_band_sweeps(
+        &self,
+        enc: &mut wgpu::CommandEncoder,
+        bgs: fn(&Band) -> &Vec<wgpu::BindGroup>,
+        field: fn(&Band) -> &wgpu::Buffer,
+        order: &[usize],
+    ) {
         let gpu = self.gpu;
         if let [band] = self.bands.as_slice() {
             // One band has no halos to exchange: one pass (wgpu orders the dispatches).
             let mut pass = begin(enc, "fieldmap.mrf_sweep");
-            for _ in 0..sweeps {
-                for c in 0..4 {
+            for &c in order {
+                dispatch(
+                    &mut pass,
+                    gpu,
+                    KernelId::MrfSweep,
+                    &bgs(band)[c],
+                    band.sweep_groups[c],
+                );
+            }
+            return;
+        }
+        for &c in order {
+            {
+                let mut pass = begin(enc, "fieldmap.mrf_sweep");
+                for band in &self.bands {
                     dispatch(
                         &mut pass,
                         gpu,
                         KernelId::MrfSweep,
-                        &band.sweep_bg[c],
+                        &bgs(band)[c],
                         band.sweep_groups[c],
                     );
                 }
             }
-            return;
-        }
-        for _ in 0..sweeps {
-            for c in 0..4 {
-                {
-                    let mut pass = begin(enc, "fieldmap.mrf_sweep");
-                    for band in &self.bands {
-                        dispatch(
-                            &mut pass,
-                            gpu,
-                            KernelId::MrfSweep,
-                            &band.sweep_bg[c],
-                            band.sweep_groups[c],
-                        );
-                    }
-                }
-                self.encode_halo(enc, |b| &b.x, Some(c as u32 >> 1));
-            }
+            self.encode_halo(enc, field, Some(c as u32 >> 1));
         }
     }
 
@@ -667,41 +718,72 @@ impl Solver {
             &b.cg.as_ref().expect("CG band").p
         }
         self.encode_halo(enc, p_of, None);
+        {
+            let mut pass = begin(enc, "fieldmap.mrf_cg");
+            for band in &self.bands {
+                let c = band.cg.as_ref().expect("CG band");
+                dispatch(&mut pass, gpu, KernelId::MrfApply, &c.apply_bg, band.groups);
+            }
+            self.reduction.encode(gpu, &mut pass);
+            dispatch(
+                &mut pass,
+                gpu,
+                KernelId::MrfCgScalars,
+                &cg.scalars_bg[STAGE_ALPHA as usize],
+                (1, 1),
+            );
+        }
+        self.encode_cg_update(enc, cg, STAGE_BETA);
+    }
+
+    /// `mrf_cg_step` on every band, the reduction of `(r·r, r·z)`, `mrf_cg_scalars` at `stage`,
+    /// the new direction on every band. Jacobi (`z = m·r`): `mrf_cg_step` sums `r·z` and
+    /// `mrf_cg_direction` forms `p`, one pass. Multigrid: `mrf_cg_step` updates `x` and `r` (its
+    /// Jacobi sums go unused), a V-cycle gives `z`, then `mg_dot` and `mg_direction`.
+    fn encode_cg_update(&self, enc: &mut wgpu::CommandEncoder, cg: &CgGlobal, stage: u32) {
+        let gpu = self.gpu;
         let mut pass = begin(enc, "fieldmap.mrf_cg");
         for band in &self.bands {
             let c = band.cg.as_ref().expect("CG band");
-            dispatch(&mut pass, gpu, KernelId::MrfApply, &c.apply_bg, band.groups);
+            dispatch(&mut pass, gpu, KernelId::MrfCgStep, &c.step_bg, band.groups);
+        }
+        if self.mg.is_some() {
+            drop(pass);
+            self.encode_vcycle(enc);
+            pass = begin(enc, "fieldmap.mrf_cg");
+            for band in &self.bands {
+                let m = band.mg.as_ref().expect("MG band");
+                dispatch(&mut pass, gpu, KernelId::MgDot, &m.dot_bg, band.groups);
+            }
         }
         self.reduction.encode(gpu, &mut pass);
         dispatch(
             &mut pass,
             gpu,
             KernelId::MrfCgScalars,
-            &cg.scalars_bg[STAGE_ALPHA as usize],
-            (1, 1),
-        );
-        self.encode_cg_update(&mut pass, cg, STAGE_BETA);
-    }
-
-    /// `mrf_cg_step` on every band, the reduction of `(r·r, r·z)`, `mrf_cg_scalars` at `stage`,
-    /// `mrf_cg_direction` on every band.
-    fn encode_cg_update(&self, pass: &mut wgpu::ComputePass<'_>, cg: &CgGlobal, stage: u32) {
-        let gpu = self.gpu;
-        for band in &self.bands {
-            let c = band.cg.as_ref().expect("CG band");
-            dispatch(pass, gpu, KernelId::MrfCgStep, &c.step_bg, band.groups);
-        }
-        self.reduction.encode(gpu, pass);
-        dispatch(
-            pass,
-            gpu,
-            KernelId::MrfCgScalars,
             &cg.scalars_bg[stage as usize],
             (1, 1),
         );
         for band in &self.bands {
-            let c = band.cg.as_ref().expect("CG band");
-            dispatch(pass, gpu, KernelId::MrfCgDirection, &c.dir_bg, band.groups);
+            match &band.mg {
+                Some(m) => dispatch(
+                    &mut pass,
+                    gpu,
+                    KernelId::MgDirection,
+                    &m.direction_bg,
+                    band.groups,
+                ),
+                None => {
+                    let c = band.cg.as_ref().expect("CG band");
+                    dispatch(
+                        &mut pass,
+                        gpu,
+                        KernelId::MrfCgDirection,
+                        &c.dir_bg,
+                        band.groups,
+                    );
+                }
+            }
         }
     }
 
@@ -714,7 +796,9 @@ impl Solver {
         let every = cg.hist_len as usize;
         let patience = STAGNATION_CHECKS.max(200usize.div_ceil(every));
         let mut history = Vec::new();
-        let (mut it, mut passes) = (0usize, 0usize);
+        // Fine-grid stencil passes of one preconditioner application (Jacobi: none).
+        let vcycle = self.mg.as_ref().map_or(0.0, |h| h.passes);
+        let (mut it, mut passes) = (0usize, 0.0f64);
         let mut restart = true;
         let (mut restart_rel, mut best, mut since_best) = (f64::INFINITY, f64::INFINITY, 0);
         let rel = loop {
@@ -731,14 +815,14 @@ impl Solver {
                 self.encode_residual(&mut begin(&mut enc, "fieldmap.mrf_residual"));
                 enc.copy_buffer_to_buffer(&self.reduction.out, 0, &cg.report, REPORT_START, 8);
                 // α = 0: mrf_cg_step only sums (r·r, r·z); START sets rz; β = 0 gives p = z.
-                self.encode_cg_update(&mut begin(&mut enc, "fieldmap.mrf_cg"), cg, STAGE_START);
-                passes += 1;
+                self.encode_cg_update(&mut enc, cg, STAGE_START);
+                passes += 1.0 + vcycle;
             }
             let k = every.min(opts.max_iters.saturating_sub(it));
             for _ in 0..k {
                 self.encode_cg_iteration(&mut enc, cg);
             }
-            passes += k + 1;
+            passes += k as f64 * (1.0 + vcycle) + 1.0;
             // The check: the true residual (x halos first), state and the r·r ring, one readback.
             self.encode_halo(&mut enc, |b| &b.x, None);
             self.encode_residual(&mut begin(&mut enc, "fieldmap.mrf_residual"));
@@ -801,9 +885,13 @@ impl Solver {
             }
         };
         Ok(SolveReport {
-            kind: SolverKind::Cg,
+            kind: if self.mg.is_some() {
+                SolverKind::Mg
+            } else {
+                SolverKind::Cg
+            },
             iterations: it,
-            stencil_passes: passes,
+            stencil_passes: passes.ceil() as usize,
             rel_residual: rel,
             converged: rel < opts.tol,
             seconds: 0.0,
@@ -834,7 +922,7 @@ impl Solver {
 pub mod once {
     use kernels_ref::mrf_cg_scalars::{CgParams, CgState};
     use kernels_ref::reduce_sum::ReduceParams;
-    use kernels_ref::types::MrfParams;
+    use kernels_ref::types::{MgParams, MrfParams};
 
     use super::{colour_cells, f32s, storage_init, storage_zeroed, uniform};
     use crate::error::Result;
@@ -1030,6 +1118,101 @@ pub mod once {
             groups,
             &[&u, &sb, &mb, &rb, &pb],
         );
+        p.copy_from_slice(&read(gpu, &pb, p.len())?);
+        Ok(())
+    }
+
+    /// `mg_restrict` on one fine band: writes the band's coarse rows of `b_c` and of `x_c` (halo layout).
+    pub fn mg_restrict(
+        gpu: &Gpu,
+        params: &MgParams,
+        r: &[f32],
+        b_c: &mut [f32],
+        x_c: &mut [f32],
+    ) -> Result<()> {
+        let dev = &gpu.device;
+        let (kc0, kc1) = params.coarse_rows();
+        let groups = gpu
+            .kernel(KernelId::MgRestrict)
+            .workgroups_for((kc1 - kc0) * params.coarse_width);
+        let u = uniform(dev, "params", params);
+        let (rb, bb, xb) = (
+            storage_init(dev, "r", r),
+            storage_init(dev, "b_c", b_c),
+            storage_init(dev, "x_c", x_c),
+        );
+        run(gpu, KernelId::MgRestrict, groups, &[&u, &rb, &bb, &xb]);
+        b_c.copy_from_slice(&read(gpu, &bb, b_c.len())?);
+        x_c.copy_from_slice(&read(gpu, &xb, x_c.len())?);
+        Ok(())
+    }
+
+    /// `mg_prolong` on one fine band: updates the band's rows of `x` (halo layout).
+    pub fn mg_prolong(gpu: &Gpu, params: &MgParams, x_c: &[f32], x: &mut [f32]) -> Result<()> {
+        let dev = &gpu.device;
+        let groups = gpu
+            .kernel(KernelId::MgProlong)
+            .workgroups_for(params.rows * params.width);
+        let u = uniform(dev, "params", params);
+        let (cb, xb) = (storage_init(dev, "x_c", x_c), storage_init(dev, "x", x));
+        run(gpu, KernelId::MgProlong, groups, &[&u, &cb, &xb]);
+        x.copy_from_slice(&read(gpu, &xb, x.len())?);
+        Ok(())
+    }
+
+    /// `mg_coarse_solve`: writes `x` (halo layout) from the dense inverse `minv` and `b`.
+    pub fn mg_coarse_solve(
+        gpu: &Gpu,
+        params: &MgParams,
+        minv: &[f32],
+        b: &[f32],
+        x: &mut [f32],
+    ) -> Result<()> {
+        let dev = &gpu.device;
+        let groups = gpu
+            .kernel(KernelId::MgCoarseSolve)
+            .workgroups_for(params.cells);
+        let u = uniform(dev, "params", params);
+        let (mb, bb, xb) = (
+            storage_init(dev, "minv", minv),
+            storage_init(dev, "b", b),
+            storage_init(dev, "x", x),
+        );
+        run(gpu, KernelId::MgCoarseSolve, groups, &[&u, &mb, &bb, &xb]);
+        x.copy_from_slice(&read(gpu, &xb, x.len())?);
+        Ok(())
+    }
+
+    /// `mg_dot` on one band: the per-workgroup partials `(Σ r², Σ r·z)`.
+    pub fn mg_dot(gpu: &Gpu, params: &MrfParams, r: &[f32], z: &[f32]) -> Result<Vec<[f32; 2]>> {
+        let dev = &gpu.device;
+        let groups = cell_groups(gpu, KernelId::MgDot, params);
+        let np = (groups.0 * groups.1) as usize;
+        let u = uniform(dev, "params", params);
+        let (rb, zb) = (storage_init(dev, "r", r), storage_init(dev, "z", z));
+        let part = storage_zeroed(dev, "partials", np as u64 * 8);
+        run(gpu, KernelId::MgDot, groups, &[&u, &rb, &zb, &part]);
+        Ok(pairs(read(gpu, &part, 2 * np)?))
+    }
+
+    /// `mg_direction` on one band: updates the band's rows of `p` (halo layout).
+    pub fn mg_direction(
+        gpu: &Gpu,
+        params: &MrfParams,
+        state: &CgState,
+        z: &[f32],
+        p: &mut [f32],
+    ) -> Result<()> {
+        let dev = &gpu.device;
+        let groups = cell_groups(gpu, KernelId::MgDirection, params);
+        let u = uniform(dev, "params", params);
+        let sb = storage_init(
+            dev,
+            "state",
+            bytemuck::cast_slice(bytemuck::bytes_of(state)),
+        );
+        let (zb, pb) = (storage_init(dev, "z", z), storage_init(dev, "p", p));
+        run(gpu, KernelId::MgDirection, groups, &[&u, &sb, &zb, &pb]);
         p.copy_from_slice(&read(gpu, &pb, p.len())?);
         Ok(())
     }

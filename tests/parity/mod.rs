@@ -5,4 +5,5 @@ mod calibrated;
 mod grf;
 mod hmm_em;
 mod hmm_mrf;
+mod mg;
 mod mrf;

@@ -27,10 +27,10 @@ use kernels_ref::types::MrfParams;
 
 use crate::common::gpu;
 
-const EPS: f64 = f32::EPSILON as f64;
+pub(super) const EPS: f64 = f32::EPSILON as f64;
 
 /// Sizes that are no multiple of the workgroup (256) or of each other, both neighbourhood orders.
-const CASES: [(u32, u32, f64); 6] = [
+pub(super) const CASES: [(u32, u32, f64); 6] = [
     (1, 1, 1.0),
     (13, 7, 1.0),
     (13, 7, 0.0),
@@ -39,12 +39,12 @@ const CASES: [(u32, u32, f64); 6] = [
     (301, 33, 1.0),
 ];
 
-fn f32r(v: f64) -> f64 {
+pub(super) fn f32r(v: f64) -> f64 {
     v as f32 as f64
 }
 
 /// A random SPD system (30 % nearly unobserved cells), every value exactly representable in f32.
-fn random_system(w: u32, h: u32, seed: u64, w_diag: f64) -> GridSystem {
+pub(super) fn random_system(w: u32, h: u32, seed: u64, w_diag: f64) -> GridSystem {
     let mut rng = SplitMix64::new(seed);
     let n = (w * h) as usize;
     let d = (0..n)
@@ -67,11 +67,11 @@ fn random_system(w: u32, h: u32, seed: u64, w_diag: f64) -> GridSystem {
     }
 }
 
-fn random_field(len: usize, rng: &mut SplitMix64, lo: f64, hi: f64) -> Vec<f64> {
+pub(super) fn random_field(len: usize, rng: &mut SplitMix64, lo: f64, hi: f64) -> Vec<f64> {
     (0..len).map(|_| f32r(rng.range(lo, hi))).collect()
 }
 
-fn to32(v: &[f64]) -> Vec<f32> {
+pub(super) fn to32(v: &[f64]) -> Vec<f32> {
     v.iter().map(|&x| x as f32).collect()
 }
 
@@ -83,7 +83,7 @@ fn bands(h: u32, rows: u32) -> Vec<(u32, u32)> {
 }
 
 /// The band splits tested for a grid of height `h`: one band, and (for h > 2) about 3–5 bands.
-fn splits(h: u32) -> Vec<Vec<(u32, u32)>> {
+pub(super) fn splits(h: u32) -> Vec<Vec<(u32, u32)>> {
     let mut out = vec![bands(h, h)];
     if h > 2 {
         out.push(bands(h, h.div_ceil(4).max(1)));
@@ -93,14 +93,14 @@ fn splits(h: u32) -> Vec<Vec<(u32, u32)>> {
 
 /// One band's view of full-grid arrays: `d`/`b` rows, and the halo-layout slice of `xfull` (the
 /// full grid in halo layout, zero halos outside it).
-struct BandView {
-    p: MrfParams,
-    a: usize,
-    z: usize,
+pub(super) struct BandView {
+    pub(super) p: MrfParams,
+    pub(super) a: usize,
+    pub(super) z: usize,
 }
 
 impl BandView {
-    fn new(sys: &GridSystem, row0: u32, rows: u32, colour: u32, omega: f64) -> BandView {
+    pub(super) fn new(sys: &GridSystem, row0: u32, rows: u32, colour: u32, omega: f64) -> BandView {
         let w = sys.width as usize;
         BandView {
             p: MrfParams {
@@ -112,7 +112,7 @@ impl BandView {
             z: (row0 + rows) as usize * w,
         }
     }
-    fn halo<'a>(&self, full: &'a [f64], w: usize) -> &'a [f64] {
+    pub(super) fn halo<'a>(&self, full: &'a [f64], w: usize) -> &'a [f64] {
         &full[self.a..self.z + 2 * w]
     }
 }
@@ -126,7 +126,7 @@ fn abs_neighbours(p: &MrfParams, x: &[f64], i: usize) -> (f64, f64) {
 
 /// Worst `|a − b| / tol` over the pairs; panics (with `what` and the index) above 1.
 #[track_caller]
-fn check(what: &str, gpu: &[f64], reference: &[f64], tol: impl Fn(usize) -> f64) -> f64 {
+pub(super) fn check(what: &str, gpu: &[f64], reference: &[f64], tol: impl Fn(usize) -> f64) -> f64 {
     assert_eq!(gpu.len(), reference.len(), "{what}: lengths");
     let mut worst: f64 = 0.0;
     for i in 0..gpu.len() {
@@ -159,7 +159,12 @@ fn group_sums(terms: &[[f64; 2]]) -> (Vec<[f64; 2]>, Vec<[f64; 2]>) {
 /// GPU partials against per-workgroup f64 sums of `terms`; the GPU may have extra (fold) groups,
 /// which must be zero. Also the grand totals against `totals`.
 #[track_caller]
-fn check_partials(what: &str, gpu: &[[f32; 2]], terms: &[[f64; 2]], totals: [f64; 2]) -> f64 {
+pub(super) fn check_partials(
+    what: &str,
+    gpu: &[[f32; 2]],
+    terms: &[[f64; 2]],
+    totals: [f64; 2],
+) -> f64 {
     let (sums, mags) = group_sums(terms);
     assert!(
         gpu.len() >= sums.len(),
@@ -356,7 +361,7 @@ fn reduce_sum_matches_reference() {
     }
 }
 
-fn cg_state(alpha: f32, beta: f32) -> CgState {
+pub(super) fn cg_state(alpha: f32, beta: f32) -> CgState {
     CgState {
         rz: 3.5,
         alpha,
@@ -564,11 +569,11 @@ fn mrf_cg_scalars_matches_reference() {
     }
 }
 
-fn max_abs(v: &[f64]) -> f64 {
+pub(super) fn max_abs(v: &[f64]) -> f64 {
     v.iter().fold(0.0, |m, x| m.max(x.abs()))
 }
 
-fn max_diff(a: &[f64], b: &[f64]) -> f64 {
+pub(super) fn max_diff(a: &[f64], b: &[f64]) -> f64 {
     a.iter()
         .zip(b)
         .map(|(a, b)| (a - b).abs())
@@ -577,7 +582,7 @@ fn max_diff(a: &[f64], b: &[f64]) -> f64 {
 
 /// Tolerance of a GPU solution against the f64 one: `max |x_gpu − x_cpu| ≤ 1e-4·max|x_cpu|` (f32
 /// solve to a relative residual of 1e-5 on systems with condition numbers ~10²–10³).
-const SOLVE_TOL: f64 = 1e-4;
+pub(super) const SOLVE_TOL: f64 = 1e-4;
 
 #[test]
 fn mrf_solve_gpu_matches_cpu() {
@@ -597,7 +602,11 @@ fn mrf_solve_gpu_matches_cpu() {
         let scale = max_abs(&xc);
         // Several bands of 2–5 rows (3–5 bands for h > 7), and one band.
         let tiles = Some(w as u64 * h.div_ceil(4).max(2) as u64);
-        for (kind, omega) in [(SolverKind::Sor, 1.6), (SolverKind::Cg, 1.0)] {
+        for (kind, omega) in [
+            (SolverKind::Sor, 1.6),
+            (SolverKind::Cg, 1.0),
+            (SolverKind::Mg, 1.0),
+        ] {
             let opts = SolveOptions {
                 kind,
                 omega,
@@ -662,7 +671,7 @@ fn mrf_solve_gpu_matches_cpu() {
 fn mrf_solve_gpu_stops_below_f32_precision() {
     let gpu = gpu();
     let sys = random_system(37, 23, 90, 1.0);
-    for kind in [SolverKind::Sor, SolverKind::Cg] {
+    for kind in [SolverKind::Sor, SolverKind::Cg, SolverKind::Mg] {
         let opts = SolveOptions {
             kind,
             omega: 1.5,

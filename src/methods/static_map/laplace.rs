@@ -246,11 +246,7 @@ pub fn newton_mrf(
         solver_converged: true,
         ..NewtonReport::default()
     };
-    // The GPU has no multigrid (yet): its fast solver is Jacobi-CG.
-    let mut solve = opts.solve;
-    if matches!(backend, Backend::Gpu(_)) && solve.kind == SolverKind::Mg {
-        solve.kind = SolverKind::Cg;
-    }
+    let solve = opts.solve;
     let mut g0 = None;
     for _ in 0..opts.max_steps {
         let sys = newton_system(counts, model, &x);
