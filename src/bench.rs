@@ -249,6 +249,30 @@ pub fn run_mrf(n: u32, gs_budget_factor: usize, passes: usize) -> Result<()> {
         );
         fast_reports.push((name, rep));
     }
+    // The same on the GPU (f32) next to the CPU, to 1e-5: what f32 reaches on every size.
+    if let Some(g) = gpu {
+        let f32_tol = |kind| SolveOptions {
+            tol: 1e-5,
+            check_every: 10,
+            ..fast(kind)
+        };
+        let (_, cpu_mg) = cpu::solve(&sys, None, &f32_tol(SolverKind::Mg))?;
+        for (name, kind) in [("CG (Jacobi)", SolverKind::Cg), ("MG-PCG", SolverKind::Mg)] {
+            let (_, rep) = crate::solver::solve_on(g, &sys, None, &f32_tol(kind), None)?;
+            println!(
+                "to relative residual 1e-5: gpu {name:<12} {} iterations, {} passes, {:.2} s, \
+                 residual {:.2e}{}; GPU/CPU (CPU MG-PCG {:.2} s, {} iterations): {:.3}",
+                rep.iterations,
+                rep.stencil_passes,
+                rep.seconds,
+                rep.rel_residual,
+                if rep.converged { "" } else { " (NOT converged)" },
+                cpu_mg.seconds,
+                cpu_mg.iterations,
+                cpu_mg.seconds / rep.seconds
+            );
+        }
+    }
     let (best_name, best) = fast_reports
         .iter()
         .filter(|(_, r)| r.converged)
