@@ -266,7 +266,11 @@ pub fn run_mrf(n: u32, gs_budget_factor: usize, passes: usize) -> Result<()> {
                 rep.stencil_passes,
                 rep.seconds,
                 rep.rel_residual,
-                if rep.converged { "" } else { " (NOT converged)" },
+                if rep.converged {
+                    ""
+                } else {
+                    " (NOT converged)"
+                },
                 cpu_mg.seconds,
                 cpu_mg.iterations,
                 cpu_mg.seconds / rep.seconds
@@ -607,6 +611,7 @@ pub fn run_grf(
                 &mut cv,
                 Some(refine),
                 layout,
+                true,
             );
             Ok(())
         })?;

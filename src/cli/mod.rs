@@ -249,10 +249,9 @@ pub struct MrfArgs {
     /// Prior mean μ₀ of the log odds (default: bernoulli, fitted; summed, 0 = p 0.5).
     #[arg(long, allow_negative_numbers = true)]
     pub mu0: Option<f64>,
-    /// Linear solver: Jacobi-preconditioned CG (both backends), multigrid-preconditioned CG (CPU only;
-    /// fewest passes on large grids with unobserved regions), or SOR / Gauss–Seidel sweeps.
-    /// Default: mg for the Newton steps of bernoulli evidence on the CPU (cg on the GPU), cg for
-    /// summed evidence.
+    /// Linear solver: Jacobi-preconditioned CG, multigrid-preconditioned CG (fewest passes on large
+    /// grids with unobserved regions), or SOR / Gauss–Seidel sweeps; all on both backends.
+    /// Default: mg for the Newton steps of bernoulli evidence, cg for summed evidence.
     #[arg(long, value_enum)]
     pub solver: Option<SolverKind>,
     /// SOR relaxation factor (1 = Gauss–Seidel).

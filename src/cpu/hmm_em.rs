@@ -3,9 +3,9 @@
 //! see `kernels_ref/src/hmm_em.rs`), with its per-observation work cut:
 //!
 //! * the gap's quantities (`A^g`, `λ`-powers and the four gap-count matrices) depend only on the
-//!   cell's `(a, b)` and the gap `g`: they are computed once per cell and distinct consecutive gap
-//!   (always for `g = 1`, consecutive observations; re-used while the gap repeats, as in a cell seen
-//!   every k-th step), not once per observation and end-state pair;
+//!   cell's `(a, b)` and the gap `g`: they are computed once per cell and gap below 64 steps (kept
+//!   in a table), and for longer gaps re-used while the gap repeats (a cell seen every k-th step),
+//!   not once per observation and end-state pair;
 //! * the emission table is read through one reference, and the divisions by the predicted
 //!   probabilities become one reciprocal per state;
 //! * the log-likelihood is the log of a running product of the normalisers, folded into a sum
@@ -69,6 +69,9 @@ impl Gap {
     }
 }
 
+/// Gaps kept per cell (`stats_gaps`).
+const GAP_TABLE: usize = 64;
+
 /// Fold the running product of normalisers into the log-likelihood below this.
 const FOLD: f64 = 1e-250;
 
@@ -101,7 +104,10 @@ pub fn stats_gaps(a: f64, b: f64, rho1: f64, n_steps: u32, code: impl Fn(u32) ->
         observe(&mut alpha, c0);
         n_obs += 1;
     }
-    let one = Gap::new(a, b, 1);
+    // Gaps below GAP_TABLE steps are computed once per cell (on first use) and kept: a cell seen
+    // at random steps has gaps 1, 2, 3, … over and over, and a `Gap` costs several observations'
+    // arithmetic. Longer ones keep the last (a cell seen every k-th step repeats it).
+    let mut table: [Option<Gap>; GAP_TABLE] = [const { None }; GAP_TABLE];
     let mut other: Option<Gap> = None;
     let mut last = 0u32;
     for step in 1..n_steps {
@@ -110,8 +116,8 @@ pub fn stats_gaps(a: f64, b: f64, rho1: f64, n_steps: u32, code: impl Fn(u32) ->
             continue;
         }
         let g = (step - last) as u64;
-        let gap = if g == 1 {
-            &one
+        let gap: &Gap = if (g as usize) < GAP_TABLE {
+            table[g as usize].get_or_insert_with(|| Gap::new(a, b, g))
         } else {
             if other.as_ref().is_none_or(|x| x.g != g) {
                 other = Some(Gap::new(a, b, g));

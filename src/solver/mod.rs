@@ -6,7 +6,7 @@
 //! Three solvers: SOR with 4-colour ordering (ω = 1 is Gauss–Seidel; it needs O(D²) sweeps to carry
 //! information across an unobserved hole of diameter D), conjugate gradients with the Jacobi
 //! preconditioner (O(D) iterations; CPU and GPU), and conjugate gradients preconditioned by a
-//! multigrid V-cycle ([`multigrid`], CPU only; iterations nearly independent of D). Work is counted
+//! multigrid V-cycle ([`multigrid`]; CPU and GPU; iterations nearly independent of D). Work is counted
 //! in stencil applications: one sweep = one CG iteration's matrix-vector product = one pass over the
 //! grid.
 

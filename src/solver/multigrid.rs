@@ -1,4 +1,5 @@
-//! Conjugate gradients preconditioned by one multigrid V-cycle (`--solver mg`, CPU).
+//! Conjugate gradients preconditioned by one multigrid V-cycle (`--solver mg`, CPU; the GPU's twin,
+//! same hierarchy and smoother in f32, is `crate::gpu::mrf`'s `mg` module).
 //!
 //! Why: on a prediction problem the unobserved holes are tens to hundreds of cells wide; Gauss–Seidel
 //! needs O(D²) sweeps and Jacobi-PCG O(D) iterations to carry information across them. A V-cycle

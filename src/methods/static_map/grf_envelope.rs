@@ -71,6 +71,11 @@ pub fn flops(first: &[usize], q: usize) -> (f64, f64) {
 /// `resid[i] = y_i − μ₀`, `kts(i, t)` the covariance of training point `i` and test point `t`, `c0`
 /// the prior variance. Returns `(mean − μ₀, variance)` per test point, or `None` if `A` is not
 /// positive definite in floating point.
+///
+/// `variance: false` (Newton's intermediate regressions, which use only the mean) skips
+/// `V = L⁻¹ K_T*` — the `2·Q·Σ len` part of the flops, most of them — and forms the mean as
+/// `K_*Tᵀ α` with `α = L⁻ᵀ L⁻¹ (y − μ₀)` (two envelope solves, then `M·Q` products); the variances
+/// are then returned as `c0` (the prior's), which the caller must not use.
 pub fn posterior(
     first: &[usize],
     a: impl Fn(usize, usize) -> f64,
@@ -78,6 +83,7 @@ pub fn posterior(
     q: usize,
     kts: impl Fn(usize, usize) -> f64,
     c0: f64,
+    variance: bool,
 ) -> Option<(Vec<f64>, Vec<f64>)> {
     let m = first.len();
     let mut start = Vec::with_capacity(m + 1);
@@ -91,10 +97,12 @@ pub fn posterior(
             l[start[i] + j - first[i]] = a(i, j);
         }
     }
-    let mut v = vec![0.0; m * q];
-    for i in 0..m {
-        for t in 0..q {
-            v[i * q + t] = kts(i, t);
+    let mut v = vec![0.0; if variance { m * q } else { 0 }];
+    if variance {
+        for i in 0..m {
+            for t in 0..q {
+                v[i * q + t] = kts(i, t);
+            }
         }
     }
     let mut r = resid.to_vec();
@@ -106,7 +114,7 @@ pub fn posterior(
             l: &mut l,
             r: &mut r,
             v: &mut v,
-            q,
+            q: if variance { q } else { 0 },
             mean: &mut out.0,
             var: &mut out.1,
         };
@@ -126,6 +134,24 @@ pub fn posterior(
             job.run::<false>()
         }
     };
+    if ok && !variance {
+        // α = L⁻ᵀ (L⁻¹ r): back substitution, row i of L scattering into the rows of its envelope.
+        let mut alpha = r;
+        for i in (0..m).rev() {
+            let row = &l[start[i]..start[i + 1]];
+            let fi = first[i];
+            alpha[i] /= row[i - fi];
+            let ai = alpha[i];
+            for k in fi..i {
+                alpha[k] -= row[k - fi] * ai;
+            }
+        }
+        for (i, &ai) in alpha.iter().enumerate() {
+            for (t, mt) in out.0.iter_mut().enumerate() {
+                *mt += kts(i, t) * ai;
+            }
+        }
+    }
     ok.then_some(out)
 }
 

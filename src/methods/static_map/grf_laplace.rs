@@ -32,7 +32,7 @@ use rayon::prelude::*;
 #[cfg(test)]
 use super::beam_model::neg_log_lik_derivs;
 use super::beam_model::{BeamCounts, SensorRates, prior_moments};
-use super::grf::{GrfConfig, GrfReport, TilePlan, auto_tile, predict_tiles};
+use super::grf::{GrfConfig, GrfReport, TilePlan, default_tile, predict_tiles};
 use crate::error::Result;
 use crate::evidence::{Backend, Counts};
 use crate::grid::GridGeometry;
@@ -94,19 +94,20 @@ pub(crate) fn setup(beams: &BeamCounts, cfg: &GrfConfig, backend: Backend) -> Se
         .filter(|(h, m)| **h + **m >= N_MIN)
         .count() as f64
         / g.len() as f64;
+    let params = GrfParams {
+        n_tiles: 0,
+        kernel: cfg.kernel.code(),
+        ell: ell as f32,
+        sf2: sf2 as f32,
+        mu0: mu0 as f32,
+        ..GrfParams::default()
+    };
     Setup {
-        params: GrfParams {
-            n_tiles: 0,
-            kernel: cfg.kernel.code(),
-            ell: ell as f32,
-            sf2: sf2 as f32,
-            mu0: mu0 as f32,
-            ..GrfParams::default()
-        },
+        params,
         plan: TilePlan {
-            tile: cfg
-                .tile
-                .unwrap_or_else(|| auto_tile(observed, margin, cfg.refine)),
+            tile: cfg.tile.unwrap_or_else(|| {
+                default_tile(backend, cfg.solver, &params, observed, margin, cfg.refine)
+            }),
             rho: 1,
             margin,
             backend,
@@ -190,7 +191,12 @@ pub(crate) fn newton_grf(
     let g = beams.geometry;
     let tile_rows = g.height.div_ceil(setup.plan.tile) as u64;
     let mut passes = 0;
-    let mut regress = |x: &[f64], rep: &mut GrfReport| -> Result<(Vec<f64>, Vec<f64>, Vec<f64>)> {
+    // `variance`: only the last regression's variances are used (the Laplace variance at the mode);
+    // the others need the mean alone, which the CPU solvers get at a fraction of the flops.
+    let mut regress = |x: &[f64],
+                       variance: bool,
+                       rep: &mut GrfReport|
+     -> Result<(Vec<f64>, Vec<f64>, Vec<f64>)> {
         passes += 1;
         let bar = crate::progress::pass(
             format!(
@@ -201,7 +207,7 @@ pub(crate) fn newton_grf(
             "local-map rows",
         );
         let (data, w) = pseudo(beams, &setup.rates, x);
-        let (m, v) = predict_tiles(&g, &data, setup.params, &setup.plan, rep, &bar)?;
+        let (m, v) = predict_tiles(&g, &data, setup.params, &setup.plan, rep, &bar, variance)?;
         let m: Vec<f64> = m.into_iter().map(f64::from).collect();
         // Representer a = W (ỹ − x⁺) on training cells.
         let a = data
@@ -214,15 +220,15 @@ pub(crate) fn newton_grf(
     };
     let mut report = GrfNewtonReport::default();
     // The starting regression linearises at `x0` (a warm start) or at the smoothed frequencies.
-    let (mut x, mut var, mut a) = match x0 {
-        Some(x0) => regress(x0, rep)?,
-        None => regress(&start(beams, mu0), rep)?,
+    let (mut x, _, mut a) = match x0 {
+        Some(x0) => regress(x0, false, rep)?,
+        None => regress(&start(beams, mu0), false, rep)?,
     };
     report.regressions = 1;
     let mut f = objective(beams, &setup.rates, &x, &a, mu0);
     report.energy.push(f);
     for _ in 0..MAX_STEPS {
-        let (xn, vn, an) = regress(&x, rep)?;
+        let (xn, _, an) = regress(&x, false, rep)?;
         report.regressions += 1;
         let mut alpha = 1.0;
         let mut accepted = None;
@@ -259,9 +265,6 @@ pub(crate) fn newton_grf(
         x = xa;
         a = aa;
         f = fa;
-        // The regression's variance is the Laplace variance at the point it linearised at; after a
-        // full step that is the current point's predecessor, within the step tolerance of it.
-        var = vn;
         report.steps += 1;
         report.energy.push(f);
         report.alpha.push(alpha);
@@ -271,6 +274,10 @@ pub(crate) fn newton_grf(
             break;
         }
     }
+    // The Laplace variance: one more regression, linearised at the mode itself (its mean, one more
+    // Newton point, is not taken: the mode is what the step test accepted).
+    let (_, var, _) = regress(&x, true, rep)?;
+    report.regressions += 1;
     report.seconds = t.elapsed().as_secs_f64();
     Ok(GrfMode {
         mean: x,
@@ -322,7 +329,7 @@ pub(crate) fn grf_calibrated_field(
             g.height.div_ceil(plan.tile) as u64,
             "local-map rows",
         );
-        let (m, v) = predict_tiles(&g, &data, s.params, &plan, &mut rep, &bar)?;
+        let (m, v) = predict_tiles(&g, &data, s.params, &plan, &mut rep, &bar, true)?;
         (q, m, v)
     };
     rep.newton = Some(mode.report);

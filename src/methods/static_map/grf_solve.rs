@@ -21,7 +21,9 @@
 
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::linalg::cholesky::llt::factor::{cholesky_in_place, cholesky_in_place_scratch};
-use faer::linalg::triangular_solve::solve_lower_triangular_in_place;
+use faer::linalg::triangular_solve::{
+    solve_lower_triangular_in_place, solve_upper_triangular_in_place,
+};
 use faer::{Mat, Par};
 use kernels_ref::grf_update::{grf_covariance, grf_update_main};
 use kernels_ref::types::{GrfParams, GrfTile};
@@ -68,6 +70,7 @@ pub fn grf_update_cholesky(
     var: &mut [f32],
     rho: Option<u32>,
     layout: Layout,
+    variance: bool,
 ) {
     let tiles = &tiles[..(p.n_tiles as usize).min(tiles.len())];
     // One table for the batch: offsets up to the widest local map.
@@ -80,7 +83,7 @@ pub fn grf_update_cholesky(
     });
     let results: Vec<(Vec<f64>, Vec<f64>)> = tiles
         .par_iter()
-        .map(|t| tile_cholesky(p, t, points, obs, table.as_ref(), layout))
+        .map(|t| tile_cholesky(p, t, points, obs, table.as_ref(), layout, variance))
         .collect();
     for (t, (m, v)) in tiles.iter().zip(results) {
         let first = (t.point0 + t.n_train) as usize;
@@ -207,6 +210,7 @@ pub fn tile_cholesky(
     obs: &[[f32; 2]],
     table: Option<&CovTable>,
     layout: Layout,
+    variance: bool,
 ) -> (Vec<f64>, Vec<f64>) {
     let (m, n) = (t.n_train as usize, t.n_points as usize);
     let pts = &points[t.point0 as usize..t.point0 as usize + n];
@@ -243,7 +247,7 @@ pub fn tile_cholesky(
         };
         let resid: Vec<f64> = order.iter().map(|&i| ob[i][0] as f64 - mu0).collect();
         let kts = |i: usize, j: usize| cov_ts(order[i], j);
-        return match posterior(&first, a, &resid, test.len(), kts, c0) {
+        return match posterior(&first, a, &resid, test.len(), kts, c0, variance) {
             Some((dm, var)) => (dm.into_iter().map(|d| mu0 + d).collect(), var),
             None => grf_update_main(p, t, points, obs),
         };
@@ -275,13 +279,22 @@ pub fn tile_cholesky(
     for i in 0..m {
         r[(i, 0)] = ob[i][0] as f64 - mu0;
     }
+    solve_lower_triangular_in_place(l, r.as_mut(), Par::Seq);
+    if !variance {
+        // Mean only (see `posterior`): K_*Tᵀ L⁻ᵀ (L⁻¹ r); variances left at the prior's.
+        solve_upper_triangular_in_place(l.transpose(), r.as_mut(), Par::Seq);
+        let rc = r.col(0);
+        let mean = (0..test.len())
+            .map(|j| mu0 + (0..m).map(|i| cov_ts(i, j) * rc[i]).sum::<f64>())
+            .collect();
+        return (mean, vec![c0; test.len()]);
+    }
     let mut v = Mat::<f64>::zeros(m, test.len());
     for j in 0..test.len() {
         for i in 0..m {
             v[(i, j)] = cov_ts(i, j);
         }
     }
-    solve_lower_triangular_in_place(l, r.as_mut(), Par::Seq);
     solve_lower_triangular_in_place(l, v.as_mut(), Par::Seq);
     let rc = r.col(0);
     let mean = (0..test.len())
@@ -342,7 +355,7 @@ mod tests {
             scratch0: 0,
         };
         let table = CovTable::for_lattice(&p, 3, extent(&pts)).unwrap();
-        let (ml, vl) = tile_cholesky(&p, &tile, &pts, &obs, Some(&table), Layout::Auto);
+        let (ml, vl) = tile_cholesky(&p, &tile, &pts, &obs, Some(&table), Layout::Auto, true);
         let (mr, vr) = grf_update_main(&p, &tile, &pts, &obs);
         // Not 1e-9: the kernel on f32 positions sees the sub-cell centres (k + ½)/3 rounded to f32
         // (~1e-7 relative); the table evaluates the exact lattice offsets.
@@ -393,7 +406,7 @@ mod tests {
                 };
                 let (mr, vr) = grf_update_main(&p, &tile, &pts, &obs);
                 for layout in [Layout::Auto, Layout::Dense] {
-                    let (mc, vc) = tile_cholesky(&p, &tile, &pts, &obs, None, layout);
+                    let (mc, vc) = tile_cholesky(&p, &tile, &pts, &obs, None, layout, true);
                     for j in 0..t {
                         assert!(
                             (mc[j] - mr[j]).abs() < 1e-9 * (1.0 + mr[j].abs())
@@ -476,8 +489,24 @@ mod tests {
                 "the envelope path is taken: {env} vs {dense}"
             );
             let table = CovTable::for_lattice(&p, rho, extent(&pts));
-            let (me, ve) = tile_cholesky(&p, &tile, &pts, &obs, table.as_ref(), Layout::Auto);
-            let (md, vd) = tile_cholesky(&p, &tile, &pts, &obs, table.as_ref(), Layout::Dense);
+            let (me, ve) = tile_cholesky(&p, &tile, &pts, &obs, table.as_ref(), Layout::Auto, true);
+            let (md, vd) =
+                tile_cholesky(&p, &tile, &pts, &obs, table.as_ref(), Layout::Dense, true);
+            // Mean only (Newton's intermediate regressions): the same means by α = A⁻¹(y − μ₀),
+            // on both layouts, to 1e-9 relative.
+            let (me0, _) =
+                tile_cholesky(&p, &tile, &pts, &obs, table.as_ref(), Layout::Auto, false);
+            let (md0, _) =
+                tile_cholesky(&p, &tile, &pts, &obs, table.as_ref(), Layout::Dense, false);
+            for j in 0..me.len() {
+                for (got, what) in [(me0[j], "envelope"), (md0[j], "dense")] {
+                    assert!(
+                        (got - md[j]).abs() < 1e-9 * (1.0 + md[j].abs()),
+                        "ρ {rho}, point {j}: {what} mean-only {got} vs {}",
+                        md[j]
+                    );
+                }
+            }
             for j in 0..me.len() {
                 assert!(
                     (me[j] - md[j]).abs() < 1e-9 * (1.0 + md[j].abs())

@@ -8,7 +8,7 @@
 //! It is strictly convex (log-concave likelihood, SPD prior), so damped Newton converges to the
 //! unique mode from anywhere. Each step solves the grid-shaped SPD system the summed model already
 //! solves, `H Δ = −∇E` with `H = diag(n σ(1−σ) + λ) + c·L_w` ([`crate::solver`]: multigrid-PCG on
-//! the CPU, Jacobi-CG on the GPU — the solve is the only part that runs on the device; the per-cell
+//! both backends, f64 on the CPU and f32 on the GPU — the solve is the only part that runs on the device; the per-cell
 //! assembly and the energy are a few flops a cell and stay on the host), then a backtracking line
 //! search on `E` (Armijo, halving): every accepted step lowers `E`, i.e. raises the log posterior.
 //! The inner solve is inexact (forcing term [`forcing`]): early steps need only a direction.
