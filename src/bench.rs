@@ -676,30 +676,37 @@ pub fn run_grf(
 /// every 10th scan held out, in one run on the CPU: wall time of `run_static` (both passes over
 /// the log, the fit, the method) per method, its fit's share, and the held-out scores, beside
 /// `ogm` (`fieldmap bench --end-to-end`).
-pub fn run_end_to_end(path: &Path, resolution: f64) -> Result<()> {
+pub fn run_end_to_end(path: &Path, resolution: f64, with_gpu: bool) -> Result<()> {
     use crate::methods::static_map::StaticMethod;
     println!(
         "end to end on {} at {resolution} m, every 10th scan held out, CPU ({} threads):",
         path.display(),
         rayon::current_num_threads()
     );
+    let mut runs = vec![
+        (Backend::Cpu, StaticMethod::Ogm),
+        (Backend::Cpu, StaticMethod::MrfPredict),
+        (Backend::Cpu, StaticMethod::Grf),
+    ];
+    if with_gpu {
+        let (gpu, _) = Backend::resolve(crate::evidence::BackendChoice::Gpu)?;
+        println!("gpu rows: {}", gpu.device_name());
+        runs.push((gpu, StaticMethod::Ogm));
+        runs.push((gpu, StaticMethod::MrfPredict));
+    }
     println!(
-        "{:<12} {:>10} {:>10} {:>10} {:>8} {:>9}",
-        "method", "total s", "fit s", "method s", "AUC", "log loss"
+        "{:<12} {:<4} {:>10} {:>10} {:>10} {:>8} {:>9}",
+        "method", "", "total s", "fit s", "method s", "AUC", "log loss"
     );
     let mut ogm_s = None;
-    for method in [
-        StaticMethod::Ogm,
-        StaticMethod::MrfPredict,
-        StaticMethod::Grf,
-    ] {
+    for (backend, method) in runs {
         let mut cfg = StaticConfig::new(path);
         cfg.resolution = resolution;
         cfg.method = method;
         cfg.holdout_every = Some(10);
         cfg.mrf = crate::methods::static_map::mrf::MrfConfig::for_method(method);
         let t = Instant::now();
-        let run = crate::mapping::run_static(&cfg, Backend::Cpu, &indicatif::ProgressBar::hidden())
+        let run = crate::mapping::run_static(&cfg, backend, &indicatif::ProgressBar::hidden())
             .with_context(|| format!("mapping {}", path.display()))?;
         let total = t.elapsed().as_secs_f64();
         let fit_s = run
@@ -722,17 +729,20 @@ pub fn run_end_to_end(path: &Path, resolution: f64) -> Result<()> {
         )?;
         let f = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.4}"));
         println!(
-            "{:<12} {:>10.2} {:>10.2} {:>10.2} {:>8} {:>9}",
+            "{:<12} {:<4} {:>10.2} {:>10.2} {:>10.2} {:>8} {:>9}",
             method.name(),
+            if matches!(backend, Backend::Cpu) { "cpu" } else { "gpu" },
             total,
             fit_s,
             run.timings.method_s,
             f(m.auc),
             f(m.log_loss)
         );
-        match ogm_s {
-            None => ogm_s = Some(total),
-            Some(o) => println!("{:<12} {:.0}× ogm's time", "", total / o),
+        // Each backend against its own ogm.
+        if method == StaticMethod::Ogm {
+            ogm_s = Some(total);
+        } else if let Some(o) = ogm_s {
+            println!("{:<17} {:.0}× ogm's time", "", total / o);
         }
     }
     Ok(())

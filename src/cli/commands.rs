@@ -62,6 +62,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Bench(a) if a.end_to_end => crate::bench::run_end_to_end(
             &a.input.unwrap_or_else(crate::bench::default_log),
             a.resolution,
+            a.end_to_end_gpu,
         ),
         Command::Bench(a) if a.grf => crate::bench::run_grf(
             &a.input.unwrap_or_else(crate::bench::default_log),

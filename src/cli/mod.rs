@@ -704,6 +704,10 @@ pub struct BenchArgs {
     /// defaults, hyperparameters fitted, every 10th scan held out and scored), CPU, one run.
     #[arg(long, conflicts_with_all = ["mrf", "grf"])]
     pub end_to_end: bool,
+    /// With --end-to-end: also run `ogm` and `mrf-predict` on the GPU backend (`grf`'s GPU path is
+    /// the thesis's recursion, hours on lavapipe: not run).
+    #[arg(long, requires = "end_to_end")]
+    pub end_to_end_gpu: bool,
     /// With --grf: test points per evidence cell side ρ (5: a 0.01 m map from 0.05 m evidence).
     #[arg(long, default_value_t = 1)]
     pub grf_refine: u32,
