@@ -731,7 +731,11 @@ pub fn run_end_to_end(path: &Path, resolution: f64, with_gpu: bool) -> Result<()
         println!(
             "{:<12} {:<4} {:>10.2} {:>10.2} {:>10.2} {:>8} {:>9}",
             method.name(),
-            if matches!(backend, Backend::Cpu) { "cpu" } else { "gpu" },
+            if matches!(backend, Backend::Cpu) {
+                "cpu"
+            } else {
+                "gpu"
+            },
             total,
             fit_s,
             run.timings.method_s,
