@@ -1,9 +1,9 @@
-//! `kernels/mrf_sweep/<n>²/<backend>`, `kernels/mrf_cg/<n>²/<backend>` and `kernels/mrf_mg/<n>²/cpu`:
-//! the MRF solvers' iterations over an n × n prediction-like system (observed blobs, the rest
-//! λ = 1e-4), CPU reference (f64, rayon) vs GPU (f32). Throughput is in cell updates (cells ×
-//! iterations). The multigrid-preconditioned CG runs on the CPU only; its iteration is a V-cycle
-//! (about 4 fine-grid passes) plus a matrix-vector product, and each call includes building the
-//! hierarchy and factoring the coarsest level.
+//! `kernels/mrf_sweep/<n>²/<backend>`, `kernels/mrf_cg/<n>²/<backend>` and
+//! `kernels/mrf_mg/<n>²/<backend>`: the MRF solvers' iterations over an n × n prediction-like
+//! system (observed blobs, the rest λ = 1e-4), CPU (f64, `src/cpu/` kernels) vs GPU (f32).
+//! Throughput is in cell updates (cells × iterations). A multigrid-preconditioned CG iteration is a
+//! V-cycle (about 4 fine-grid passes) plus a matrix-vector product, and each call includes building
+//! the hierarchy and factoring the coarsest level (the GPU: its dense inverse).
 //!
 //! The GPU numbers come from `solve_gpu` with a fixed pass budget, so they include uploading the
 //! system, one convergence check and the read-back of `x` — what one solve call costs beyond its passes.
@@ -49,10 +49,6 @@ fn mrf(c: &mut Criterion) {
                     std::hint::black_box(cpu::solve(&sys, None, &opts).expect("cpu solve"))
                 });
             });
-            if kind == SolverKind::Mg {
-                group.finish();
-                continue;
-            }
             group.bench_function(BenchmarkId::new(&id, "gpu"), |bch| {
                 bch.iter_custom(|iters| {
                     let t = Instant::now();

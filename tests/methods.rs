@@ -248,7 +248,7 @@ fn mrf_gpu_solver_matches_the_exact_solution_on_a_real_map_across_tiles() {
     let scale = x_exact.iter().fold(0.0f64, |m, v| m.max(v.abs()));
     // Bands of about a third of the grid: every halo exchange is exercised.
     let tile = Some(sys.len() as u64 / 3);
-    for kind in [SolverKind::Cg, SolverKind::Sor] {
+    for kind in [SolverKind::Cg, SolverKind::Sor, SolverKind::Mg] {
         let opts = SolveOptions {
             kind,
             omega: 1.5,
@@ -269,16 +269,8 @@ fn mrf_gpu_solver_matches_the_exact_solution_on_a_real_map_across_tiles() {
             rel < 2e-6 && err < 1e-4,
             "{kind:?}: residual {rel:.2e}, max error {err:.2e} ({rep:?})"
         );
+        assert_eq!(rep.kind, kind, "the solver that ran");
     }
-    let mg = SolveOptions {
-        kind: SolverKind::Mg,
-        ..SolveOptions::default()
-    };
-    let err = solve_on(gpu, &sys, None, &mg, tile).unwrap_err();
-    assert!(
-        err.to_string().contains("CPU backend only"),
-        "multigrid on the GPU is refused with a message: {err}"
-    );
 }
 
 /// Whole-grid and banded runs of `method` on the Intel log at 0.1 m: `(whole layers, banded layers

@@ -68,7 +68,7 @@ pub enum SolverKind {
     Sor,
     /// Conjugate gradients, Jacobi-preconditioned.
     Cg,
-    /// Conjugate gradients preconditioned by an aggregation multigrid V-cycle (CPU backend only).
+    /// Conjugate gradients preconditioned by an aggregation multigrid V-cycle (both backends).
     Mg,
 }
 
