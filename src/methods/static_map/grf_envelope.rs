@@ -74,8 +74,14 @@ pub fn flops(first: &[usize], q: usize) -> (f64, f64) {
 ///
 /// `variance: false` (Newton's intermediate regressions, which use only the mean) skips
 /// `V = L⁻¹ K_T*` — the `2·Q·Σ len` part of the flops, most of them — and forms the mean as
-/// `K_*Tᵀ α` with `α = L⁻ᵀ L⁻¹ (y − μ₀)` (two envelope solves, then `M·Q` products); the variances
-/// are then returned as `c0` (the prior's), which the caller must not use.
+/// `K_*Tᵀ α` with `α = L⁻ᵀ L⁻¹ (y − μ₀)` (two envelope solves, then the products over the training
+/// points `near(t)` of each test point `t`: those within the kernel's support in y, a contiguous
+/// range of the row-major order, so the skipped terms are exact zeros); the variances are then
+/// returned as `c0` (the prior's), which the caller must not use.
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the posterior's inputs, as closures"
+)]
 pub fn posterior(
     first: &[usize],
     a: impl Fn(usize, usize) -> f64,
@@ -84,6 +90,7 @@ pub fn posterior(
     kts: impl Fn(usize, usize) -> f64,
     c0: f64,
     variance: bool,
+    near: impl Fn(usize) -> std::ops::Range<usize>,
 ) -> Option<(Vec<f64>, Vec<f64>)> {
     let m = first.len();
     let mut start = Vec::with_capacity(m + 1);
@@ -146,10 +153,12 @@ pub fn posterior(
                 alpha[k] -= row[k - fi] * ai;
             }
         }
-        for (i, &ai) in alpha.iter().enumerate() {
-            for (t, mt) in out.0.iter_mut().enumerate() {
-                *mt += kts(i, t) * ai;
+        for (t, mt) in out.0.iter_mut().enumerate() {
+            let mut s = 0.0;
+            for i in near(t) {
+                s += kts(i, t) * alpha[i];
             }
+            *mt = s;
         }
     }
     ok.then_some(out)

@@ -247,7 +247,15 @@ pub fn tile_cholesky(
         };
         let resid: Vec<f64> = order.iter().map(|&i| ob[i][0] as f64 - mu0).collect();
         let kts = |i: usize, j: usize| cov_ts(order[i], j);
-        return match posterior(&first, a, &resid, test.len(), kts, c0, variance) {
+        // Training points that can covary with test point t: within the support in y (the
+        // envelope's own margin of 0.01 cells for f32 positions), a range of the sorted order.
+        let support = y_support(p).expect("the envelope path has a compact kernel") + 0.01;
+        let ys: Vec<f64> = order.iter().map(|&i| train[i][1] as f64).collect();
+        let near = |t: usize| {
+            let y = test[t][1] as f64;
+            ys.partition_point(|&v| v < y - support)..ys.partition_point(|&v| v <= y + support)
+        };
+        return match posterior(&first, a, &resid, test.len(), kts, c0, variance, near) {
             Some((dm, var)) => (dm.into_iter().map(|d| mu0 + d).collect(), var),
             None => grf_update_main(p, t, points, obs),
         };
