@@ -679,7 +679,7 @@ pub fn run_grf(
 pub fn run_end_to_end(path: &Path, resolution: f64, with_gpu: bool) -> Result<()> {
     use crate::methods::static_map::StaticMethod;
     println!(
-        "end to end on {} at {resolution} m, every 10th scan held out, CPU ({} threads):",
+        "end to end on {} at {resolution} m, every 10th scan held out, {} CPU threads:",
         path.display(),
         rayon::current_num_threads()
     );
@@ -731,11 +731,7 @@ pub fn run_end_to_end(path: &Path, resolution: f64, with_gpu: bool) -> Result<()
         println!(
             "{:<12} {:<4} {:>10.2} {:>10.2} {:>10.2} {:>8} {:>9}",
             method.name(),
-            if matches!(backend, Backend::Cpu) {
-                "cpu"
-            } else {
-                "gpu"
-            },
+            backend.name(),
             total,
             fit_s,
             run.timings.method_s,

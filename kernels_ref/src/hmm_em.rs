@@ -427,24 +427,25 @@ pub fn hmm_em(p: &HmmParams, codes: &[u32], cells: &mut [HmmCell]) -> u32 {
         .sum()
 }
 
+/// Random codes for tests of the E-step (here and in the production twin): each step "none" with
+/// probability `p_none`, else a log-likelihood ratio in −16 … 12 nat, 30 % of them at the clamps
+/// (saturated codes included).
+pub fn random_codes(rng: &mut crate::rng::SplitMix64, n: usize, p_none: f64) -> Vec<u32> {
+    (0..n)
+        .map(|_| {
+            if rng.uniform() < p_none {
+                hmm_code::NONE
+            } else {
+                hmm_code::encode(rng.range(-20.0, 20.0).clamp(-16.0, 12.0))
+            }
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::rng::SplitMix64;
-
-    /// Random codes: "none" with probability `p_none`, else a log-likelihood ratio up to ±12 nat
-    /// (saturated codes included).
-    fn random_codes(rng: &mut SplitMix64, n: usize, p_none: f64) -> Vec<u32> {
-        (0..n)
-            .map(|_| {
-                if rng.uniform() < p_none {
-                    hmm_code::NONE
-                } else {
-                    hmm_code::encode(rng.range(-20.0, 20.0).clamp(-16.0, 12.0))
-                }
-            })
-            .collect()
-    }
 
     fn close(x: &Stats, y: &Stats, tol: f64, what: &str) {
         let d = |u: f64, v: f64| (u - v).abs() / (1.0 + v.abs());

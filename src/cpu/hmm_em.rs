@@ -159,20 +159,6 @@ mod tests {
 
     use super::*;
 
-    /// Random codes: "none" with probability `p_none` (in runs, so gaps repeat and vary), else a
-    /// log-likelihood ratio up to ±16 nat (saturated codes included).
-    fn codes(rng: &mut SplitMix64, n: usize, p_none: f64) -> Vec<u32> {
-        (0..n)
-            .map(|_| {
-                if rng.uniform() < p_none {
-                    hmm_code::NONE
-                } else {
-                    hmm_code::encode(rng.range(-20.0, 20.0).clamp(-16.0, 12.0))
-                }
-            })
-            .collect()
-    }
-
     /// Against the reference on 2000 random cells: lengths 1 … 3000, 0–99 % unobserved steps, the
     /// parameters EM reaches (`a` or `b` at `EPS_P` or `1 − EPS_P`). Tolerance 1e-10 relative to
     /// `1 + |value|` (reciprocals instead of divisions, and the log of a product instead of a sum
@@ -184,7 +170,7 @@ mod tests {
         for case in 0..2000 {
             let n = 1 + (rng.uniform() * rng.uniform() * 3000.0) as usize;
             let p_none = [0.0, 0.5, 0.9, 0.99][case % 4];
-            let seq = codes(&mut rng, n, p_none);
+            let seq = kernels_ref::hmm_em::random_codes(&mut rng, n, p_none);
             let pick = |rng: &mut SplitMix64| match (rng.uniform() * 4.0) as u32 {
                 0 => EPS_P,
                 1 => 1.0 - EPS_P,

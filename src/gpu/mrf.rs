@@ -363,7 +363,8 @@ impl Solver {
                 storage_zeroed(device, "fieldmap.mrf.cg_history", hist_len as u64 * 4),
             )
         });
-        let inv_diag: Vec<f32> = if is_cg {
+        // The Jacobi preconditioner; multigrid uses its own (`mg`), so it skips this.
+        let inv_diag: Vec<f32> = if opts.kind == SolverKind::Cg {
             crate::solver::cpu::diagonal(sys)
                 .into_iter()
                 .map(|h| (1.0 / h) as f32)
@@ -431,7 +432,13 @@ impl Solver {
                 ],
             );
             let cg = cg_state.as_ref().map(|(state, _)| {
-                let minv = storage_init(device, "fieldmap.mrf.minv", &inv_diag[a..z]);
+                // Multigrid: `mrf_cg_step`'s Jacobi sum goes unused (`mg_dot` replaces it), so any
+                // read-only buffer of the band's size fills the binding; `d` is there already.
+                let minv = if opts.kind == SolverKind::Mg {
+                    d.clone()
+                } else {
+                    storage_init(device, "fieldmap.mrf.minv", &inv_diag[a..z])
+                };
                 let p = storage_zeroed(device, "fieldmap.mrf.p", (cells as u64 + 2 * w as u64) * 4);
                 let q = storage_zeroed(device, "fieldmap.mrf.q", cells as u64 * 4);
                 let apply_bg = bind(
@@ -522,21 +529,7 @@ impl Solver {
         let mut mg = None;
         if opts.kind == SolverKind::Mg {
             let state = &cg.as_ref().expect("CG state").state;
-            let io: Vec<mg::BandIo<'_>> = bands
-                .iter()
-                .zip(&offsets)
-                .map(|(b, &off)| mg::BandIo {
-                    row0: b.row0,
-                    rows: b.rows,
-                    d: &b.d,
-                    r: &b.r,
-                    p: &b.cg.as_ref().expect("CG band").p,
-                    state,
-                    partials: (off, (b.groups.0 * b.groups.1) as u64 * 8),
-                })
-                .collect();
-            let (h, parts) = mg::Hierarchy::build(gpu, sys, &io, &level0)?;
-            drop(io);
+            let (h, parts) = mg::Hierarchy::build(gpu, sys, &bands, &offsets, state, &level0)?;
             for (band, part) in bands.iter_mut().zip(parts) {
                 band.mg = Some(part);
             }
@@ -724,16 +717,21 @@ impl Solver {
                 let c = band.cg.as_ref().expect("CG band");
                 dispatch(&mut pass, gpu, KernelId::MrfApply, &c.apply_bg, band.groups);
             }
-            self.reduction.encode(gpu, &mut pass);
-            dispatch(
-                &mut pass,
-                gpu,
-                KernelId::MrfCgScalars,
-                &cg.scalars_bg[STAGE_ALPHA as usize],
-                (1, 1),
-            );
+            self.encode_scalars(&mut pass, cg, STAGE_ALPHA);
         }
         self.encode_cg_update(enc, cg, STAGE_BETA);
+    }
+
+    /// The reduction of the partial sums just written, then `mrf_cg_scalars` at `stage`.
+    fn encode_scalars(&self, pass: &mut wgpu::ComputePass<'_>, cg: &CgGlobal, stage: u32) {
+        self.reduction.encode(self.gpu, pass);
+        dispatch(
+            pass,
+            self.gpu,
+            KernelId::MrfCgScalars,
+            &cg.scalars_bg[stage as usize],
+            (1, 1),
+        );
     }
 
     /// `mrf_cg_step` on every band, the reduction of `(r·r, r·z)`, `mrf_cg_scalars` at `stage`,
@@ -756,14 +754,7 @@ impl Solver {
                 dispatch(&mut pass, gpu, KernelId::MgDot, &m.dot_bg, band.groups);
             }
         }
-        self.reduction.encode(gpu, &mut pass);
-        dispatch(
-            &mut pass,
-            gpu,
-            KernelId::MrfCgScalars,
-            &cg.scalars_bg[stage as usize],
-            (1, 1),
-        );
+        self.encode_scalars(&mut pass, cg, stage);
         for band in &self.bands {
             match &band.mg {
                 Some(m) => dispatch(

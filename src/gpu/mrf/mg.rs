@@ -71,18 +71,6 @@ pub(super) struct Hierarchy {
     pub passes: f64,
 }
 
-/// Per-band inputs of [`Hierarchy::build`]: the band's row range and its buffers.
-pub(super) struct BandIo<'a> {
-    pub row0: u32,
-    pub rows: u32,
-    pub d: &'a wgpu::Buffer,
-    pub r: &'a wgpu::Buffer,
-    pub p: &'a wgpu::Buffer,
-    pub state: &'a wgpu::Buffer,
-    /// The band's slice of the shared partial-sums buffer: `(offset, bytes)`.
-    pub partials: (u64, u64),
-}
-
 fn mg_uniform(gpu: &Gpu, p: &MgParams) -> wgpu::Buffer {
     uniform(&gpu.device, "fieldmap.mg.params", p)
 }
@@ -115,11 +103,14 @@ fn sweeps(
 }
 
 impl Hierarchy {
-    /// Build the coarse levels of `sys` and the V-cycle's part of every fine band.
+    /// Build the coarse levels of `sys` and the V-cycle's part of every fine band (built for CG:
+    /// `state` is the CG state, band `j`'s partial sums start at `offsets[j]` of `level0`).
     pub(super) fn build(
         gpu: &Gpu,
         sys: &GridSystem,
-        bands: &[BandIo<'_>],
+        bands: &[Band],
+        offsets: &[u64],
+        state: &wgpu::Buffer,
         level0: &wgpu::Buffer,
     ) -> Result<(Hierarchy, Vec<MgBand>)> {
         let device = &gpu.device;
@@ -172,32 +163,33 @@ impl Hierarchy {
 
         // The fine bands.
         let mut mg_bands = Vec::with_capacity(bands.len());
-        for io in bands {
-            let cells = io.rows * sys.width;
+        for (band, &offset) in bands.iter().zip(offsets) {
+            let p = &band.cg.as_ref().expect("a CG band").p;
+            let cells = band.rows * sys.width;
             let w = sys.width as u64;
             let z = storage_zeroed(device, "fieldmap.mg.z", (cells as u64 + 2 * w) * 4);
             let res = storage_zeroed(device, "fieldmap.mg.res", cells as u64 * 4);
             let base = MrfParams {
-                row0: io.row0,
-                rows: io.rows,
+                row0: band.row0,
+                rows: band.rows,
                 ..sys.params(0, 1.0)
             };
-            let (sweep_bg, _) = sweeps(gpu, base, io.d, io.r, &z);
+            let (sweep_bg, _) = sweeps(gpu, base, &band.d, &band.r, &z);
             let u = uniform(device, "fieldmap.mg.params", &base);
-            let part = range(level0, io.partials.0, io.partials.1);
+            let part = range(level0, offset, (band.groups.0 * band.groups.1) as u64 * 8);
             let residual_bg = bind(
                 gpu,
                 KernelId::MrfResidual,
                 &[
                     u.as_entire_binding(),
-                    io.d.as_entire_binding(),
-                    io.r.as_entire_binding(),
+                    band.d.as_entire_binding(),
+                    band.r.as_entire_binding(),
                     z.as_entire_binding(),
                     res.as_entire_binding(),
                     part.clone(),
                 ],
             );
-            let tp = transfer(sys, io.row0, io.rows, first);
+            let tp = transfer(sys, band.row0, band.rows, first);
             let (kc0, kc1) = tp.coarse_rows();
             let tu = mg_uniform(gpu, &tp);
             let restrict_bg = gpu
@@ -214,14 +206,14 @@ impl Hierarchy {
                 KernelId::MgDot,
                 &[
                     u.as_entire_binding(),
-                    io.r.as_entire_binding(),
+                    band.r.as_entire_binding(),
                     z.as_entire_binding(),
                     part,
                 ],
             );
             let direction_bg = gpu
                 .kernel(KernelId::MgDirection)
-                .bind(device, &[&u, io.state, &z, io.p]);
+                .bind(device, &[&u, state, &z, p]);
             mg_bands.push(MgBand {
                 z,
                 sweep_bg,

@@ -250,17 +250,23 @@ impl GrfConfig {
 /// cheapest one is taken.
 pub fn auto_tile(observed_fraction: f64, margin: u32, refine: u32) -> u32 {
     let f = observed_fraction.clamp(0.01, 1.0);
-    let region = |t: u32| ((t + 2 * margin) as f64).powi(2);
-    let cost = |t: u32| {
-        let m = (f * region(t)).min(MAX_TRAIN as f64);
+    cheapest_side(margin, |t, region| {
+        let m = (f * region).min(MAX_TRAIN as f64);
         let nq = ((t * refine) as f64).powi(2);
         m * m * (m + nq) / nq
-    };
-    let cheapest =
-        |ts: &mut dyn Iterator<Item = u32>| ts.min_by(|a, b| cost(*a).total_cmp(&cost(*b)));
+    })
+}
+
+/// The side of {2, 4, …, 64} with the least `cost(T, (T + 2·margin)²)` among those whose dilated
+/// region fits [`MAX_TRAIN`]. With a margin so wide that even the smallest region passes it, every
+/// local map is truncated anyway: then the cheapest side (large cores share the truncated training
+/// set).
+fn cheapest_side(margin: u32, cost: impl Fn(u32, f64) -> f64) -> u32 {
     const SIDES: [u32; 6] = [2, 4, 8, 16, 32, 64];
-    // With a margin so wide that even the smallest region passes MAX_TRAIN, every local map is
-    // truncated anyway: then the cheapest side (large cores share the truncated training set).
+    let region = |t: u32| ((t + 2 * margin) as f64).powi(2);
+    let cheapest = |ts: &mut dyn Iterator<Item = u32>| {
+        ts.min_by(|&a, &b| cost(a, region(a)).total_cmp(&cost(b, region(b))))
+    };
     cheapest(&mut SIDES.into_iter().filter(|&t| region(t) <= MAX_TRAIN as f64))
         .or_else(|| cheapest(&mut SIDES.into_iter()))
         .expect("non-empty")
@@ -287,29 +293,18 @@ pub fn auto_tile_cholesky(
     support: Option<f64>,
 ) -> u32 {
     let f = observed_fraction.clamp(0.01, 1.0);
-    let side = |t: u32| (t + 2 * margin) as f64;
-    let cost = |t: u32| {
-        let m = (f * side(t).powi(2)).min(MAX_TRAIN as f64);
+    cheapest_side(margin, |t, region| {
+        let m = (f * region).min(MAX_TRAIN as f64);
         let nq = ((t * refine) as f64).powi(2);
         let factor = match support {
             Some(s) => {
-                let len = (f * side(t) * (s + 1.0)).min(m);
+                let len = (f * region.sqrt() * (s + 1.0)).min(m);
                 m * len * len / 2.0
             }
             None => m * m * m / 3.0,
         };
         (factor + m * nq) / nq
-    };
-    let cheapest =
-        |ts: &mut dyn Iterator<Item = u32>| ts.min_by(|a, b| cost(*a).total_cmp(&cost(*b)));
-    const SIDES: [u32; 6] = [2, 4, 8, 16, 32, 64];
-    cheapest(
-        &mut SIDES
-            .into_iter()
-            .filter(|&t| side(t).powi(2) <= MAX_TRAIN as f64),
-    )
-    .or_else(|| cheapest(&mut SIDES.into_iter()))
-    .expect("non-empty")
+    })
 }
 
 /// The core side of the calibrated `grf`'s passes when the user gave none: [`auto_tile_cholesky`]

@@ -8,9 +8,10 @@
 //! It is strictly convex (log-concave likelihood, SPD prior), so damped Newton converges to the
 //! unique mode from anywhere. Each step solves the grid-shaped SPD system the summed model already
 //! solves, `H Δ = −∇E` with `H = diag(n σ(1−σ) + λ) + c·L_w` ([`crate::solver`]: multigrid-PCG on
-//! both backends, f64 on the CPU and f32 on the GPU — the solve is the only part that runs on the device; the per-cell
-//! assembly and the energy are a few flops a cell and stay on the host), then a backtracking line
-//! search on `E` (Armijo, halving): every accepted step lowers `E`, i.e. raises the log posterior.
+//! both backends, f64 on the CPU and f32 on the GPU — the solve is the only part that runs on the
+//! device; the per-cell assembly and the energy are a few flops a cell and stay on the host), then
+//! a backtracking line search on `E` (Armijo, halving): every accepted step lowers `E`, i.e.
+//! raises the log posterior.
 //! The inner solve is inexact (forcing term [`forcing`]): early steps need only a direction.
 //!
 //! At the mode `H` is the Laplace posterior precision: `variance = diag(H⁻¹)` (exact or windowed,
@@ -246,7 +247,6 @@ pub fn newton_mrf(
         solver_converged: true,
         ..NewtonReport::default()
     };
-    let solve = opts.solve;
     let mut g0 = None;
     for _ in 0..opts.max_steps {
         let sys = newton_system(counts, model, &x);
@@ -258,7 +258,7 @@ pub fn newton_mrf(
         }
         let step_opts = SolveOptions {
             tol: forcing(gnorm, g0v, opts.solve.tol),
-            ..solve
+            ..opts.solve
         };
         let (dx, srep) = solver::solve_on(backend, &sys, None, &step_opts, max_tile_cells)?;
         rep.solver_iterations.push(srep.iterations);
