@@ -1,8 +1,10 @@
 //! `kernels/hmm_em/<cells>x<steps>/<backend>`: one EM iteration of every cell's HMM over random
-//! observation sequences (`fieldmap::bench::random_sequences`: 35 % of cell-steps observed), CPU
-//! reference (f64 inside, rayon) vs GPU (f32 WGSL, one invocation per cell). Throughput is in
-//! observations; `fieldmap bench --hmm` prints cell-steps/s and bytes moved as well. The GPU numbers
-//! include uploading the codes and reading the cells back (one iteration per call).
+//! observation sequences (`fieldmap::bench::random_sequences`: 35 % of cell-steps observed): the
+//! production CPU kernel (`fieldmap::cpu::hmm_em`, f64, over observation lists built once outside
+//! the timing, as `map dynamic` builds them once per run), its reference (`kernels_ref::hmm_em`)
+//! and the GPU (f32 WGSL, one invocation per cell). Throughput is in observations; `fieldmap bench
+//! --hmm` prints cell-steps/s, bytes moved and the lists' build as well. The GPU numbers include
+//! uploading the codes and reading the cells back (one iteration per call).
 
 use std::time::Instant;
 
@@ -31,7 +33,12 @@ fn hmm_em(c: &mut Criterion) {
     crate::configure(&mut group);
     group.throughput(Throughput::Elements(observations));
     let id = format!("{cells}x{steps}");
+    let obs = fieldmap::cpu::hmm_em::Observations::new(&p, &codes);
     group.bench_function(BenchmarkId::new(&id, "cpu"), |b| {
+        let mut cs = init.clone();
+        b.iter(|| std::hint::black_box(fieldmap::cpu::hmm_em(&p, &obs, &mut cs)))
+    });
+    group.bench_function(BenchmarkId::new(&id, "ref"), |b| {
         let mut cs = init.clone();
         b.iter(|| std::hint::black_box(kernels_ref::hmm_em(&p, &codes, &mut cs)))
     });

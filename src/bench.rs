@@ -838,11 +838,16 @@ pub fn run_hmm(cells: u32, steps: u32, gpu_iters: u32) -> Result<()> {
             100.0 * bytes / s / bw
         );
     };
+    // The production path lists each cell's observed steps once per EM run (`map dynamic`
+    // iterates up to `--max-iter` times over them): timed apart, and amortised below.
+    let clock = Instant::now();
+    let obs = crate::cpu::hmm_em::Observations::new(&p, &codes);
+    let list_s = clock.elapsed().as_secs_f64();
     let mut cpu = init();
-    crate::cpu::hmm_em(&p, &codes, &mut cpu); // warm-up: pages, thread pool
+    crate::cpu::hmm_em(&p, &obs, &mut cpu); // warm-up: pages, thread pool
     let mut cpu = init();
     let cpu_s = median(3, || {
-        crate::cpu::hmm_em(&p, &codes, &mut cpu);
+        crate::cpu::hmm_em(&p, &obs, &mut cpu);
         Ok(())
     })?;
     row("cpu", cpu_s);
@@ -870,6 +875,14 @@ pub fn run_hmm(cells: u32, steps: u32, gpu_iters: u32) -> Result<()> {
         Ok(_) => unreachable!("BackendChoice::Gpu resolves to a GPU or fails"),
         Err(e) => println!("gpu: not measured ({e})"),
     }
+    println!(
+        "cpu: observation lists built in {list_s:.3} s ({:.0} MB, {:.1} B per observation): \
+         {:.3e} obs/s over one iteration with the build, {:.3e} over 10",
+        obs.bytes() as f64 / 1e6,
+        obs.bytes() as f64 / observations as f64,
+        observations as f64 / (cpu_s + list_s),
+        observations as f64 / (cpu_s + list_s / 10.0),
+    );
     println!(
         "bytes per iteration: {:.0} MB = 1 B per cell-step (the step's coded log-likelihood ratio) + 64 B per cell; {:.1} B per observation",
         bytes / 1e6,

@@ -200,8 +200,10 @@ pub fn run_em(
     {
         match backend {
             Backend::Cpu => {
+                // Each cell's observed steps, listed once for all the iterations.
+                let obs = crate::cpu::hmm_em::Observations::new(&p, &seqs.codes);
                 for _ in 0..cfg.max_iter {
-                    let active = crate::cpu::hmm_em(&p, &seqs.codes, &mut cells);
+                    let active = crate::cpu::hmm_em(&p, &obs, &mut cells);
                     progress.inc(1);
                     if active == 0 {
                         break;
