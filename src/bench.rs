@@ -619,8 +619,11 @@ pub fn run_grf(
     };
     let (chol_s, cm) = by_layout(Layout::Dense)?;
     row("dense", chol_s, chol_flops);
-    let (env_s, em) = by_layout(Layout::Auto)?;
+    let (env_s, em) = by_layout(Layout::Envelope)?;
     row("envel.", env_s, env_flops);
+    // The default: the large local maps by blocked band (grf_band.rs), the rest as above.
+    let (band_s, bm) = by_layout(Layout::Auto)?;
+    row("band", band_s, env_flops);
     let max_diff = |a: &[f32], b: &[f32]| {
         a.iter()
             .zip(b)
@@ -633,11 +636,18 @@ pub fn run_grf(
         max_diff(&mean, &cm)
     );
     println!(
-        "default (envelope where it pays, {env_share:.0} % of local maps) / dense: {:.2}× \
+        "envelope (where it pays, {env_share:.0} % of local maps) / dense: {:.2}× \
          (max |mean difference| {:.2e}; own count {env_flops:.3e} flops: Σ len² + 2Q·Σ len)",
         chol_s / env_s,
         max_diff(&cm, &em),
         env_share = 100.0 * env_tiles as f64 / lm.params.n_tiles.max(1) as f64
+    );
+    println!(
+        "default (blocked band for local maps of ≥ {} training points) / envelope: {:.2}× (max \
+         |mean difference| {:.2e}; the envelope's flop count, the band's padding not counted)",
+        crate::methods::static_map::grf_band::MIN_POINTS,
+        env_s / band_s,
+        max_diff(&em, &bm)
     );
     match Backend::resolve(crate::evidence::BackendChoice::Gpu) {
         Ok((Backend::Gpu(gpu), _)) if gpu.try_kernel(crate::gpu::KernelId::GrfUpdate).is_ok() => {

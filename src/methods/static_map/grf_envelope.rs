@@ -78,11 +78,37 @@ pub fn flops(first: &[usize], q: usize) -> (f64, f64) {
 /// points `near(t)` of each test point `t`: those within the kernel's support in y, a contiguous
 /// range of the row-major order, so the skipped terms are exact zeros); the variances are then
 /// returned as `c0` (the prior's), which the caller must not use.
+///
+/// Local maps of [`super::grf_band::MIN_POINTS`] training points or more run the blocked band
+/// factorisation of [`super::grf_band`] (same results to rounding), smaller ones
+/// [`posterior_envelope`].
 #[expect(
     clippy::too_many_arguments,
     reason = "the posterior's inputs, as closures"
 )]
 pub fn posterior(
+    first: &[usize],
+    a: impl Fn(usize, usize) -> f64,
+    resid: &[f64],
+    q: usize,
+    kts: impl Fn(usize, usize) -> f64,
+    c0: f64,
+    variance: bool,
+    near: impl Fn(usize) -> std::ops::Range<usize>,
+) -> Option<(Vec<f64>, Vec<f64>)> {
+    if first.len() >= super::grf_band::MIN_POINTS {
+        return super::grf_band::posterior(first, &a, resid, q, &kts, c0, variance, &near);
+    }
+    posterior_envelope(first, a, resid, q, kts, c0, variance, near)
+}
+
+/// [`posterior`] by the envelope factorisation itself (the small local maps; the oracle of
+/// [`super::grf_band`]).
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the posterior's inputs, as closures"
+)]
+pub fn posterior_envelope(
     first: &[usize],
     a: impl Fn(usize, usize) -> f64,
     resid: &[f64],

@@ -29,7 +29,9 @@ use kernels_ref::grf_update::{grf_covariance, grf_update_main};
 use kernels_ref::types::{GrfParams, GrfTile};
 use rayon::prelude::*;
 
-use super::grf_envelope::{envelope, flops as envelope_flops, posterior, y_support};
+use super::grf_envelope::{
+    envelope, flops as envelope_flops, posterior, posterior_envelope, y_support,
+};
 
 /// Which solver runs the local maps on the CPU (`--grf-solver`; the GPU always runs the recursion).
 #[derive(
@@ -55,6 +57,9 @@ pub enum Layout {
     Auto,
     /// Always the dense factorisation (the bench's and tests' comparison).
     Dense,
+    /// As `Auto`, but the envelope factorisation itself even for the large local maps that `Auto`
+    /// runs by blocked band (`grf_band`): the bench's comparison.
+    Envelope,
 }
 
 #[allow(
@@ -234,7 +239,7 @@ pub fn tile_cholesky(
     };
     let ob = &obs[t.point0 as usize..t.point0 as usize + m];
     let c0 = grf_covariance(p, [0.0, 0.0], [0.0, 0.0]);
-    if layout == Layout::Auto
+    if layout != Layout::Dense
         && let Some((order, first)) = envelope_choice(p, train, test.len(), cov_tt)
     {
         let a = |i: usize, j: usize| {
@@ -255,7 +260,13 @@ pub fn tile_cholesky(
             let y = test[t][1] as f64;
             ys.partition_point(|&v| v < y - support)..ys.partition_point(|&v| v <= y + support)
         };
-        return match posterior(&first, a, &resid, test.len(), kts, c0, variance, near) {
+        let q = test.len();
+        let solved = if layout == Layout::Envelope {
+            posterior_envelope(&first, a, &resid, q, kts, c0, variance, near)
+        } else {
+            posterior(&first, a, &resid, q, kts, c0, variance, near)
+        };
+        return match solved {
             Some((dm, var)) => (dm.into_iter().map(|d| mu0 + d).collect(), var),
             None => grf_update_main(p, t, points, obs),
         };

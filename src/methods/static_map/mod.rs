@@ -4,6 +4,7 @@
 pub mod beam_model;
 pub mod fit;
 pub mod grf;
+pub mod grf_band;
 pub mod grf_envelope;
 pub mod grf_laplace;
 pub mod grf_solve;
