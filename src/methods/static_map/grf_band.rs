@@ -178,7 +178,7 @@ fn solve(
         return Some(out);
     }
     // V = L⁻¹ K_T* by blocks of rows: V1 ← L11⁻¹ V1, V2 −= L21 V1.
-    let mut v = Mat::<f64>::from_fn(m, q, |i, t| kts(i, t));
+    let mut v = Mat::<f64>::from_fn(m, q, kts);
     let mut k0 = 0;
     while k0 < m {
         let k1 = (k0 + NB).min(m);
