@@ -11,7 +11,8 @@
 //! matrix kernels. The band's entries left of the envelope are zeros that stay zero in exact
 //! arithmetic (no fill outside the envelope), so the factor is the envelope's, to rounding; the
 //! band costs `M·b²/2` flops against the envelope's `Σ len²/2`, a few per cent more on these maps.
-//! `V = L⁻¹ K_T*` for the variance runs by blocks too (a triangular solve and a product per block).
+//! `[V | w] = L⁻¹ [K_T* | r]` for the variance runs by blocks too (a triangular solve and a product
+//! per block; the mean is `Vᵀw`), and so do the two solves of the mean-only path.
 //!
 //! Storage: a dense column-major `M × M` matrix per thread, kept between calls, of which only the
 //! band is written and factored: `8·M²` bytes (10 MB at `M` = 1156).
@@ -20,7 +21,9 @@ use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::linalg::cholesky::llt::factor::{cholesky_in_place, cholesky_in_place_scratch};
 use faer::linalg::matmul::matmul;
 use faer::linalg::matmul::triangular::{BlockStructure, matmul as tri_matmul};
-use faer::linalg::triangular_solve::solve_lower_triangular_in_place;
+use faer::linalg::triangular_solve::{
+    solve_lower_triangular_in_place, solve_upper_triangular_in_place,
+};
 use faer::reborrow::{IntoConst, Reborrow, ReborrowMut};
 use faer::{Accum, Mat, Par};
 
@@ -33,18 +36,45 @@ pub const NB: usize = 32;
 /// products are short enough that the blocks' call overhead does not pay.
 pub const MIN_POINTS: usize = 256;
 
-/// [`super::grf_envelope::posterior`] by the blocked band factorisation (module docs): same
-/// arguments, same results to rounding (tested to 1e-9 relative against it).
-#[expect(
-    clippy::too_many_arguments,
-    reason = "the posterior's inputs, as closures (grf_envelope::posterior's signature)"
-)]
+/// The entries the band posterior reads, a column at a time: a lattice table fills a column with
+/// one subtraction and one load per entry (`grf_solve::Lattice`), where a per-entry closure paid
+/// for its indirections on every one of the band's `M·(b + NB)` entries (a fifth of `grf`).
+pub trait Entries {
+    /// `A(i, j) = K(i, j) + [i = j]·σᵢ²` for the training points `i` in `rows` (`rows.start ≥ j`),
+    /// into `out` (`rows.len()` long). Exact zeros left of the envelope (`j < first[i]`), as the
+    /// compact kernels give by the envelope's construction (`grf_envelope::envelope`): the band's
+    /// rows below the envelope are read as zeros, not cleared (checked in debug builds).
+    fn a_col(&self, j: usize, rows: std::ops::Range<usize>, out: &mut [f64]);
+    /// `K(i, t)` between the training points `i` in `rows` and test point `t`, into `out`.
+    fn kts_col(&self, t: usize, rows: std::ops::Range<usize>, out: &mut [f64]);
+}
+
+/// [`Entries`] from the per-entry closures of [`super::grf_envelope::posterior`]: `a(i, j)` and
+/// `kts(i, t)`.
+pub struct Closures<A, K>(pub A, pub K);
+
+impl<A: Fn(usize, usize) -> f64, K: Fn(usize, usize) -> f64> Entries for Closures<A, K> {
+    fn a_col(&self, j: usize, rows: std::ops::Range<usize>, out: &mut [f64]) {
+        for (i, o) in rows.zip(out) {
+            *o = (self.0)(i, j);
+        }
+    }
+
+    fn kts_col(&self, t: usize, rows: std::ops::Range<usize>, out: &mut [f64]) {
+        for (i, o) in rows.zip(out) {
+            *o = (self.1)(i, t);
+        }
+    }
+}
+
+/// [`super::grf_envelope::posterior`] by the blocked band factorisation (module docs): the same
+/// posterior to rounding (tested to 1e-9 relative against it), the entries of `A` and `K_T*`
+/// read through [`Entries`].
 pub fn posterior(
     first: &[usize],
-    a: impl Fn(usize, usize) -> f64,
+    entries: &impl Entries,
     resid: &[f64],
     q: usize,
-    kts: impl Fn(usize, usize) -> f64,
     c0: f64,
     variance: bool,
     near: impl Fn(usize) -> std::ops::Range<usize>,
@@ -62,7 +92,7 @@ pub fn posterior(
             *l = Mat::zeros(m, m);
         }
         let l = l.as_mut().submatrix_mut(0, 0, m, m);
-        solve(l, first, a, resid, q, kts, c0, variance, near, b)
+        solve(l, first, entries, resid, q, c0, variance, near, b)
     })
 }
 
@@ -80,10 +110,9 @@ thread_local! {
 fn solve(
     mut l: faer::MatMut<'_, f64>,
     first: &[usize],
-    a: impl Fn(usize, usize) -> f64,
+    entries: &impl Entries,
     resid: &[f64],
     q: usize,
-    kts: impl Fn(usize, usize) -> f64,
     c0: f64,
     variance: bool,
     near: impl Fn(usize) -> std::ops::Range<usize>,
@@ -99,10 +128,14 @@ fn solve(
             .col_mut(j)
             .try_as_col_major_mut()
             .expect("contiguous");
-        let col = col.as_slice_mut();
-        for i in j..(j + b + NB).min(m) {
-            col[i] = if first[i] <= j { a(i, j) } else { 0.0 };
-        }
+        let rows = j..(j + b + NB).min(m);
+        let col = &mut col.as_slice_mut()[rows.clone()];
+        entries.a_col(j, rows.clone(), col);
+        debug_assert!(
+            rows.zip(col.iter())
+                .all(|(i, &c)| first[i] <= j || c == 0.0),
+            "column {j}: non-zero entries left of the envelope"
+        );
     }
     let mut buf = MemBuffer::new(cholesky_in_place_scratch::<f64>(
         NB,
@@ -149,66 +182,102 @@ fn solve(
         k0 = k1;
     }
     let l = l.into_const();
-    let col = |c: usize| l.col(c).try_as_col_major().expect("contiguous").as_slice();
-    // r ← L⁻¹ r, column by column of the band.
-    let mut r = resid.to_vec();
-    for c in 0..m {
-        let col = col(c);
-        r[c] /= col[c];
-        let rc = r[c];
-        for i in c + 1..(c + b + 1).min(m) {
-            r[i] -= col[i] * rc;
-        }
-    }
     let mut out = (vec![0.0; q], vec![c0; q]);
     if !variance {
-        // α = L⁻ᵀ r, then the mean over the training points near each test point (as the
+        // α = L⁻ᵀ L⁻¹ r, then the mean over the training points near each test point (as the
         // envelope path: the skipped terms are exact zeros).
-        for c in (0..m).rev() {
-            let col = col(c);
-            let mut s = r[c];
-            for i in c + 1..(c + b + 1).min(m) {
-                s -= col[i] * r[i];
-            }
-            r[c] = s / col[c];
-        }
+        let mut r = Mat::<f64>::from_fn(m, 1, |i, _| resid[i]);
+        forward_blocks(l, b, r.as_mut());
+        backward_blocks(l, b, r.as_mut());
+        let r = r.col(0).try_as_col_major().expect("contiguous").as_slice();
+        let mut k = vec![0.0; m];
         for (t, mt) in out.0.iter_mut().enumerate() {
-            *mt = near(t).map(|i| kts(i, t) * r[i]).sum();
+            let rows = near(t);
+            let k = &mut k[..rows.len()];
+            entries.kts_col(t, rows.clone(), k);
+            // Eight partial sums: a serial sum ran at one add per four cycles (its latency).
+            *mt = super::grf_envelope::dot::<false>(k, &r[rows]);
         }
         return Some(out);
     }
-    // V = L⁻¹ K_T* by blocks of rows: V1 ← L11⁻¹ V1, V2 −= L21 V1.
-    let mut v = Mat::<f64>::from_fn(m, q, kts);
+    // [V | w] = L⁻¹ [K_T* | r] in one blocked solve: the mean is Vᵀ w, the variance c0 − ‖V_:t‖².
+    let mut v = Mat::<f64>::zeros(m, q + 1);
+    for t in 0..=q {
+        let col = v.col_mut(t).try_as_col_major_mut().expect("contiguous");
+        let col = col.as_slice_mut();
+        if t < q {
+            entries.kts_col(t, 0..m, col);
+        } else {
+            col.copy_from_slice(resid);
+        }
+    }
+    forward_blocks(l, b, v.as_mut());
+    let (vq, w) = v.as_ref().split_at_col(q);
+    let mut mean = Mat::<f64>::zeros(q, 1);
+    matmul(
+        mean.as_mut(),
+        Accum::Replace,
+        vq.transpose(),
+        w,
+        1.0,
+        Par::Seq,
+    );
+    for t in 0..q {
+        out.0[t] = mean[(t, 0)];
+        out.1[t] = c0 - vq.col(t).squared_norm_l2();
+    }
+    Some(out)
+}
+
+/// `X ← L⁻¹ X` for the band factor `l` (half-width `b`) by blocks of [`NB`] rows:
+/// `X1 ← L11⁻¹ X1`, then `X2 −= L21 X1` over the rows the block's panel reaches.
+fn forward_blocks(l: faer::MatRef<'_, f64>, b: usize, mut x: faer::MatMut<'_, f64>) {
+    let m = l.nrows();
     let mut k0 = 0;
     while k0 < m {
         let k1 = (k0 + NB).min(m);
         let e = (k1 + b).min(m);
-        let diag = l.rb().submatrix(k0, k0, k1 - k0, k1 - k0);
-        let panel = l.rb().submatrix(k1, k0, e - k1, k1 - k0);
-        let (_, below) = v.as_mut().split_at_row_mut(k0);
-        let (mut v1, rest) = below.split_at_row_mut(k1 - k0);
-        solve_lower_triangular_in_place(diag, v1.rb_mut(), Par::Seq);
+        let diag = l.submatrix(k0, k0, k1 - k0, k1 - k0);
+        let panel = l.submatrix(k1, k0, e - k1, k1 - k0);
+        let (_, below) = x.rb_mut().split_at_row_mut(k0);
+        let (mut x1, rest) = below.split_at_row_mut(k1 - k0);
+        solve_lower_triangular_in_place(diag, x1.rb_mut(), Par::Seq);
         matmul(
             rest.subrows_mut(0, e - k1),
             Accum::Add,
             panel,
-            v1.rb(),
+            x1.rb(),
             -1.0,
             Par::Seq,
         );
         k0 = k1;
     }
-    for t in 0..q {
-        let col = v.col(t);
-        let (mut mean, mut ss) = (0.0, 0.0);
-        for i in 0..m {
-            mean += col[i] * r[i];
-            ss += col[i] * col[i];
-        }
-        out.0[t] = mean;
-        out.1[t] = c0 - ss;
+}
+
+/// `X ← L⁻ᵀ X` for the band factor `l` (half-width `b`) by blocks of [`NB`] rows from the last:
+/// `X1 −= L21ᵀ X2` over the rows below the block that its panel couples, then `X1 ← L11⁻ᵀ X1`.
+fn backward_blocks(l: faer::MatRef<'_, f64>, b: usize, mut x: faer::MatMut<'_, f64>) {
+    let m = l.nrows();
+    let mut k1 = m;
+    while k1 > 0 {
+        // Any partition works: a block's panel reaches b rows below it, within the stored band.
+        let k0 = k1.saturating_sub(NB);
+        let e = (k1 + b).min(m);
+        let diag = l.submatrix(k0, k0, k1 - k0, k1 - k0);
+        let panel = l.submatrix(k1, k0, e - k1, k1 - k0);
+        let (_, below) = x.rb_mut().split_at_row_mut(k0);
+        let (mut x1, rest) = below.split_at_row_mut(k1 - k0);
+        matmul(
+            x1.rb_mut(),
+            Accum::Add,
+            panel.transpose(),
+            rest.rb().subrows(0, e - k1),
+            -1.0,
+            Par::Seq,
+        );
+        solve_upper_triangular_in_place(diag.transpose(), x1.rb_mut(), Par::Seq);
+        k1 = k0;
     }
-    Some(out)
 }
 
 #[cfg(test)]
@@ -263,8 +332,8 @@ mod tests {
                     &first, cov, &resid, 17, kts, 1.5, variance, near,
                 )
                 .expect("SPD");
-                let got =
-                    posterior(&first, cov, &resid, 17, kts, 1.5, variance, near).expect("SPD");
+                let got = posterior(&first, &Closures(cov, kts), &resid, 17, 1.5, variance, near)
+                    .expect("SPD");
                 for t in 0..17 {
                     let close = |x: f64, y: f64| (x - y).abs() <= 1e-9 * (1.0 + y.abs());
                     assert!(
@@ -284,7 +353,15 @@ mod tests {
     fn an_indefinite_system_is_refused() {
         let first = vec![0, 0, 0];
         let a = |i: usize, j: usize| if i == j { 1.0 } else { 2.0 };
-        let got = posterior(&first, a, &[1.0; 3], 1, |_, _| 1.0, 1.0, true, |_| 0..3);
+        let got = posterior(
+            &first,
+            &Closures(a, |_, _| 1.0),
+            &[1.0; 3],
+            1,
+            1.0,
+            true,
+            |_| 0..3,
+        );
         assert!(got.is_none());
     }
 }

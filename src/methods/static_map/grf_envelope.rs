@@ -97,7 +97,8 @@ pub fn posterior(
     near: impl Fn(usize) -> std::ops::Range<usize>,
 ) -> Option<(Vec<f64>, Vec<f64>)> {
     if first.len() >= super::grf_band::MIN_POINTS {
-        return super::grf_band::posterior(first, &a, resid, q, &kts, c0, variance, &near);
+        let entries = super::grf_band::Closures(&a, &kts);
+        return super::grf_band::posterior(first, &entries, resid, q, c0, variance, &near);
     }
     posterior_envelope(first, a, resid, q, kts, c0, variance, near)
 }
@@ -353,7 +354,7 @@ fn dot2<const FMA: bool>(a: &[f64], b: &[f64], y: &[f64]) -> (f64, f64) {
 
 /// `Σ a_k b_k` with eight independent partial sums (so it vectorises).
 #[inline(always)]
-fn dot<const FMA: bool>(a: &[f64], b: &[f64]) -> f64 {
+pub(super) fn dot<const FMA: bool>(a: &[f64], b: &[f64]) -> f64 {
     let n = a.len().min(b.len());
     let (a, b) = (&a[..n], &b[..n]);
     let mut acc = [0.0f64; 8];

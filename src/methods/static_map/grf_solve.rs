@@ -29,9 +29,8 @@ use kernels_ref::grf_update::{grf_covariance, grf_update_main};
 use kernels_ref::types::{GrfParams, GrfTile};
 use rayon::prelude::*;
 
-use super::grf_envelope::{
-    envelope, flops as envelope_flops, posterior, posterior_envelope, y_support,
-};
+use super::grf_band;
+use super::grf_envelope::{envelope, flops as envelope_flops, posterior_envelope, y_support};
 
 /// Which solver runs the local maps on the CPU (`--grf-solver`; the GPU always runs the recursion).
 #[derive(
@@ -154,24 +153,31 @@ impl CovTable {
         }
     }
 
-    /// Lattice coordinates of `pts` (`None` if any is off the lattice).
-    fn coords(&self, pts: &[[f32; 2]]) -> Option<Vec<(i32, i32)>> {
+    /// Lattice positions of `pts` as linear table offsets `iy·side + ix` (`None` if any point is
+    /// off the lattice): the covariance of two points is then one subtraction and one load
+    /// ([`Lattice`]), which the local maps' band fill does `M·b` times.
+    fn linear(&self, pts: &[[f32; 2]]) -> Option<Vec<isize>> {
+        let side = self.side as isize;
         pts.iter()
             .map(|q| {
                 let (fx, fy) = (q[0] as f64 / self.step, q[1] as f64 / self.step);
                 let (ix, iy) = (fx.round(), fy.round());
-                ((fx - ix).abs() < 1e-3 && (fy - iy).abs() < 1e-3).then_some((ix as i32, iy as i32))
+                ((fx - ix).abs() < 1e-3 && (fy - iy).abs() < 1e-3)
+                    .then_some(iy as isize * side + ix as isize)
             })
             .collect()
     }
 
-    /// `C` between two lattice points (offsets within the table: `half` covers the extent).
-    fn at(&self, a: (i32, i32), b: (i32, i32)) -> f64 {
-        let (dx, dy) = (
-            (b.0 - a.0) as i64 + self.half,
-            (b.1 - a.1) as i64 + self.half,
-        );
-        self.values[dy as usize * self.side + dx as usize]
+    /// The covariances of one local map's points from the table (`None` if any point is off the
+    /// lattice).
+    fn lattice(&self, train: &[[f32; 2]], test: &[[f32; 2]]) -> Option<Lattice<'_>> {
+        Some(Lattice {
+            values: &self.values,
+            // Offset 0 (the table's middle entry): `C(a, b)` is the entry at `b − a` from it.
+            centre: self.half as isize * (self.side as isize + 1),
+            train: self.linear(train)?,
+            test: self.linear(test)?,
+        })
     }
 }
 
@@ -205,6 +211,174 @@ pub fn envelope_choice(
 /// run at roughly half faer's dense rate (`fieldmap bench --grf`, benches/PERFORMANCE.md).
 pub const ENVELOPE_SHARE: f64 = 0.5;
 
+/// Covariances between one local map's points (training points `i`, `j`, test points `t`).
+trait LocalCov: Sized {
+    fn tt(&self, i: usize, j: usize) -> f64;
+    fn ts(&self, i: usize, t: usize) -> f64;
+    /// The same covariances with the training points taken in `order`.
+    fn sorted(&self, order: &[usize]) -> Self;
+    /// `tt(i, j)` for `i` in `rows`, into `out`.
+    fn tt_col(&self, j: usize, rows: std::ops::Range<usize>, out: &mut [f64]) {
+        for (i, o) in rows.zip(out) {
+            *o = self.tt(i, j);
+        }
+    }
+    /// `ts(i, t)` for `i` in `rows`, into `out`.
+    fn ts_col(&self, t: usize, rows: std::ops::Range<usize>, out: &mut [f64]) {
+        for (i, o) in rows.zip(out) {
+            *o = self.ts(i, t);
+        }
+    }
+}
+
+/// [`LocalCov`] from the lattice table: the points as [`CovTable::linear`] offsets, so a
+/// covariance is one subtraction and one load.
+struct Lattice<'a> {
+    values: &'a [f64],
+    centre: isize,
+    train: Vec<isize>,
+    test: Vec<isize>,
+}
+
+impl LocalCov for Lattice<'_> {
+    fn tt(&self, i: usize, j: usize) -> f64 {
+        self.values[(self.train[j] - self.train[i] + self.centre) as usize]
+    }
+
+    fn ts(&self, i: usize, t: usize) -> f64 {
+        self.values[(self.test[t] - self.train[i] + self.centre) as usize]
+    }
+
+    // The columns with the table, the column's offset and the rows' offsets held in locals: through
+    // `tt` per entry the compiler reloaded them on every entry (it cannot tell the stores into
+    // `out` from them), a third of the fill's time.
+    fn tt_col(&self, j: usize, rows: std::ops::Range<usize>, out: &mut [f64]) {
+        lattice_col(
+            self.values,
+            self.train[j] + self.centre,
+            &self.train[rows],
+            out,
+        );
+    }
+
+    fn ts_col(&self, t: usize, rows: std::ops::Range<usize>, out: &mut [f64]) {
+        lattice_col(
+            self.values,
+            self.test[t] + self.centre,
+            &self.train[rows],
+            out,
+        );
+    }
+
+    fn sorted(&self, order: &[usize]) -> Self {
+        Lattice {
+            train: order.iter().map(|&i| self.train[i]).collect(),
+            test: self.test.clone(),
+            ..*self
+        }
+    }
+}
+
+/// `out[k] = values[base − rows[k]]`: one lattice column.
+fn lattice_col(values: &[f64], base: isize, rows: &[isize], out: &mut [f64]) {
+    for (o, &r) in out.iter_mut().zip(rows) {
+        *o = values[(base - r) as usize];
+    }
+}
+
+/// [`LocalCov`] by the kernel itself (points off the lattice, or no table).
+struct Points<'a> {
+    p: &'a GrfParams,
+    train: Vec<[f32; 2]>,
+    test: &'a [[f32; 2]],
+}
+
+impl LocalCov for Points<'_> {
+    fn tt(&self, i: usize, j: usize) -> f64 {
+        grf_covariance(self.p, self.train[i], self.train[j])
+    }
+
+    fn ts(&self, i: usize, t: usize) -> f64 {
+        grf_covariance(self.p, self.train[i], self.test[t])
+    }
+
+    fn sorted(&self, order: &[usize]) -> Self {
+        Points {
+            train: order.iter().map(|&i| self.train[i]).collect(),
+            ..*self
+        }
+    }
+}
+
+/// The band system's columns from a [`LocalCov`] in the envelope's order and the noise.
+struct BandEntries<'a, C> {
+    cov: &'a C,
+    noise: &'a [f64],
+}
+
+impl<C: LocalCov> grf_band::Entries for BandEntries<'_, C> {
+    fn a_col(&self, j: usize, rows: std::ops::Range<usize>, out: &mut [f64]) {
+        let start = rows.start;
+        self.cov.tt_col(j, rows.clone(), out);
+        if rows.contains(&j) {
+            out[j - start] += self.noise[j];
+        }
+    }
+
+    fn kts_col(&self, t: usize, rows: std::ops::Range<usize>, out: &mut [f64]) {
+        self.cov.ts_col(t, rows, out);
+    }
+}
+
+/// The envelope path of [`tile_cholesky`]: `None` where [`envelope_choice`] declines it, else the
+/// posterior `(mean − μ₀, variance)`, itself `None` where `A` does not factor. The large local
+/// maps by the blocked band ([`grf_band`]) unless `layout` asks for the envelope itself.
+#[expect(
+    clippy::too_many_arguments,
+    reason = "tile_cholesky's inputs, split by point set"
+)]
+fn envelope_solve(
+    p: &GrfParams,
+    train: &[[f32; 2]],
+    test: &[[f32; 2]],
+    ob: &[[f32; 2]],
+    cov: &impl LocalCov,
+    layout: Layout,
+    c0: f64,
+    variance: bool,
+) -> Option<Option<(Vec<f64>, Vec<f64>)>> {
+    let (order, first) = envelope_choice(p, train, test.len(), |i, j| cov.tt(i, j))?;
+    let sorted = cov.sorted(&order);
+    let noise: Vec<f64> = order.iter().map(|&i| ob[i][1] as f64).collect();
+    let mu0 = p.mu0 as f64;
+    let resid: Vec<f64> = order.iter().map(|&i| ob[i][0] as f64 - mu0).collect();
+    // Training points that can covary with test point t: within the support in y (the
+    // envelope's own margin of 0.01 cells for f32 positions), a range of the sorted order.
+    let support = y_support(p).expect("the envelope path has a compact kernel") + 0.01;
+    let ys: Vec<f64> = order.iter().map(|&i| train[i][1] as f64).collect();
+    let near = |t: usize| {
+        let y = test[t][1] as f64;
+        ys.partition_point(|&v| v < y - support)..ys.partition_point(|&v| v <= y + support)
+    };
+    let q = test.len();
+    Some(
+        if layout == Layout::Envelope || first.len() < grf_band::MIN_POINTS {
+            let a = |i: usize, j: usize| {
+                let c = sorted.tt(i, j);
+                if i == j { c + noise[i] } else { c }
+            };
+            let kts = |i: usize, t: usize| sorted.ts(i, t);
+            posterior_envelope(&first, a, &resid, q, kts, c0, variance, near)
+        } else {
+            let entries = BandEntries {
+                cov: &sorted,
+                noise: &noise,
+            };
+            grf_band::posterior(&first, &entries, &resid, q, c0, variance, near)
+        },
+    )
+}
+
 /// One local map by Cholesky (module docs) — by the envelope factorisation
 /// ([`super::grf_envelope`]) where the kernel is compact and that saves enough flops, else dense;
 /// the recursion where `K + Σ` does not factor.
@@ -228,49 +402,35 @@ pub fn tile_cholesky(
         );
     }
     // Offsets between cell centres and sub-cell centres lie on the lattice 1/(2ρ) of the table.
-    let lattice = table.and_then(|t| Some((t, t.coords(train)?, t.coords(test)?)));
+    let lattice = table.and_then(|t| t.lattice(train, test));
+    let ob = &obs[t.point0 as usize..t.point0 as usize + m];
+    let c0 = grf_covariance(p, [0.0, 0.0], [0.0, 0.0]);
+    if layout != Layout::Dense {
+        let solved = match &lattice {
+            Some(l) => envelope_solve(p, train, test, ob, l, layout, c0, variance),
+            None => {
+                let cov = Points {
+                    p,
+                    train: train.to_vec(),
+                    test,
+                };
+                envelope_solve(p, train, test, ob, &cov, layout, c0, variance)
+            }
+        };
+        match solved {
+            Some(Some((dm, var))) => return (dm.into_iter().map(|d| mu0 + d).collect(), var),
+            Some(None) => return grf_update_main(p, t, points, obs),
+            None => {}
+        }
+    }
     let cov_tt = |i: usize, j: usize| match &lattice {
-        Some((t, c, _)) => t.at(c[i], c[j]),
+        Some(l) => l.tt(i, j),
         None => grf_covariance(p, train[i], train[j]),
     };
     let cov_ts = |i: usize, j: usize| match &lattice {
-        Some((t, c, q)) => t.at(c[i], q[j]),
+        Some(l) => l.ts(i, j),
         None => grf_covariance(p, train[i], test[j]),
     };
-    let ob = &obs[t.point0 as usize..t.point0 as usize + m];
-    let c0 = grf_covariance(p, [0.0, 0.0], [0.0, 0.0]);
-    if layout != Layout::Dense
-        && let Some((order, first)) = envelope_choice(p, train, test.len(), cov_tt)
-    {
-        let a = |i: usize, j: usize| {
-            let c = cov_tt(order[i], order[j]);
-            if i == j {
-                c + ob[order[i]][1] as f64
-            } else {
-                c
-            }
-        };
-        let resid: Vec<f64> = order.iter().map(|&i| ob[i][0] as f64 - mu0).collect();
-        let kts = |i: usize, j: usize| cov_ts(order[i], j);
-        // Training points that can covary with test point t: within the support in y (the
-        // envelope's own margin of 0.01 cells for f32 positions), a range of the sorted order.
-        let support = y_support(p).expect("the envelope path has a compact kernel") + 0.01;
-        let ys: Vec<f64> = order.iter().map(|&i| train[i][1] as f64).collect();
-        let near = |t: usize| {
-            let y = test[t][1] as f64;
-            ys.partition_point(|&v| v < y - support)..ys.partition_point(|&v| v <= y + support)
-        };
-        let q = test.len();
-        let solved = if layout == Layout::Envelope {
-            posterior_envelope(&first, a, &resid, q, kts, c0, variance, near)
-        } else {
-            posterior(&first, a, &resid, q, kts, c0, variance, near)
-        };
-        return match solved {
-            Some((dm, var)) => (dm.into_iter().map(|d| mu0 + d).collect(), var),
-            None => grf_update_main(p, t, points, obs),
-        };
-    }
     let mut a = Mat::<f64>::zeros(m, m);
     for j in 0..m {
         for i in j..m {
