@@ -32,6 +32,7 @@ use crate::output;
 use crate::output::exr::{EXR_BLOCK_LINES, ExrBandWriter};
 use crate::output::ros::RosMapWriter;
 use crate::solver;
+use kernels_ref::types::Beam;
 
 /// Grids above this many cells (64 Mi = 8192²) are banded when `--band-rows` is not given.
 pub const BANDED_ABOVE_CELLS: usize = 64 << 20;
@@ -84,7 +85,7 @@ pub fn filter_halo(cfg: &MrfConfig, resolution: f64) -> Result<u32> {
 }
 
 /// What a banded run did (`report.json`, key `banded`).
-#[derive(Debug, Clone, Default, serde::Serialize)]
+#[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
 pub struct BandedReport {
     /// Rows per band (the last, southernmost band may be shorter).
     pub band_rows: u32,
@@ -186,89 +187,39 @@ fn interior(counts: &Counts, geometry: &GridGeometry, band: RowBand, window: Row
     }
 }
 
-/// Run `cfg` band by band on `backend` and write `map.exr`, `map.pgm` + `map.yaml`,
-/// `probability.png` (a preview of at most [`PREVIEW_MAX_SIDE`] pixels a side) and `report.json`
-/// into `dir`, after the survey ([`crate::mapping::survey_for`]). `band_rows` is rounded up to a
-/// multiple of the EXR block height.
-pub fn run_banded(
-    cfg: &StaticConfig,
-    backend: Backend,
-    band_rows: u32,
-    dir: &Path,
-    progress: &indicatif::ProgressBar,
-    survey: Survey,
-    survey_s: f64,
-) -> Result<BandedReport> {
+/// Halo rows `cfg`'s method needs around each band ([`filter_halo`]), or why it cannot band.
+pub fn halo_rows(cfg: &StaticConfig) -> Result<u32> {
     cfg.ogm.validate()?;
-    let halo = match cfg.method {
-        StaticMethod::Ogm => 0,
+    match cfg.method {
+        StaticMethod::Ogm => Ok(0),
         StaticMethod::MrfFilter => {
             cfg.mrf.validate()?;
-            filter_halo(&cfg.mrf, cfg.resolution)?
+            filter_halo(&cfg.mrf, cfg.resolution)
         }
-        StaticMethod::MrfPredict => {
-            return Err(Error::Param(
-                "mrf-predict couples every cell of the grid through its unobserved regions, so it \
-                 cannot run in bands (--band-rows, or grids over 64 Mi cells); use a coarser \
-                 --resolution or smaller --bounds"
-                    .into(),
-            ));
-        }
-        StaticMethod::Grf => {
-            return Err(Error::Param(
-                "grf does not run in bands yet (--band-rows, or grids over 64 Mi cells); it \
-                 already works in local maps: use --query-resolution for a fine map from a \
-                 coarser evidence grid"
-                    .into(),
-            ));
-        }
-    };
-    let mut rep = BandedReport {
-        halo_rows: halo,
-        solver_converged: true,
-        ..BandedReport::default()
-    };
-    // Banded runs integrate at the mean poses: the sigma-point weighting of `run_static` is not
-    // carried through the bands (README, "The robot side").
-    let sensor = evidence::SensorConfig {
-        pose_uncertainty: false,
-        ..cfg.sensor.clone()
-    };
-    let source = evidence::LogSource {
-        path: &cfg.input,
-        read: &cfg.read,
-        sensor: &sensor,
-    };
-    let geometry = geometry_for(cfg, &survey)?;
-    rep.timings_s[0] = survey_s;
+        StaticMethod::MrfPredict => Err(Error::Param(
+            "mrf-predict couples every cell of the grid through its unobserved regions, so it \
+             cannot run in bands (--band-rows, or grids over 64 Mi cells); use a coarser \
+             --resolution or smaller --bounds"
+                .into(),
+        )),
+        StaticMethod::Grf => Err(Error::Param(
+            "grf does not run in bands yet (--band-rows, or grids over 64 Mi cells); it \
+             already works in local maps: use --query-resolution for a fine map from a \
+             coarser evidence grid"
+                .into(),
+        )),
+    }
+}
+
+/// The bands of `geometry` for `band_rows` (rounded up to a multiple of the EXR block height),
+/// north to south, so every writer receives rows in image order: the first band's north edge is
+/// the image's top, and band edges fall on EXR block boundaries. Returns the rounded rows too.
+pub fn bands_of(geometry: &GridGeometry, band_rows: u32) -> (u32, Vec<RowBand>) {
     let rows = band_rows
         .max(1)
         .div_ceil(EXR_BLOCK_LINES)
         .saturating_mul(EXR_BLOCK_LINES)
         .min(geometry.height.div_ceil(EXR_BLOCK_LINES) * EXR_BLOCK_LINES);
-    rep.band_rows = rows;
-
-    // The beams, prepared once against the whole grid (52 B each).
-    let t = Instant::now();
-    progress.set_length(survey.scans);
-    progress.set_message("preparing beams");
-    let mut beams = Vec::new();
-    let acc_rep = evidence::stream_beams(
-        &source,
-        &survey.no_return,
-        &geometry,
-        cfg.holdout_every,
-        progress,
-        |b| {
-            beams.extend_from_slice(b);
-            Ok(())
-        },
-    )?;
-    rep.beams = beams.len() as u64;
-    rep.timings_s[1] = t.elapsed().as_secs_f64();
-
-    // Bands from the north edge down, so every writer receives rows in image order. The first
-    // band's north edge is the image's top: band edges fall on EXR block boundaries.
     let mut bands = Vec::new();
     let mut top = geometry.height;
     while top > 0 {
@@ -279,45 +230,126 @@ pub fn run_banded(
         });
         top -= n;
     }
-    rep.bands = bands.len();
-    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    let mut exr: Option<ExrBandWriter> = None;
-    let (ros_occupied, ros_free) = cfg.ros_thresholds();
-    let mut ros = RosMapWriter::create(dir, "map", &geometry, ros_occupied, ros_free)?;
-    let mut preview = Preview::new(&geometry);
-    progress.set_position(0);
-    progress.set_length(bands.len() as u64);
-    progress.set_message("bands");
-    let mut band_mu0: Option<f64> = None;
-    for band in &bands {
-        let lo = band.row0.saturating_sub(halo);
-        let hi = (band.row0 + band.rows + halo).min(geometry.height);
-        let window = RowBand {
+    (rows, bands)
+}
+
+/// What every band of a banded run shares: the configuration, the grid, the halo and the beams,
+/// prepared once against the whole grid (52 B each), so a window's counts are exactly the whole
+/// grid's counts there. A tile job (`crate::jobs`) builds the same context for its one band.
+pub struct BandContext<'a> {
+    pub cfg: &'a StaticConfig,
+    pub backend: Backend,
+    pub geometry: GridGeometry,
+    pub halo: u32,
+    pub beams: Vec<Beam>,
+    pub accumulate: evidence::AccumulateReport,
+    /// μ₀ of the calibrated filter, one value for every band so that bands meet without a seam:
+    /// as given, or the moment rule of the first band's window ([`BandContext::first_mu0`]).
+    pub mu0: Option<f64>,
+}
+
+impl<'a> BandContext<'a> {
+    /// Prepare the beams of `cfg`'s log against `geometry` (after the survey).
+    pub fn new(
+        cfg: &'a StaticConfig,
+        backend: Backend,
+        geometry: GridGeometry,
+        survey: &Survey,
+        progress: &indicatif::ProgressBar,
+    ) -> Result<Self> {
+        let halo = halo_rows(cfg)?;
+        // Banded runs integrate at the mean poses: the sigma-point weighting of `run_static` is
+        // not carried through the bands (README, "The robot side").
+        let sensor = evidence::SensorConfig {
+            pose_uncertainty: false,
+            ..cfg.sensor.clone()
+        };
+        let source = evidence::LogSource {
+            path: &cfg.input,
+            read: &cfg.read,
+            sensor: &sensor,
+        };
+        progress.set_length(survey.scans);
+        progress.set_message("preparing beams");
+        let mut beams = Vec::new();
+        let accumulate = evidence::stream_beams(
+            &source,
+            &survey.no_return,
+            &geometry,
+            cfg.holdout_every,
+            progress,
+            |b| {
+                beams.extend_from_slice(b);
+                Ok(())
+            },
+        )?;
+        Ok(BandContext {
+            cfg,
+            backend,
+            geometry,
+            halo,
+            beams,
+            accumulate,
+            mu0: None,
+        })
+    }
+
+    /// The window of `band`: its rows and the halo above and below, within the grid.
+    pub fn window(&self, band: RowBand) -> RowBand {
+        let lo = band.row0.saturating_sub(self.halo);
+        let hi = (band.row0 + band.rows + self.halo).min(self.geometry.height);
+        RowBand {
             row0: lo,
             rows: hi - lo,
-        };
+        }
+    }
+
+    /// The counts of `band`'s window.
+    fn window_counts(&self, window: RowBand) -> Result<Counts> {
+        let mut acc =
+            Accumulator::window(self.backend, self.geometry, window, self.cfg.max_tile_cells)?;
+        acc.add(&self.beams)?;
+        acc.finish()
+    }
+
+    /// μ₀ as a whole run would use it (module docs of [`BandContext`]): given, the moment rule of
+    /// the first band's window for the calibrated filter, `None` where the method has none.
+    pub fn first_mu0(&self, first: RowBand) -> Result<Option<f64>> {
+        if self.cfg.method != StaticMethod::MrfFilter
+            || self.cfg.mrf.evidence != EvidenceModel::Bernoulli
+        {
+            return Ok(None);
+        }
+        if self.cfg.mrf.fixed.mu0 {
+            return Ok(Some(self.cfg.mrf.mu0));
+        }
+        let counts = self.window_counts(self.window(first))?;
+        Ok(Some(
+            prior_moments(&BeamCounts::from_counts(&counts), 0.0).0,
+        ))
+    }
+
+    /// `band`'s layers (its own rows): the evidence of its window, the method on it. Adds the
+    /// band's solver figures and evidence/method seconds to `rep`.
+    pub fn band_layers(&self, band: RowBand, rep: &mut BandedReport) -> Result<LayerSet> {
+        let cfg = self.cfg;
+        let window = self.window(band);
         let t = Instant::now();
-        let mut acc = Accumulator::window(backend, geometry, window, cfg.max_tile_cells)?;
-        acc.add(&beams)?;
-        let counts = acc.finish()?;
+        let counts = self.window_counts(window)?;
         rep.timings_s[2] += t.elapsed().as_secs_f64();
 
         let t = Instant::now();
-        let own = interior(&counts, &geometry, *band, window);
+        let own = interior(&counts, &self.geometry, band, window);
+        let w = self.geometry.width as usize;
+        let k0 = (band.row0 - window.row0) as usize * w;
         let layers: LayerSet = match cfg.method {
             StaticMethod::Ogm => ogm::ogm(&own, &cfg.ogm)?,
             _ if cfg.mrf.evidence == EvidenceModel::Bernoulli => {
                 // The calibrated filter on the window (Newton, Laplace variance, predictive
                 // probability), its own rows kept; hyperparameters as given (no fit in bands).
-                // μ₀ when not given: the moment rule (as whole runs), of the first band's window
-                // — one value for every band, so bands meet without a seam.
-                let mu0 = *band_mu0.get_or_insert_with(|| {
-                    if cfg.mrf.fixed.mu0 {
-                        cfg.mrf.mu0
-                    } else {
-                        prior_moments(&BeamCounts::from_counts(&counts), 0.0).0
-                    }
-                });
+                let mu0 = self
+                    .mu0
+                    .ok_or_else(|| Error::Param("banded filter without its μ₀".into()))?;
                 let fixed = MrfConfig {
                     fit: FitMode::Off,
                     mu0,
@@ -327,7 +359,7 @@ pub fn run_banded(
                     &counts,
                     &fixed,
                     cfg.ogm.break_even(),
-                    backend,
+                    self.backend,
                     cfg.max_tile_cells,
                 )?;
                 rep.solver_iterations_max = rep.solver_iterations_max.max(
@@ -340,8 +372,6 @@ pub fn run_banded(
                 );
                 rep.solver_passes_total += crep.newton.stencil_passes;
                 rep.solver_converged &= crep.newton.converged;
-                let w = geometry.width as usize;
-                let k0 = (band.row0 - window.row0) as usize * w;
                 let take = |name: &str| -> Vec<f64> {
                     l.get(name).map_or_else(Vec::new, |v| {
                         v[k0..k0 + own.hits.len()]
@@ -359,63 +389,107 @@ pub fn run_banded(
             _ => {
                 let sys = mrf::filter_system(&counts, &cfg.ogm, &cfg.mrf);
                 let (x, solve) =
-                    solver::solve_on(backend, &sys, None, &cfg.mrf.solve, cfg.max_tile_cells)?;
+                    solver::solve_on(self.backend, &sys, None, &cfg.mrf.solve, cfg.max_tile_cells)?;
                 rep.solver_iterations_max = rep.solver_iterations_max.max(solve.iterations);
                 rep.solver_passes_total += solve.stencil_passes;
                 rep.solver_rel_residual_max = rep.solver_rel_residual_max.max(solve.rel_residual);
                 rep.solver_converged &= solve.converged;
-                let w = geometry.width as usize;
-                let k0 = (band.row0 - window.row0) as usize * w;
                 mrf::layers(&own, &x[k0..k0 + own.hits.len()], None)
             }
         };
         rep.timings_s[3] += t.elapsed().as_secs_f64();
+        Ok(layers)
+    }
+}
 
-        let t = Instant::now();
-        rep.cell_visits += own
-            .hits
-            .iter()
-            .chain(&own.misses)
-            .map(|&v| v as u64)
-            .sum::<u64>();
+/// The streaming writers of a banded run: `map.exr` ([`ExrBandWriter`]), `map.pgm` + `map.yaml`
+/// ([`RosMapWriter`]) and the `probability.png` preview, fed band by band, north to south.
+pub struct BandSink {
+    dir: std::path::PathBuf,
+    geometry: GridGeometry,
+    estimates_every_cell: bool,
+    exr: Option<ExrBandWriter>,
+    ros: RosMapWriter,
+    preview: Preview,
+}
+
+impl BandSink {
+    pub fn create(dir: &Path, cfg: &StaticConfig, geometry: &GridGeometry) -> Result<Self> {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        let (ros_occupied, ros_free) = cfg.ros_thresholds();
+        Ok(BandSink {
+            dir: dir.to_path_buf(),
+            geometry: *geometry,
+            estimates_every_cell: cfg.method.estimates_every_cell(),
+            exr: None,
+            ros: RosMapWriter::create(dir, "map", geometry, ros_occupied, ros_free)?,
+            preview: Preview::new(geometry),
+        })
+    }
+
+    /// Write `band`'s layers (the next band south); counts its visits and observed cells in `rep`.
+    pub fn push(&mut self, band: RowBand, layers: &LayerSet, rep: &mut BandedReport) -> Result<()> {
         let missing = |name: &str| Error::Param(format!("method produced no {name} layer"));
         let prob = layers
             .get("probability")
             .ok_or_else(|| missing("probability"))?;
         let observed = layers.get("observed").ok_or_else(|| missing("observed"))?;
+        let hits = layers.get("hits").ok_or_else(|| missing("hits"))?;
+        let misses = layers.get("misses").ok_or_else(|| missing("misses"))?;
+        rep.cell_visits += hits.iter().chain(misses).map(|&v| v as u64).sum::<u64>();
         rep.observed_cells += observed.iter().filter(|&&o| o > 0.0).count() as u64;
-        let w = geometry.width as usize;
+        let w = self.geometry.width as usize;
         for k in (0..band.rows as usize).rev() {
-            ros.push_row(&prob[k * w..(k + 1) * w], &observed[k * w..(k + 1) * w])?;
+            self.ros
+                .push_row(&prob[k * w..(k + 1) * w], &observed[k * w..(k + 1) * w])?;
         }
-        let shown = (!cfg.method.estimates_every_cell()).then_some(observed);
-        preview.add(band.row0, prob, shown, geometry.width);
-        let writer = match exr.as_mut() {
+        let shown = (!self.estimates_every_cell).then_some(observed);
+        self.preview
+            .add(band.row0, prob, shown, self.geometry.width);
+        let writer = match self.exr.as_mut() {
             Some(x) => x,
             None => {
                 let names: Vec<&str> = layers.layers.iter().map(|l| l.name.as_str()).collect();
-                exr.insert(ExrBandWriter::create(
-                    &dir.join("map.exr"),
-                    &geometry,
+                self.exr.insert(ExrBandWriter::create(
+                    &self.dir.join("map.exr"),
+                    &self.geometry,
                     &names,
                 )?)
             }
         };
-        writer.push_band(band.row0, &layers)?;
-        rep.timings_s[4] += t.elapsed().as_secs_f64();
-        progress.inc(1);
+        writer.push_band(band.row0, layers)
     }
-    let t = Instant::now();
-    if let Some(x) = exr {
-        x.finish()?;
-    }
-    ros.finish()?;
-    preview.write(&dir.join("probability.png"))?;
-    rep.timings_s[4] += t.elapsed().as_secs_f64();
-    rep.peak_rss_bytes = peak_rss_bytes();
 
+    /// Finish every file; returns the preview's cells per pixel side.
+    pub fn finish(self) -> Result<u32> {
+        if let Some(x) = self.exr {
+            x.finish()?;
+        }
+        self.ros.finish()?;
+        self.preview.write(&self.dir.join("probability.png"))?;
+        Ok(self.preview.factor)
+    }
+}
+
+/// `report.json` of a banded (or tiled, merged) run; `extra` goes under `tiled` unless null.
+#[expect(
+    clippy::too_many_arguments,
+    reason = "what the report shows, from the run and from the merge alike"
+)]
+pub fn write_banded_report(
+    dir: &Path,
+    cfg: &StaticConfig,
+    backend: Backend,
+    geometry: &GridGeometry,
+    survey: &Survey,
+    acc_rep: &evidence::AccumulateReport,
+    preview_factor: u32,
+    rep: &BandedReport,
+    extra: serde_json::Value,
+) -> Result<()> {
+    let (ros_occupied, ros_free) = cfg.ros_thresholds();
     let input_size = std::fs::metadata(&cfg.input).map(|m| m.len()).ok();
-    let report = serde_json::json!({
+    let mut report = serde_json::json!({
         "fieldmap_version": env!("CARGO_PKG_VERSION"),
         "command": std::env::args().collect::<Vec<_>>(),
         "inputs": [{ "path": cfg.input, "bytes": input_size, "format": survey.stats.format }],
@@ -433,9 +507,71 @@ pub fn run_banded(
         "readings_dropped": acc_rep.readings_dropped,
         "cell_visits": rep.cell_visits,
         "backend": { "used": backend.name(), "device": backend.device_name() },
-        "preview": { "file": "probability.png", "cells_per_pixel_side": preview.factor },
+        "preview": { "file": "probability.png", "cells_per_pixel_side": preview_factor },
         "banded": rep,
     });
-    output::report::write_json(&dir.join("report.json"), &report)?;
+    if !extra.is_null() {
+        report["tiled"] = extra;
+    }
+    output::report::write_json(&dir.join("report.json"), &report)
+}
+
+/// Run `cfg` band by band on `backend` and write `map.exr`, `map.pgm` + `map.yaml`,
+/// `probability.png` (a preview of at most [`PREVIEW_MAX_SIDE`] pixels a side) and `report.json`
+/// into `dir`, after the survey ([`crate::mapping::survey_for`]). `band_rows` is rounded up to a
+/// multiple of the EXR block height.
+pub fn run_banded(
+    cfg: &StaticConfig,
+    backend: Backend,
+    band_rows: u32,
+    dir: &Path,
+    progress: &indicatif::ProgressBar,
+    survey: Survey,
+    survey_s: f64,
+) -> Result<BandedReport> {
+    let halo = halo_rows(cfg)?;
+    let mut rep = BandedReport {
+        halo_rows: halo,
+        solver_converged: true,
+        ..BandedReport::default()
+    };
+    let geometry = geometry_for(cfg, &survey)?;
+    rep.timings_s[0] = survey_s;
+    let (rows, bands) = bands_of(&geometry, band_rows);
+    rep.band_rows = rows;
+
+    let t = Instant::now();
+    let mut ctx = BandContext::new(cfg, backend, geometry, &survey, progress)?;
+    rep.beams = ctx.beams.len() as u64;
+    rep.timings_s[1] = t.elapsed().as_secs_f64();
+    ctx.mu0 = ctx.first_mu0(bands[0])?;
+
+    rep.bands = bands.len();
+    let mut sink = BandSink::create(dir, cfg, &geometry)?;
+    progress.set_position(0);
+    progress.set_length(bands.len() as u64);
+    progress.set_message("bands");
+    for band in &bands {
+        let layers = ctx.band_layers(*band, &mut rep)?;
+        let t = Instant::now();
+        sink.push(*band, &layers, &mut rep)?;
+        rep.timings_s[4] += t.elapsed().as_secs_f64();
+        progress.inc(1);
+    }
+    let t = Instant::now();
+    let factor = sink.finish()?;
+    rep.timings_s[4] += t.elapsed().as_secs_f64();
+    rep.peak_rss_bytes = peak_rss_bytes();
+    write_banded_report(
+        dir,
+        cfg,
+        backend,
+        &geometry,
+        &survey,
+        &ctx.accumulate,
+        factor,
+        &rep,
+        serde_json::Value::Null,
+    )?;
     Ok(rep)
 }

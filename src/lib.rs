@@ -14,6 +14,7 @@ pub mod eval;
 pub mod evidence;
 pub mod gpu;
 pub mod grid;
+pub mod jobs;
 pub mod log;
 pub mod mapping;
 pub mod methods;

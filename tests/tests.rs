@@ -4,6 +4,7 @@ mod bags;
 mod cli;
 mod common;
 mod dynamic;
+mod jobs;
 mod log_errors;
 mod methods;
 mod output_formats;

@@ -97,6 +97,9 @@ pub fn run(cli: Cli) -> Result<()> {
                 .render(&mut std::io::stdout())
                 .context("writing the manual page")
         }
+        Command::Plan(a) => super::jobs::plan(a),
+        Command::Tile(a) => super::jobs::tile(a),
+        Command::Merge(a) => super::jobs::merge(a),
         Command::Info(a) => match &a.input {
             Some(input) => describe_log(input, &a),
             None => info(),
@@ -119,7 +122,7 @@ pub(crate) fn progress(quiet: bool, what: &str) -> ProgressBar {
     pb
 }
 
-fn resolve_backend(choice: BackendChoice, quiet: bool) -> Result<Backend> {
+pub(super) fn resolve_backend(choice: BackendChoice, quiet: bool) -> Result<Backend> {
     let (backend, note) = Backend::resolve(choice).context("--backend gpu")?;
     if let Some(n) = note {
         // Falling back is news even in quiet mode: the user asked for `auto`, not for the CPU.
@@ -325,7 +328,7 @@ fn map_dynamic(a: MapDynamicArgs) -> Result<()> {
 
 /// A library error of a run on `input`, with "mapping INPUT" in front unless it names a file
 /// itself (parse and I/O errors do: the path would be printed twice).
-fn in_input(e: crate::Error, input: &Path) -> anyhow::Error {
+pub(super) fn in_input(e: crate::Error, input: &Path) -> anyhow::Error {
     let names_a_file = matches!(e, crate::Error::Parse { .. } | crate::Error::Io { .. });
     let e = anyhow::Error::from(e);
     if names_a_file {
@@ -335,13 +338,19 @@ fn in_input(e: crate::Error, input: &Path) -> anyhow::Error {
     }
 }
 
-fn map_static(a: MapStaticArgs) -> Result<()> {
-    let (input, _spooled) = spool_stdin(a.input)?;
+/// The validated configuration of `map static`'s arguments on `input` (the log, or its spool).
+pub(super) fn map_static_config(a: &MapStaticArgs, input: PathBuf) -> Result<StaticConfig> {
     let mut cfg = static_config(input, a.method, &a.evidence)?;
     cfg.ros_occupied = a.ros_occupied;
     cfg.ros_free = a.ros_free;
     let (occupied, free) = cfg.ros_thresholds();
     output::ros::check_thresholds(occupied, free).context("--ros-occupied / --ros-free")?;
+    Ok(cfg)
+}
+
+fn map_static(a: MapStaticArgs) -> Result<()> {
+    let (input, _spooled) = spool_stdin(a.input.clone())?;
+    let cfg = map_static_config(&a, input)?;
     let backend = resolve_backend(a.evidence.backend, a.evidence.quiet)?;
     let pb = progress(a.evidence.quiet, "mapping: scans");
     let input = cfg.input.clone();

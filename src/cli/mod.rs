@@ -2,6 +2,9 @@
 //! ([`crate::mapping::StaticConfig`], …) before any work starts; `run` is one `match`.
 
 mod commands;
+mod jobs;
+
+pub use self::jobs::{MergeArgs, PlanArgs, TileArgs};
 
 use std::path::PathBuf;
 
@@ -78,6 +81,14 @@ pub enum Command {
     /// List GPU adapters, their limits and features; with --input, describe a log instead (a
     /// bag's topics, types and counts, and what `map` would read from it).
     Info(InfoArgs),
+    /// Plan a static map as tile jobs for a scheduler: writes JOB/manifest.json (and with --slurm
+    /// the sbatch scripts), e.g. `fieldmap plan --job JOB -- --input LOG --method mrf-filter --out MAP`.
+    Plan(PlanArgs),
+    /// Run one tile of a planned job (--index, or SLURM_ARRAY_TASK_ID / JOB_COMPLETION_INDEX), or
+    /// with --all every tile not done yet, --jobs at a time. A tile already done is skipped.
+    Tile(TileArgs),
+    /// Merge a job's tiles into the outputs of a single run (the plan's --out), streamed.
+    Merge(MergeArgs),
 }
 
 /// `map` subcommands.

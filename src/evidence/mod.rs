@@ -406,7 +406,7 @@ pub fn survey(source: &LogSource<'_>) -> Result<Survey> {
 }
 
 /// What pass 2 did.
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
 pub struct AccumulateReport {
     /// Scans integrated (not held out).
     pub scans_used: u64,

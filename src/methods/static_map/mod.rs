@@ -13,7 +13,9 @@ pub mod mrf;
 pub mod ogm;
 
 /// The static methods the CLI offers (`--method`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, clap::ValueEnum)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum StaticMethod {
     /// Classical log-odds occupancy grid (docs/methods.md §A).

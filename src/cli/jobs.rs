@@ -1,0 +1,299 @@
+//! `plan`, `tile` and `merge`: a static map as tile jobs (`crate::jobs`). The job's `map static`
+//! arguments are kept verbatim in the manifest and parsed again by every tile and by the merge,
+//! with the same parser and validation as `map static` itself.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command};
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser};
+
+use super::MapStaticArgs;
+use super::commands::{in_input, map_static_config, progress, resolve_backend};
+use crate::evidence::Backend;
+use crate::jobs::{self, Manifest};
+use crate::mapping::StaticConfig;
+
+/// `fieldmap plan`.
+#[derive(Debug, Args)]
+pub struct PlanArgs {
+    /// Job folder to write: manifest.json, tiles/ (the tiles' results), slurm/ (with --slurm).
+    #[arg(long)]
+    pub job: PathBuf,
+    /// Rows per tile (rounded up to a multiple of 16). Default: --band-rows of the map arguments,
+    /// else tiles of about 32 Mi cells (as banded runs).
+    #[arg(long)]
+    pub tile_rows: Option<u32>,
+    /// Also write Slurm scripts: JOB/slurm/tiles.sbatch (a job array over the tiles),
+    /// merge.sbatch and submit.sh (the array, then the merge with --dependency=afterok).
+    #[arg(long)]
+    pub slurm: bool,
+    /// With --slurm: at most this many tiles at once (the array's `%` throttle).
+    #[arg(long, default_value_t = 16)]
+    pub slurm_throttle: u32,
+    /// With --slurm: ask for one GPU per tile (`--gres=gpu:1`).
+    #[arg(long)]
+    pub slurm_gpu: bool,
+    /// With --slurm: memory per task (`--mem`, e.g. 8G); default the cluster's.
+    #[arg(long)]
+    pub slurm_mem: Option<String>,
+    /// Quiet: no progress, no summary.
+    #[arg(long)]
+    pub quiet: bool,
+    /// The job's `map static` arguments, after `--` (`--input` a file, not stdin).
+    #[arg(last = true, required = true)]
+    pub map_args: Vec<String>,
+}
+
+/// `fieldmap tile`.
+#[derive(Debug, Args)]
+pub struct TileArgs {
+    /// The job folder (from `fieldmap plan`).
+    pub job: PathBuf,
+    /// The tile to run. Default: SLURM_ARRAY_TASK_ID, else JOB_COMPLETION_INDEX (Kubernetes
+    /// indexed jobs), unless --all.
+    #[arg(long, conflicts_with = "all")]
+    pub index: Option<usize>,
+    /// Run every tile not done yet, as child processes of this binary, --jobs at a time.
+    #[arg(long)]
+    pub all: bool,
+    /// With --all: tiles at once.
+    #[arg(long, default_value_t = 1, requires = "all")]
+    pub jobs: usize,
+    /// Quiet: no progress, no summary.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// `fieldmap merge`.
+#[derive(Debug, Args)]
+pub struct MergeArgs {
+    /// The job folder (from `fieldmap plan`).
+    pub job: PathBuf,
+    /// Quiet: no summary.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// `map static`'s parser, for the manifest's arguments.
+#[derive(Debug, Parser)]
+#[command(name = "fieldmap map static", no_binary_name = true)]
+struct MapArgsOnly {
+    #[command(flatten)]
+    a: MapStaticArgs,
+}
+
+fn parse_map_args(args: &[String]) -> Result<MapStaticArgs> {
+    MapArgsOnly::try_parse_from(args)
+        .map(|m| m.a)
+        .map_err(|e| anyhow::anyhow!("the job's map static arguments: {e}"))
+}
+
+/// The job's configuration and backend, its relative paths resolved in the plan's folder.
+fn job_config(m: &Manifest, quiet: bool) -> Result<(MapStaticArgs, StaticConfig, Backend)> {
+    let mut a = parse_map_args(&m.map_args)?;
+    let input = m.cwd.join(&a.input);
+    a.evidence.quiet |= quiet;
+    let cfg = map_static_config(&a, input)?;
+    let backend = resolve_backend(a.evidence.backend, a.evidence.quiet)?;
+    Ok((a, cfg, backend))
+}
+
+pub(super) fn plan(p: PlanArgs) -> Result<()> {
+    let mut a = parse_map_args(&p.map_args)?;
+    if a.input.as_os_str() == "-" {
+        bail!("plan: --input - (stdin) cannot be read by every tile: give the log as a file");
+    }
+    a.evidence.quiet |= p.quiet;
+    let cwd = std::env::current_dir().context("the current folder")?;
+    let cfg = map_static_config(&a, a.input.clone())?;
+    let backend = resolve_backend(a.evidence.backend, a.evidence.quiet)?;
+    let input = cfg.input.clone();
+    let context = |e| in_input(e, &input);
+    let rows = match p.tile_rows.or(a.band_rows) {
+        Some(r) => r,
+        None => {
+            let (survey, _) = crate::mapping::survey_for(&cfg).map_err(context)?;
+            let g = crate::mapping::geometry_for(&cfg, &survey).map_err(context)?;
+            (crate::banded::AUTO_BAND_CELLS / g.width as usize).max(1) as u32
+        }
+    };
+    let pb = progress(a.evidence.quiet, "plan: scans");
+    let out = cwd.join(&a.out);
+    let m = jobs::plan(
+        &cfg,
+        backend,
+        rows,
+        &p.job,
+        p.map_args.clone(),
+        cwd,
+        out,
+        &pb,
+    )
+    .map_err(context)?;
+    pb.finish_and_clear();
+    let submit = if p.slurm {
+        let exe = std::env::current_exe().context("the fieldmap binary's path")?;
+        Some(jobs::write_slurm(
+            &m,
+            &p.job,
+            &exe,
+            p.slurm_throttle,
+            p.slurm_gpu,
+            p.slurm_mem.as_deref(),
+        )?)
+    } else {
+        None
+    };
+    if !p.quiet {
+        eprintln!(
+            "{}: {} tiles of {} rows (halo {}) over {}×{} cells → {}",
+            p.job.display(),
+            m.tiles.len(),
+            m.band_rows,
+            m.halo_rows,
+            m.geometry.width,
+            m.geometry.height,
+            m.out.display()
+        );
+        match submit {
+            Some(s) => eprintln!("submit: {}", s.display()),
+            None => eprintln!(
+                "run: fieldmap tile {} --all --jobs N (or --index I per tile), then fieldmap \
+                 merge {}",
+                p.job.display(),
+                p.job.display()
+            ),
+        }
+    }
+    Ok(())
+}
+
+/// The tile index from the flags or the scheduler's environment.
+fn tile_index(t: &TileArgs) -> Result<usize> {
+    if let Some(i) = t.index {
+        return Ok(i);
+    }
+    for var in ["SLURM_ARRAY_TASK_ID", "JOB_COMPLETION_INDEX"] {
+        if let Ok(v) = std::env::var(var) {
+            return v
+                .trim()
+                .parse()
+                .with_context(|| format!("{var}={v:?} is not a tile index"));
+        }
+    }
+    bail!(
+        "which tile? give --index I (or set SLURM_ARRAY_TASK_ID / JOB_COMPLETION_INDEX), or --all"
+    )
+}
+
+/// The job folder, absolute (the map arguments are resolved in the plan's folder).
+fn job_dir(job: &Path) -> Result<(PathBuf, Manifest)> {
+    let dir = std::path::absolute(job).with_context(|| format!("{}", job.display()))?;
+    let m = jobs::load(&dir)?;
+    Ok((dir, m))
+}
+
+pub(super) fn tile(t: TileArgs) -> Result<()> {
+    let (dir, m) = job_dir(&t.job)?;
+    if t.all {
+        return tile_all(&dir, &m, t.jobs.max(1), t.quiet);
+    }
+    let index = tile_index(&t)?;
+    let (_, cfg, backend) = job_config(&m, t.quiet)?;
+    let pb = progress(t.quiet, &format!("tile {index}: scans"));
+    let input = cfg.input.clone();
+    let done = jobs::run_tile(&m, &dir, &cfg, backend, index, &pb)
+        .map_err(|e| in_input(e, &input))
+        .with_context(|| format!("tile {index} of {}", dir.display()))?;
+    pb.finish_and_clear();
+    if !t.quiet {
+        match done {
+            Some(r) => eprintln!(
+                "tile {index}: rows {}..{} in {:.1} s, peak memory {}",
+                r.tile.row0,
+                r.tile.row0 + r.tile.rows,
+                r.seconds,
+                r.peak_rss_bytes.map_or("unknown".into(), |b| format!(
+                    "{:.2} GiB",
+                    b as f64 / (1u64 << 30) as f64
+                ))
+            ),
+            None => eprintln!("tile {index}: already done, skipped"),
+        }
+    }
+    Ok(())
+}
+
+/// Every tile not done yet, `jobs` child processes at a time (`fieldmap tile JOB --index I`).
+fn tile_all(dir: &Path, m: &Manifest, jobs: usize, quiet: bool) -> Result<()> {
+    let exe = std::env::current_exe().context("the fieldmap binary's path")?;
+    let mut todo: Vec<usize> = (0..m.tiles.len())
+        .filter(|&i| !jobs::tile_done(dir, i))
+        .rev()
+        .collect();
+    let total = todo.len();
+    let mut running: Vec<(usize, Child)> = Vec::new();
+    let mut failed = Vec::new();
+    while !todo.is_empty() || !running.is_empty() {
+        while running.len() < jobs
+            && let Some(i) = todo.pop()
+        {
+            let child = Command::new(&exe)
+                .arg("tile")
+                .arg(dir)
+                .arg("--index")
+                .arg(i.to_string())
+                .arg("--quiet")
+                .spawn()
+                .with_context(|| format!("starting tile {i}"))?;
+            running.push((i, child));
+        }
+        // Wait for the oldest; the others keep running meanwhile.
+        let (i, mut child) = running.remove(0);
+        let status = child
+            .wait()
+            .with_context(|| format!("waiting for tile {i}"))?;
+        if !status.success() {
+            failed.push(i);
+        } else if !quiet {
+            eprintln!("tile {i} done");
+        }
+    }
+    if !failed.is_empty() {
+        bail!(
+            "{} of {total} tiles failed (indices {:?}); rerun `fieldmap tile {} --all`: tiles done are skipped",
+            failed.len(),
+            failed,
+            dir.display()
+        );
+    }
+    if !quiet {
+        eprintln!(
+            "{total} tiles run, {} already done; merge: fieldmap merge {}",
+            m.tiles.len() - total,
+            dir.display()
+        );
+    }
+    Ok(())
+}
+
+pub(super) fn merge(g: MergeArgs) -> Result<()> {
+    let (dir, m) = job_dir(&g.job)?;
+    let (_, cfg, backend) = job_config(&m, g.quiet)?;
+    let input = cfg.input.clone();
+    let set = crate::output::set::OutputSet::begin(&m.out)?;
+    let rep = jobs::merge(&m, &dir, &cfg, backend, set.dir()).map_err(|e| in_input(e, &input))?;
+    set.commit()
+        .with_context(|| format!("moving the outputs into {}", m.out.display()))?;
+    if !g.quiet {
+        eprintln!(
+            "{}: {} tiles merged → {} ({} observed cells)",
+            dir.display(),
+            rep.bands,
+            m.out.display(),
+            rep.observed_cells
+        );
+    }
+    Ok(())
+}

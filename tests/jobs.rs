@@ -1,0 +1,227 @@
+//! Tile jobs (`plan`, `tile`, `merge`) through the built binary: the merged outputs equal the
+//! single banded run's, tiles done are skipped, a killed tile leaves nothing that counts, and a
+//! changed input or a missing tile is refused with a message.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+use fieldmap::output::exr::read_exr;
+
+use crate::common::data;
+
+fn fieldmap(dir: &Path, args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_fieldmap"))
+        .current_dir(dir)
+        .args(args)
+        .output()
+        .expect("run fieldmap")
+}
+
+fn ok(o: &Output, what: &str) {
+    assert!(
+        o.status.success(),
+        "{what}: {}\n{}",
+        o.status,
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+/// `map static --band-rows 40` and the same as a job of 40-row tiles (48 after rounding to the
+/// EXR blocks), run with `tile --all --jobs 2`, on the Intel log at 0.1 m in `dir` (relative
+/// paths, so the manifest's folder resolves them).
+fn single_and_merged(dir: &Path, method: &str) {
+    let log = data("intel-lab-gfs-corrected/intel-corrected.log.gz");
+    std::fs::copy(&log, dir.join("intel.log.gz")).unwrap();
+    let map = |out: &str| {
+        vec![
+            "--input",
+            "intel.log.gz",
+            "--method",
+            method,
+            "--resolution",
+            "0.1",
+            "--band-rows",
+            "40",
+            "--backend",
+            "cpu",
+            "--quiet",
+            "--out",
+        ]
+        .into_iter()
+        .map(String::from)
+        .chain([out.to_string()])
+        .collect::<Vec<_>>()
+    };
+    let mut single = vec!["map".to_string(), "static".to_string()];
+    single.extend(map("single"));
+    let single: Vec<&str> = single.iter().map(String::as_str).collect();
+    ok(&fieldmap(dir, &single), "map static");
+    let mut plan = vec!["plan", "--job", "job", "--slurm", "--quiet", "--"]
+        .into_iter()
+        .map(String::from)
+        .collect::<Vec<_>>();
+    plan.extend(map("merged"));
+    let plan: Vec<&str> = plan.iter().map(String::as_str).collect();
+    ok(&fieldmap(dir, &plan), "plan");
+    ok(
+        &fieldmap(dir, &["tile", "job", "--all", "--jobs", "2", "--quiet"]),
+        "tile --all",
+    );
+    ok(&fieldmap(dir, &["merge", "job", "--quiet"]), "merge");
+}
+
+/// Every layer bit for bit, and the ROS export and preview byte for byte (map.exr's bytes differ:
+/// the exr crate writes its header attributes in hash order).
+fn assert_same_outputs(dir: &Path) {
+    let (a, b) = (
+        read_exr(&dir.join("single/map.exr")).unwrap(),
+        read_exr(&dir.join("merged/map.exr")).unwrap(),
+    );
+    assert_eq!(a.geometry, b.geometry);
+    assert_eq!(a.layers, b.layers, "every layer bit for bit");
+    for f in ["map.pgm", "map.yaml", "probability.png"] {
+        assert_eq!(
+            std::fs::read(dir.join("single").join(f)).unwrap(),
+            std::fs::read(dir.join("merged").join(f)).unwrap(),
+            "{f} byte for byte"
+        );
+    }
+}
+
+#[test]
+fn a_tiled_ogm_job_merges_to_the_banded_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    single_and_merged(d, "ogm");
+    assert_same_outputs(d);
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d.join("job/manifest.json")).unwrap())
+            .unwrap();
+    let n = m["tiles"].as_array().unwrap().len();
+    assert!(n >= 7, "381 rows in tiles of 48: {n}");
+    // The Slurm scripts: an array over the tiles, then the merge after all of them.
+    let sbatch = std::fs::read_to_string(d.join("job/slurm/tiles.sbatch")).unwrap();
+    assert!(
+        sbatch.contains(&format!("#SBATCH --array=0-{}%16", n - 1)),
+        "{sbatch}"
+    );
+    assert!(
+        sbatch.contains("--index \"$SLURM_ARRAY_TASK_ID\""),
+        "{sbatch}"
+    );
+    let submit = std::fs::read_to_string(d.join("job/slurm/submit.sh")).unwrap();
+    assert!(submit.contains("--dependency=afterok:"), "{submit}");
+
+    // A tile done is skipped; the index may come from the scheduler's environment.
+    let t0 = std::fs::metadata(d.join("job/tiles/00003.json"))
+        .unwrap()
+        .modified()
+        .unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_fieldmap"))
+        .current_dir(d)
+        .args(["tile", "job"])
+        .env("SLURM_ARRAY_TASK_ID", "3")
+        .output()
+        .unwrap();
+    ok(&o, "tile from SLURM_ARRAY_TASK_ID");
+    assert!(String::from_utf8_lossy(&o.stderr).contains("already done, skipped"));
+    let t1 = std::fs::metadata(d.join("job/tiles/00003.json"))
+        .unwrap()
+        .modified()
+        .unwrap();
+    assert_eq!(t0, t1, "a done tile is not rewritten");
+
+    // A tile killed mid-run leaves at most a temporary file: it is not done, merge refuses and
+    // names it, a rerun of the remaining tiles merges to the same outputs.
+    std::fs::remove_file(d.join("job/tiles/00005.json")).unwrap();
+    std::fs::write(d.join("job/tiles/.00005.json.tmp-killed"), b"{\"tile\":").unwrap();
+    let o = fieldmap(d, &["merge", "job", "--quiet"]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("not done yet (indices 5)"), "{err}");
+    ok(&fieldmap(d, &["tile", "job", "--all", "--quiet"]), "rerun");
+    ok(&fieldmap(d, &["merge", "job", "--quiet"]), "merge again");
+    assert_same_outputs(d);
+
+    // The input changed since the plan: refused.
+    let mut bytes = std::fs::read(d.join("intel.log.gz")).unwrap();
+    bytes.push(0);
+    std::fs::write(d.join("intel.log.gz"), bytes).unwrap();
+    std::fs::remove_file(d.join("job/tiles/00000.json")).unwrap();
+    let o = fieldmap(d, &["tile", "job", "--index", "0"]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("changed since the job was planned"), "{err}");
+}
+
+#[test]
+fn a_tiled_mrf_filter_job_merges_to_the_banded_run() {
+    let dir = tempfile::tempdir().unwrap();
+    single_and_merged(dir.path(), "mrf-filter");
+    assert_same_outputs(dir.path());
+}
+
+#[test]
+fn tile_jobs_refuse_what_they_cannot_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::copy(
+        data("intel-lab-gfs-corrected/intel-corrected.log.gz"),
+        d.join("intel.log.gz"),
+    )
+    .unwrap();
+    // mrf-predict couples the whole grid: no tiles (yet).
+    let o = fieldmap(
+        d,
+        &[
+            "plan",
+            "--job",
+            "job",
+            "--",
+            "--input",
+            "intel.log.gz",
+            "--method",
+            "mrf-predict",
+            "--out",
+            "m",
+        ],
+    );
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("cannot run in bands"));
+    // No manifest: the error names the file.
+    let o = fieldmap(d, &["tile", "nowhere", "--index", "0"]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("manifest.json"));
+    // No index and no scheduler variable.
+    ok(
+        &fieldmap(
+            d,
+            &[
+                "plan",
+                "--job",
+                "job",
+                "--quiet",
+                "--",
+                "--input",
+                "intel.log.gz",
+                "--out",
+                "m",
+                "--resolution",
+                "0.2",
+            ],
+        ),
+        "plan",
+    );
+    let o = Command::new(env!("CARGO_BIN_EXE_fieldmap"))
+        .current_dir(d)
+        .args(["tile", "job"])
+        .env_remove("SLURM_ARRAY_TASK_ID")
+        .env_remove("JOB_COMPLETION_INDEX")
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("which tile?"));
+    let o = fieldmap(d, &["tile", "job", "--index", "999"]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("out of range"));
+}
