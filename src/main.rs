@@ -2,10 +2,16 @@
 
 use std::process::ExitCode;
 
-use clap::Parser;
+use clap::{CommandFactory, FromArgMatches};
 
 fn main() -> ExitCode {
-    let cli = fieldmap_cli::Cli::parse();
+    let matches = fieldmap_cli::Cli::command().get_matches();
+    if let Some(msg) = fieldmap_cli::ignored_flags(&matches) {
+        fieldmap_cli::Cli::command()
+            .error(clap::error::ErrorKind::ArgumentConflict, msg)
+            .exit();
+    }
+    let cli = fieldmap_cli::Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
     match fieldmap_cli::run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -971,3 +971,44 @@ fn cli_a_killed_map_leaves_the_whole_old_output_set_or_the_whole_new_one() {
         "the map must be quick for this test to kill it often"
     );
 }
+
+/// `map dynamic` refuses the static methods' solver and prior flags it would ignore (issue 17), and
+/// names them; flags it uses still pass.
+#[test]
+fn map_dynamic_rejects_flags_it_does_not_use() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("d");
+    let log = data("intel-lab-gfs-corrected/intel-corrected.log.gz");
+    let base = [
+        "map",
+        "dynamic",
+        "--input",
+        log.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--step",
+        "400scans",
+        "--backend",
+        "cpu",
+        "-q",
+    ];
+    for extra in [
+        &["--solver", "cg"][..],
+        &["--omega", "1.5"],
+        &["--tol", "1e-3"],
+        &["--order", "1"],
+        &["--lambda", "0.1"],
+        &["--holdout", "10", "--tol", "1e-4"],
+    ] {
+        let mut a = base.to_vec();
+        a.extend_from_slice(extra);
+        let o = fieldmap(&a, &[]);
+        let t = text(&o);
+        assert_eq!(o.status.code(), Some(2), "{extra:?}: {t}");
+        assert!(
+            t.contains("map dynamic does not use") && t.contains(extra[0]),
+            "{extra:?}: {t}"
+        );
+        assert!(!out.exists(), "a refused run writes nothing");
+    }
+}

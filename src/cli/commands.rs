@@ -85,7 +85,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Capture(a) => {
             crate::robot::capture::run_capture_cli(&a.port, a.baud, &a.out, a.duration, a.quiet)
         }
-        Command::Localize(a) => crate::robot::localize::run_localize_cli(&a),
+        Command::Localize(a) => super::robot::localize(&a),
         Command::Completions { shell } => {
             let mut cmd = <Cli as clap::CommandFactory>::command();
             clap_complete::generate(shell, &mut cmd, "fieldmap", &mut std::io::stdout());
