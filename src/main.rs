@@ -7,7 +7,14 @@ use clap::{CommandFactory, FromArgMatches};
 fn main() -> ExitCode {
     let matches = fieldmap_cli::Cli::command().get_matches();
     if let Some(msg) = fieldmap_cli::ignored_flags(&matches) {
-        fieldmap_cli::Cli::command()
+        // The error with `map dynamic`'s own usage line.
+        let mut cmd = fieldmap_cli::Cli::command();
+        cmd.build();
+        let dynamic = cmd
+            .find_subcommand_mut("map")
+            .and_then(|m| m.find_subcommand_mut("dynamic"))
+            .expect("map dynamic exists");
+        dynamic
             .error(clap::error::ErrorKind::ArgumentConflict, msg)
             .exit();
     }

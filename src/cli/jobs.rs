@@ -249,11 +249,24 @@ fn tile_all(dir: &Path, m: &Manifest, jobs: usize, quiet: bool) -> Result<()> {
                 .with_context(|| format!("starting tile {i}"))?;
             running.push((i, child));
         }
-        // Wait for the oldest; the others keep running meanwhile.
-        let (i, mut child) = running.remove(0);
-        let status = child
-            .wait()
-            .with_context(|| format!("waiting for tile {i}"))?;
+        // Whichever child ends first frees its slot.
+        let mut ended = None;
+        while ended.is_none() {
+            for (k, (i, child)) in running.iter_mut().enumerate() {
+                if let Some(status) = child
+                    .try_wait()
+                    .with_context(|| format!("waiting for tile {i}"))?
+                {
+                    ended = Some((k, status));
+                    break;
+                }
+            }
+            if ended.is_none() {
+                std::thread::sleep(std::time::Duration::from_millis(20));
+            }
+        }
+        let (k, status) = ended.expect("a child ended");
+        let (i, _) = running.remove(k);
         if !status.success() {
             failed.push(i);
         } else if !quiet {
