@@ -40,6 +40,11 @@ pub const BANDED_ABOVE_CELLS: usize = 64 << 20;
 /// Cells per band when banding automatically (32 Mi: about 2 GiB of f64 solver state).
 pub const AUTO_BAND_CELLS: usize = 32 << 20;
 
+/// Rows per band when banding automatically: bands of about [`AUTO_BAND_CELLS`] cells.
+pub fn auto_band_rows(geometry: &GridGeometry) -> u32 {
+    (AUTO_BAND_CELLS / geometry.width.max(1) as usize).max(1) as u32
+}
+
 /// Influence bound at the edge of the halo (relative), see the module docs.
 pub const HALO_EPSILON: f64 = 1e-9;
 

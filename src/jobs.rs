@@ -135,7 +135,7 @@ pub fn stamp(path: &Path) -> Result<InputStamp> {
     })
 }
 
-/// Plan `cfg` as tiles of `band_rows` rows into the job folder `job` (created; an existing
+/// Plan `cfg` as tiles of `band_rows` rows (default [`banded::auto_band_rows`]) into the job folder `job` (created; an existing
 /// manifest is replaced, with the tiles already done removed). `map_args` are the `map static`
 /// arguments as given, `cwd` their folder, `out` the absolute output folder.
 #[expect(
@@ -145,7 +145,7 @@ pub fn stamp(path: &Path) -> Result<InputStamp> {
 pub fn plan(
     cfg: &StaticConfig,
     backend: Backend,
-    band_rows: u32,
+    band_rows: Option<u32>,
     job: &Path,
     map_args: Vec<String>,
     cwd: PathBuf,
@@ -156,6 +156,7 @@ pub fn plan(
     let input = stamp(&cfg.input)?;
     let (survey, _) = survey_for(cfg)?;
     let geometry = geometry_for(cfg, &survey)?;
+    let band_rows = band_rows.unwrap_or_else(|| banded::auto_band_rows(&geometry));
     let (rows, bands) = banded::bands_of(&geometry, band_rows);
     // μ₀ from the first band's window, as the banded run computes it (needs the beams).
     let needs_mu0 = cfg.method == StaticMethod::MrfFilter
@@ -201,14 +202,7 @@ pub fn plan(
 /// The manifest of job folder `job`.
 pub fn load(job: &Path) -> Result<Manifest> {
     let path = job.join(MANIFEST);
-    let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
-    let m: Manifest = serde_json::from_str(&text).map_err(|e| {
-        Error::parse(
-            &path,
-            Location::Line(e.line() as u64),
-            format!("not a fieldmap job manifest: {e}"),
-        )
-    })?;
+    let m: Manifest = output::report::read_json(&path, "a fieldmap job manifest")?;
     if m.format != FORMAT {
         return Err(Error::parse(
             &path,
@@ -355,14 +349,7 @@ pub fn merge(
     let (mut seconds_max, mut rss_max) = (0.0f64, None::<u64>);
     for t in &m.tiles {
         let (exr, json) = tile_files(job, t.index);
-        let text = std::fs::read_to_string(&json).map_err(|e| Error::io(&json, e))?;
-        let record: TileRecord = serde_json::from_str(&text).map_err(|e| {
-            Error::parse(
-                &json,
-                Location::Line(e.line() as u64),
-                format!("not a tile record: {e}"),
-            )
-        })?;
+        let record: TileRecord = output::report::read_json(&json, "a tile record")?;
         if record.tile != *t {
             return Err(Error::parse(
                 &json,

@@ -359,7 +359,7 @@ fn map_static(a: MapStaticArgs) -> Result<()> {
     let geometry = geometry_for(&cfg, &survey).map_err(context)?;
     let band_rows = a.band_rows.or_else(|| {
         (geometry.len() > banded::BANDED_ABOVE_CELLS && cfg.method.bands())
-            .then(|| (banded::AUTO_BAND_CELLS / geometry.width as usize).max(1) as u32)
+            .then(|| banded::auto_band_rows(&geometry))
     });
     if let Some(rows) = band_rows {
         let set = output::set::OutputSet::begin(&a.out)?;

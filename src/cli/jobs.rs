@@ -110,20 +110,12 @@ pub(super) fn plan(p: PlanArgs) -> Result<()> {
     let backend = resolve_backend(a.evidence.backend, a.evidence.quiet)?;
     let input = cfg.input.clone();
     let context = |e| in_input(e, &input);
-    let rows = match p.tile_rows.or(a.band_rows) {
-        Some(r) => r,
-        None => {
-            let (survey, _) = crate::mapping::survey_for(&cfg).map_err(context)?;
-            let g = crate::mapping::geometry_for(&cfg, &survey).map_err(context)?;
-            (crate::banded::AUTO_BAND_CELLS / g.width as usize).max(1) as u32
-        }
-    };
     let pb = progress(a.evidence.quiet, "plan: scans");
     let out = cwd.join(&a.out);
     let m = jobs::plan(
         &cfg,
         backend,
-        rows,
+        p.tile_rows.or(a.band_rows),
         &p.job,
         p.map_args.clone(),
         cwd,

@@ -5,7 +5,20 @@ use std::io::Write;
 use std::path::Path;
 
 use super::atomic::write_atomic;
-use crate::error::{Error, Result};
+use crate::error::{Error, Location, Result};
+
+/// Read `path` as JSON into a `T` (`what` it should be, for the message); errors name the file
+/// and, for malformed or mismatched JSON, the line.
+pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path, what: &str) -> Result<T> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    serde_json::from_str(&text).map_err(|e| {
+        Error::parse(
+            path,
+            Location::Line(e.line() as u64),
+            format!("not {what}: {e}"),
+        )
+    })
+}
 
 /// Write `value` as pretty-printed JSON (with a trailing newline) to `path`, atomically.
 ///

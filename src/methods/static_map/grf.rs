@@ -551,7 +551,7 @@ pub(crate) struct TilePlan {
 /// Every tile row of `g` through the local-map solver of `plan`: posterior mean and variance on
 /// the grid refined `plan.rho` times (row-major, `g.width·ρ` query cells a row); `rep` counts the
 /// work. `variance: false` lets the CPU's Cholesky solvers skip the variances (most of their flops:
-/// `grf_envelope::posterior`); the variances returned are then not the posterior's.
+/// `grf_envelope::posterior_envelope`); the variances returned are then not the posterior's.
 pub(crate) fn predict_tiles(
     g: &GridGeometry,
     data: &[Option<(f64, f64)>],

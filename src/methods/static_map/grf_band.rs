@@ -1,6 +1,6 @@
-//! The envelope posterior of [`super::grf_envelope::posterior`] by a *blocked band* Cholesky
-//! factorisation through faer's dense kernels: what the large local maps of the calibrated `grf`
-//! run (issue 16: "a batched Cholesky path on the CPU through faer for large local maps").
+//! The envelope posterior of [`super::grf_envelope::posterior_envelope`] by a *blocked band*
+//! Cholesky factorisation through faer's dense kernels: what the large local maps of the calibrated
+//! `grf` run (issue 16: "a batched Cholesky path on the CPU through faer for large local maps").
 //!
 //! Why: the envelope factor computes each entry of `L` as one short dot product (rows ~100–400
 //! long), which runs at about a third of faer's dense rate: loads and per-entry overhead, not
@@ -49,25 +49,7 @@ pub trait Entries {
     fn kts_col(&self, t: usize, rows: std::ops::Range<usize>, out: &mut [f64]);
 }
 
-/// [`Entries`] from the per-entry closures of [`super::grf_envelope::posterior`]: `a(i, j)` and
-/// `kts(i, t)`.
-pub struct Closures<A, K>(pub A, pub K);
-
-impl<A: Fn(usize, usize) -> f64, K: Fn(usize, usize) -> f64> Entries for Closures<A, K> {
-    fn a_col(&self, j: usize, rows: std::ops::Range<usize>, out: &mut [f64]) {
-        for (i, o) in rows.zip(out) {
-            *o = (self.0)(i, j);
-        }
-    }
-
-    fn kts_col(&self, t: usize, rows: std::ops::Range<usize>, out: &mut [f64]) {
-        for (i, o) in rows.zip(out) {
-            *o = (self.1)(i, t);
-        }
-    }
-}
-
-/// [`super::grf_envelope::posterior`] by the blocked band factorisation (module docs): the same
+/// [`super::grf_envelope::posterior_envelope`] by the blocked band factorisation (module docs): the same
 /// posterior to rounding (tested to 1e-9 relative against it), the entries of `A` and `K_T*`
 /// read through [`Entries`].
 pub fn posterior(
@@ -285,6 +267,24 @@ mod tests {
     use kernels_ref::rng::SplitMix64;
 
     use super::*;
+
+    /// [`Entries`] from the per-entry closures of `posterior_envelope`: `a(i, j)` and
+    /// `kts(i, t)`.
+    struct Closures<A, K>(A, K);
+
+    impl<A: Fn(usize, usize) -> f64, K: Fn(usize, usize) -> f64> Entries for Closures<A, K> {
+        fn a_col(&self, j: usize, rows: std::ops::Range<usize>, out: &mut [f64]) {
+            for (i, o) in rows.zip(out) {
+                *o = (self.0)(i, j);
+            }
+        }
+
+        fn kts_col(&self, t: usize, rows: std::ops::Range<usize>, out: &mut [f64]) {
+            for (i, o) in rows.zip(out) {
+                *o = (self.1)(i, t);
+            }
+        }
+    }
 
     /// Against the envelope path on random local maps of a compact kernel: points on a jittered
     /// grid with holes (sizes 1 … 700, off the block size), a triangle-like covariance of radius

@@ -79,32 +79,10 @@ pub fn flops(first: &[usize], q: usize) -> (f64, f64) {
 /// range of the row-major order, so the skipped terms are exact zeros); the variances are then
 /// returned as `c0` (the prior's), which the caller must not use.
 ///
-/// Local maps of [`super::grf_band::MIN_POINTS`] training points or more run the blocked band
-/// factorisation of [`super::grf_band`] (same results to rounding), smaller ones
-/// [`posterior_envelope`].
-#[expect(
-    clippy::too_many_arguments,
-    reason = "the posterior's inputs, as closures"
-)]
-pub fn posterior(
-    first: &[usize],
-    a: impl Fn(usize, usize) -> f64,
-    resid: &[f64],
-    q: usize,
-    kts: impl Fn(usize, usize) -> f64,
-    c0: f64,
-    variance: bool,
-    near: impl Fn(usize) -> std::ops::Range<usize>,
-) -> Option<(Vec<f64>, Vec<f64>)> {
-    if first.len() >= super::grf_band::MIN_POINTS {
-        let entries = super::grf_band::Closures(&a, &kts);
-        return super::grf_band::posterior(first, &entries, resid, q, c0, variance, &near);
-    }
-    posterior_envelope(first, a, resid, q, kts, c0, variance, near)
-}
-
-/// [`posterior`] by the envelope factorisation itself (the small local maps; the oracle of
-/// [`super::grf_band`]).
+/// This is the envelope factorisation itself: the small local maps run it, the large ones (at
+/// least [`super::grf_band::MIN_POINTS`] training points) the blocked band factorisation of
+/// [`super::grf_band`], same results to rounding (the choice: `grf_solve::envelope_solve`); it is
+/// the band's oracle.
 #[expect(
     clippy::too_many_arguments,
     reason = "the posterior's inputs, as closures"
