@@ -262,7 +262,19 @@ impl<'a> BandContext<'a> {
         survey: &Survey,
         progress: &indicatif::ProgressBar,
     ) -> Result<Self> {
-        let halo = halo_rows(cfg)?;
+        Self::with_halo(cfg, backend, geometry, survey, progress, halo_rows(cfg)?)
+    }
+
+    /// [`BandContext::new`] with windows of `halo` rows around each band (the Schwarz tiles of a
+    /// `mrf-predict` job, whose halo is not the filter's).
+    pub fn with_halo(
+        cfg: &'a StaticConfig,
+        backend: Backend,
+        geometry: GridGeometry,
+        survey: &Survey,
+        progress: &indicatif::ProgressBar,
+        halo: u32,
+    ) -> Result<Self> {
         // Banded runs integrate at the mean poses: the sigma-point weighting of `run_static` is
         // not carried through the bands (README, "The robot side").
         let sensor = evidence::SensorConfig {
@@ -309,8 +321,8 @@ impl<'a> BandContext<'a> {
         }
     }
 
-    /// The counts of `band`'s window.
-    fn window_counts(&self, window: RowBand) -> Result<Counts> {
+    /// The counts of `window`.
+    pub fn window_counts(&self, window: RowBand) -> Result<Counts> {
         let mut acc =
             Accumulator::window(self.backend, self.geometry, window, self.cfg.max_tile_cells)?;
         acc.add(&self.beams)?;

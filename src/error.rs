@@ -71,6 +71,10 @@ pub enum Error {
     /// A wgpu failure after the device existed (validation, buffer mapping, device lost).
     #[error("GPU error: {0}")]
     Gpu(String),
+    /// A tile job that needs another wave of its tiles before it can merge (an iterative
+    /// method's next round): not a failure; the binary exits with 75 (EX_TEMPFAIL).
+    #[error("not finished: {0}")]
+    Pending(String),
 }
 
 impl Error {

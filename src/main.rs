@@ -38,7 +38,8 @@ fn main() -> ExitCode {
 /// The exit status of a failed run (README, "Exit codes"), from the first library or I/O error
 /// in the chain: 65 (EX_DATAERR) for malformed input data, 66 (EX_NOINPUT) for an input that does
 /// not exist, 2 for parameters out of their domain (as clap for a bad command line), 1 for the
-/// rest (I/O, GPU, …); a chain of messages only is the command line's own checks (`--bounds takes
+/// rest (I/O, GPU, …), 75 (EX_TEMPFAIL) for a tile job whose tiles must run another round before
+/// it merges; a chain of messages only is the command line's own checks (`--bounds takes
 /// 4 numbers`): 2. 130 is the shell's for Ctrl-C, which ends a run by the signal.
 fn exit_code(e: &anyhow::Error) -> u8 {
     use fieldmap::error::Error;
@@ -49,6 +50,7 @@ fn exit_code(e: &anyhow::Error) -> u8 {
                 return 66;
             }
             Some(Error::Param(_) | Error::Grid(_)) => return 2,
+            Some(Error::Pending(_)) => return 75,
             Some(_) => return 1,
             None if cause.is::<std::io::Error>() => return 1,
             None => {}

@@ -306,25 +306,29 @@ fn check_memory(cfg: &StaticConfig, geometry: &GridGeometry) -> Result<()> {
     )))
 }
 
-/// Run the job on `backend`. `progress` is advanced once per scan of pass 2.
-pub fn run_static(
-    cfg: &StaticConfig,
-    backend: Backend,
-    progress: &indicatif::ProgressBar,
-) -> Result<StaticRun> {
-    let (survey, survey_s) = survey_for(cfg)?;
-    run_static_surveyed(cfg, backend, progress, survey, survey_s)
+/// The evidence of a static run: the counts (and the fit's two parts when the run fits), the
+/// pass-2 report and the timings so far.
+pub struct Counted {
+    /// The grid.
+    pub geometry: GridGeometry,
+    /// Counts of every scan used.
+    pub counts: Counts,
+    /// The fit's two parts (when the method fits).
+    pub fit_split: Option<FitSplit>,
+    /// Pass-2 facts.
+    pub accumulate: AccumulateReport,
+    /// Timings of the survey and pass 2.
+    pub timings: Timings,
 }
 
-/// [`run_static`] after [`survey_for`] (`map static` surveys first to choose between a whole-grid
-/// and a banded run).
-pub fn run_static_surveyed(
+/// Count the evidence of `cfg` on the whole grid (pass 2, after [`survey_for`]).
+pub fn count_static(
     cfg: &StaticConfig,
     backend: Backend,
     progress: &indicatif::ProgressBar,
-    survey: Survey,
+    survey: &Survey,
     survey_s: f64,
-) -> Result<StaticRun> {
+) -> Result<Counted> {
     let mut timings = Timings {
         survey_s,
         ..Timings::default()
@@ -340,7 +344,7 @@ pub fn run_static_surveyed(
         read: &cfg.read,
         sensor: &sensor,
     };
-    let geometry = geometry_for(cfg, &survey)?;
+    let geometry = geometry_for(cfg, survey)?;
     check_memory(cfg, &geometry)?;
 
     let weight = if sensor.pose_uncertainty {
@@ -399,6 +403,41 @@ pub fn run_static_surveyed(
         (counted.pop().expect("one part"), None)
     };
 
+    Ok(Counted {
+        geometry,
+        counts,
+        fit_split,
+        accumulate,
+        timings,
+    })
+}
+
+/// Run the job on `backend`. `progress` is advanced once per scan of pass 2.
+pub fn run_static(
+    cfg: &StaticConfig,
+    backend: Backend,
+    progress: &indicatif::ProgressBar,
+) -> Result<StaticRun> {
+    let (survey, survey_s) = survey_for(cfg)?;
+    run_static_surveyed(cfg, backend, progress, survey, survey_s)
+}
+
+/// [`run_static`] after [`survey_for`] (`map static` surveys first to choose between a whole-grid
+/// and a banded run).
+pub fn run_static_surveyed(
+    cfg: &StaticConfig,
+    backend: Backend,
+    progress: &indicatif::ProgressBar,
+    survey: Survey,
+    survey_s: f64,
+) -> Result<StaticRun> {
+    let Counted {
+        counts,
+        fit_split,
+        accumulate,
+        mut timings,
+        ..
+    } = count_static(cfg, backend, progress, &survey, survey_s)?;
     // The method stage: its fits, Newton steps and local-map passes report on the run's bar
     // (crate::progress); until the first does, a spinner with the stage's name.
     let _attached = crate::progress::attach(progress);
@@ -442,6 +481,40 @@ pub struct MethodReport {
     pub grf: Option<GrfReport>,
     /// The calibrated MRF methods' parameters, Newton iteration and variance.
     pub calibrated: Option<mrf::CalibratedReport>,
+}
+
+/// The calibrated MRF method's parameters for the run on `counts`: μ₀ by the moment rule (unless
+/// given) and, with `--fit auto`, the fitted β, λ and registration spread (needs the run's fit
+/// split). Shared by the whole-grid run and `fieldmap plan`, which fixes them for every tile.
+pub fn calibrated_config(
+    method: StaticMethod,
+    counts: &Counts,
+    split: Option<&FitSplit>,
+    cfg: &StaticConfig,
+    backend: Backend,
+) -> Result<(MrfConfig, Option<fit::FitReport>)> {
+    cfg.ogm.validate()?;
+    cfg.mrf.validate()?;
+    let mut mcfg = cfg.mrf;
+    if !mcfg.fixed.mu0 {
+        mcfg.mu0 = prior_moments(&BeamCounts::from_counts(counts), 0.0).0;
+    }
+    let fit = match (mcfg.fit, split) {
+        (FitMode::Auto, Some(split)) => {
+            let (fitted, rep) = fit::fit_mrf(split, &mcfg, backend, cfg.max_tile_cells)?;
+            mcfg = fitted;
+            Some(rep)
+        }
+        (FitMode::Auto, None) => {
+            return Err(Error::Param(format!(
+                "{}: --fit auto needs the run's fit split (made by run_static when the \
+         method fits); pass --fit off with explicit values instead",
+                method.name()
+            )));
+        }
+        (FitMode::Off, _) => None,
+    };
+    Ok((mcfg, fit))
 }
 
 /// Run `method` on evidence `counts`: the method step of a static run, shared by `map static` and
@@ -491,27 +564,7 @@ pub fn apply_method(
         StaticMethod::MrfFilter | StaticMethod::MrfPredict
             if cfg.mrf.evidence == EvidenceModel::Bernoulli =>
         {
-            cfg.ogm.validate()?;
-            cfg.mrf.validate()?;
-            let mut mcfg = cfg.mrf;
-            if !mcfg.fixed.mu0 {
-                mcfg.mu0 = prior_moments(&BeamCounts::from_counts(counts), 0.0).0;
-            }
-            let fit = match (mcfg.fit, split) {
-                (FitMode::Auto, Some(split)) => {
-                    let (fitted, rep) = fit::fit_mrf(split, &mcfg, backend, cfg.max_tile_cells)?;
-                    mcfg = fitted;
-                    Some(rep)
-                }
-                (FitMode::Auto, None) => {
-                    return Err(Error::Param(format!(
-                        "{}: --fit auto needs the run's fit split (made by run_static when the \
-                         method fits); pass --fit off with explicit values instead",
-                        method.name()
-                    )));
-                }
-                (FitMode::Off, _) => None,
-            };
+            let (mcfg, fit) = calibrated_config(method, counts, split, cfg, backend)?;
             crate::progress::stage(format!(
                 "{}: the map (Newton on {} cells, β {:.3})",
                 method.name(),

@@ -170,24 +170,36 @@ fn tile_jobs_refuse_what_they_cannot_run() {
         d.join("intel.log.gz"),
     )
     .unwrap();
-    // mrf-predict couples the whole grid: no tiles (yet).
-    let o = fieldmap(
-        d,
-        &[
-            "plan",
-            "--job",
-            "job",
-            "--",
-            "--input",
-            "intel.log.gz",
-            "--method",
-            "mrf-predict",
-            "--out",
-            "m",
-        ],
-    );
-    assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("cannot run in bands"));
+    // grf does not tile (yet); mrf-predict tiles only where the whole grid would not take the
+    // exact variance (then tiles could not reproduce it).
+    for (method, res, why) in [
+        ("grf", "0.1", "does not run in bands yet"),
+        ("mrf-predict", "0.3", "small enough for one process"),
+    ] {
+        let o = fieldmap(
+            d,
+            &[
+                "plan",
+                "--job",
+                "job",
+                "--",
+                "--input",
+                "intel.log.gz",
+                "--method",
+                method,
+                "--resolution",
+                res,
+                "--out",
+                "m",
+            ],
+        );
+        assert!(!o.status.success(), "{method}");
+        assert!(
+            String::from_utf8_lossy(&o.stderr).contains(why),
+            "{method}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+    }
     // No manifest: the error names the file.
     let o = fieldmap(d, &["tile", "nowhere", "--index", "0"]);
     assert!(!o.status.success());
@@ -224,4 +236,102 @@ fn tile_jobs_refuse_what_they_cannot_run() {
     let o = fieldmap(d, &["tile", "job", "--index", "999"]);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("out of range"));
+}
+
+/// Issue 17's tolerance for the tiled `mrf-predict` against the whole-grid run: max |Δp|.
+const PREDICT_MAX_DP: f64 = 1e-3;
+
+/// `mrf-predict` on `log` at 0.1 m: the whole-grid run, and the job in tiles of `rows` rows
+/// through its Schwarz rounds. One wave by hand first: merge then says the next round is pending
+/// (exit 75); a tile whose round record is lost (killed before it wrote it) runs that round
+/// again. Returns the largest |Δ| of `probability` and `beam_probability` and the report's
+/// `schwarz` block.
+fn predict_tiled(log: &str, rows: &str) -> (f64, f64, serde_json::Value) {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::copy(data(log), d.join("log.gz")).unwrap();
+    let map = [
+        "--input",
+        "log.gz",
+        "--method",
+        "mrf-predict",
+        "--resolution",
+        "0.1",
+        "--backend",
+        "cpu",
+        "--quiet",
+    ];
+    let mut single = vec!["map", "static"];
+    single.extend(map);
+    single.extend(["--out", "single"]);
+    ok(&fieldmap(d, &single), "map static");
+    let mut plan = vec!["plan", "--job", "job", "--tile-rows", rows, "--quiet", "--"];
+    plan.extend(map);
+    plan.extend(["--out", "merged"]);
+    ok(&fieldmap(d, &plan), "plan");
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d.join("job/manifest.json")).unwrap())
+            .unwrap();
+    let n = m["tiles"].as_array().unwrap().len();
+    assert!(n >= 3, "{n} tiles");
+    for i in 0..n {
+        ok(
+            &fieldmap(d, &["tile", "job", "--index", &i.to_string(), "--quiet"]),
+            "tile",
+        );
+    }
+    let o = fieldmap(d, &["merge", "job", "--quiet"]);
+    assert_eq!(o.status.code(), Some(75), "{o:?}");
+    assert!(String::from_utf8_lossy(&o.stderr).contains("Schwarz round"));
+    std::fs::remove_file(d.join("job/schwarz/r0001/00001.json")).unwrap();
+    ok(
+        &fieldmap(d, &["tile", "job", "--all", "--jobs", "2", "--quiet"]),
+        "tile --all",
+    );
+    ok(&fieldmap(d, &["merge", "job", "--quiet"]), "merge");
+    let (a, b) = (
+        read_exr(&d.join("single/map.exr")).unwrap(),
+        read_exr(&d.join("merged/map.exr")).unwrap(),
+    );
+    assert_eq!(a.geometry, b.geometry);
+    let dmax = |name: &str| {
+        let (p, q) = (a.get(name).unwrap(), b.get(name).unwrap());
+        p.iter()
+            .zip(q)
+            .fold(0.0f64, |m, (x, y)| m.max((*x as f64 - *y as f64).abs()))
+    };
+    for exact in ["hits", "misses", "observed"] {
+        assert_eq!(dmax(exact), 0.0, "{exact}");
+    }
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d.join("merged/report.json")).unwrap())
+            .unwrap();
+    (
+        dmax("probability"),
+        dmax("beam_probability"),
+        report["tiled"]["schwarz"].clone(),
+    )
+}
+
+fn check_predict(log: &str, rows: &str) {
+    let (dp, dbeam, s) = predict_tiled(log, rows);
+    eprintln!(
+        "{log}: tiles of {rows} rows, {} Schwarz rounds, max |Δp| {dp:.2e}, max |Δ beam p| \
+         {dbeam:.2e}, changes {}",
+        s["rounds"], s["change"]
+    );
+    assert_eq!(s["converged"], true, "{s}");
+    assert!(s["rounds"].as_u64().unwrap() >= 2, "{s}");
+    assert!(dp <= PREDICT_MAX_DP, "max |Δp| {dp:.3e} > {PREDICT_MAX_DP}");
+    assert!(dbeam <= PREDICT_MAX_DP, "max |Δ beam p| {dbeam:.3e}");
+}
+
+#[test]
+fn a_tiled_mrf_predict_job_matches_the_whole_grid_run_on_intel() {
+    check_predict("intel-lab-gfs-corrected/intel-corrected.log.gz", "96");
+}
+
+#[test]
+fn a_tiled_mrf_predict_job_matches_the_whole_grid_run_on_fr079() {
+    check_predict("fr079-gfs-corrected/freiburg-079-corrected.log.gz", "48");
 }

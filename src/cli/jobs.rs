@@ -13,6 +13,7 @@ use super::commands::{in_input, map_static_config, progress, resolve_backend};
 use crate::evidence::Backend;
 use crate::jobs::{self, Manifest};
 use crate::mapping::StaticConfig;
+use crate::methods::static_map::schwarz::{self, SchwarzOptions};
 
 /// `fieldmap plan`.
 #[derive(Debug, Args)]
@@ -37,6 +38,18 @@ pub struct PlanArgs {
     /// With --slurm: memory per task (`--mem`, e.g. 8G); default the cluster's.
     #[arg(long)]
     pub slurm_mem: Option<String>,
+    /// mrf-predict: overlap rows on each side of a tile's local solve (at least 23).
+    #[arg(long, default_value_t = schwarz::DEFAULT_OVERLAP)]
+    pub schwarz_overlap: u32,
+    /// mrf-predict: side of the coarse correction's blocks, cells.
+    #[arg(long, default_value_t = schwarz::DEFAULT_BLOCK)]
+    pub schwarz_block: u32,
+    /// mrf-predict: stop when a round moves no cell by more than this (log odds).
+    #[arg(long, default_value_t = schwarz::DEFAULT_TOL)]
+    pub schwarz_tol: f64,
+    /// mrf-predict: most Schwarz rounds (waves of tiles) before the layers.
+    #[arg(long, default_value_t = schwarz::DEFAULT_MAX_ROUNDS)]
+    pub schwarz_max_rounds: usize,
     /// Quiet: no progress, no summary.
     #[arg(long)]
     pub quiet: bool,
@@ -120,6 +133,12 @@ pub(super) fn plan(p: PlanArgs) -> Result<()> {
         p.map_args.clone(),
         cwd,
         out,
+        SchwarzOptions {
+            overlap: p.schwarz_overlap,
+            block: p.schwarz_block,
+            tol: p.schwarz_tol,
+            max_rounds: p.schwarz_max_rounds,
+        },
         &pb,
     )
     .map_err(context)?;
@@ -195,6 +214,30 @@ pub(super) fn tile(t: TileArgs) -> Result<()> {
     let (_, cfg, backend) = job_config(&m, t.quiet)?;
     let pb = progress(t.quiet, &format!("tile {index}: scans"));
     let input = cfg.input.clone();
+    if m.schwarz.is_some() {
+        let step = jobs::schwarz::step(&m, &dir, &cfg, backend, index, &pb)
+            .map_err(|e| in_input(e, &input))
+            .with_context(|| format!("tile {index} of {}", dir.display()))?;
+        pb.finish_and_clear();
+        if !t.quiet {
+            match step {
+                jobs::schwarz::Step::Skipped => eprintln!("tile {index}: already done, skipped"),
+                jobs::schwarz::Step::Waiting { round } => eprintln!(
+                    "tile {index}: round {round} done, waiting for the other tiles' (run them)"
+                ),
+                jobs::schwarz::Step::Round { record } => eprintln!(
+                    "tile {index}: Schwarz round {} in {:.1} s, largest change {:.2e}",
+                    record.round, record.seconds, record.change
+                ),
+                jobs::schwarz::Step::Final { record } => eprintln!(
+                    "tile {index}: layers after {} round(s) in {:.1} s",
+                    record.schwarz_rounds.unwrap_or(0),
+                    record.seconds
+                ),
+            }
+        }
+        return Ok(());
+    }
     let done = jobs::run_tile(&m, &dir, &cfg, backend, index, &pb)
         .map_err(|e| in_input(e, &input))
         .with_context(|| format!("tile {index} of {}", dir.display()))?;
@@ -217,8 +260,43 @@ pub(super) fn tile(t: TileArgs) -> Result<()> {
     Ok(())
 }
 
-/// Every tile not done yet, `jobs` child processes at a time (`fieldmap tile JOB --index I`).
+/// Every tile not done yet, `jobs` child processes at a time (`fieldmap tile JOB --index I`); for
+/// a Schwarz job (`mrf-predict`), wave after wave until every tile has written its layers.
 fn tile_all(dir: &Path, m: &Manifest, jobs: usize, quiet: bool) -> Result<()> {
+    let Some(opts) = m.schwarz else {
+        return tile_wave(dir, m, jobs, quiet);
+    };
+    for _ in 0..opts.max_rounds + 1 {
+        if m.tiles.iter().all(|t| jobs::tile_done(dir, t.index)) {
+            break;
+        }
+        tile_wave(dir, m, jobs, true)?;
+        if !quiet {
+            eprintln!(
+                "Schwarz: {} round(s) done",
+                jobs::schwarz::complete_rounds(m, dir)
+            );
+        }
+    }
+    if !m.tiles.iter().all(|t| jobs::tile_done(dir, t.index)) {
+        bail!(
+            "{}: tiles still without layers after {} waves",
+            dir.display(),
+            opts.max_rounds + 1
+        );
+    }
+    if !quiet {
+        eprintln!(
+            "all {} tiles have their layers; merge: fieldmap merge {}",
+            m.tiles.len(),
+            dir.display()
+        );
+    }
+    Ok(())
+}
+
+/// One wave: each tile without its layers once, `jobs` child processes at a time.
+fn tile_wave(dir: &Path, m: &Manifest, jobs: usize, quiet: bool) -> Result<()> {
     let exe = std::env::current_exe().context("the fieldmap binary's path")?;
     let mut todo: Vec<usize> = (0..m.tiles.len())
         .filter(|&i| !jobs::tile_done(dir, i))

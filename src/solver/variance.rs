@@ -252,14 +252,18 @@ struct Tile {
     wy: (usize, usize),
 }
 
-fn tiles(width: usize, height: usize, radius: usize) -> Vec<Tile> {
+fn tiles(width: usize, height: usize, radius: usize, rows: RowPart) -> Vec<Tile> {
     let mut out = Vec::new();
-    for y0 in (0..height).step_by(LOCAL_BLOCK) {
+    // Block rows start where `(k + phase) % LOCAL_BLOCK == 0` (the first may be short).
+    let first = rows
+        .rows
+        .0
+        .saturating_sub((rows.rows.0 + rows.phase) % LOCAL_BLOCK);
+    let mut y0 = first;
+    while y0 < rows.rows.1 {
+        let y1 = (y0 + LOCAL_BLOCK - (y0 + rows.phase) % LOCAL_BLOCK).min(height);
         for x0 in (0..width).step_by(LOCAL_BLOCK) {
-            let (x1, y1) = (
-                (x0 + LOCAL_BLOCK).min(width),
-                (y0 + LOCAL_BLOCK).min(height),
-            );
+            let x1 = (x0 + LOCAL_BLOCK).min(width);
             out.push(Tile {
                 bx: (x0, x1),
                 by: (y0, y1),
@@ -267,14 +271,38 @@ fn tiles(width: usize, height: usize, radius: usize) -> Vec<Tile> {
                 wy: (y0.saturating_sub(radius), (y1 + radius).min(height)),
             });
         }
+        y0 = y1;
     }
     out
 }
 
+/// Which rows [`local`] computes, and how its blocks are aligned: block rows start where
+/// `(k + phase) % LOCAL_BLOCK == 0`, so a window of a larger grid whose first row is grid row
+/// `phase` (mod [`LOCAL_BLOCK`]) gets the larger grid's blocks.
+#[derive(Debug, Clone, Copy)]
+struct RowPart {
+    phase: usize,
+    rows: (usize, usize),
+}
+
 /// The local approximation with either window closure; `sys` validated by the caller.
 fn local(sys: &GridSystem, radius: usize, boundary: Boundary) -> Result<Vec<f64>> {
+    let rows = RowPart {
+        phase: 0,
+        rows: (0, sys.height as usize),
+    };
+    local_rows(sys, radius, boundary, rows)
+}
+
+/// [`local`] of the rows `part.rows` only (returned row-major, those rows alone).
+fn local_rows(
+    sys: &GridSystem,
+    radius: usize,
+    boundary: Boundary,
+    part: RowPart,
+) -> Result<Vec<f64>> {
     let (w, h) = (sys.width as usize, sys.height as usize);
-    let tiles = tiles(w, h, radius);
+    let tiles = tiles(w, h, radius, part);
     // Identical window shapes share the ordering and symbolic factorisation (the pattern depends on
     // the shape only).
     let mut shapes: Vec<(usize, usize)> = tiles
@@ -345,11 +373,15 @@ fn local(sys: &GridSystem, radius: usize, boundary: Boundary) -> Result<Vec<f64>
             Ok(block)
         })
         .collect::<Result<Vec<_>>>()?;
-    let mut out = vec![0.0; w * h];
+    let (r0, r1) = part.rows;
+    let mut out = vec![0.0; w * (r1 - r0)];
     for (t, block) in tiles.iter().zip(results) {
         let bw = t.bx.1 - t.bx.0;
         for (row, k) in (t.by.0..t.by.1).enumerate() {
-            out[k * w + t.bx.0..k * w + t.bx.1].copy_from_slice(&block[row * bw..(row + 1) * bw]);
+            if (r0..r1).contains(&k) {
+                let o = (k - r0) * w;
+                out[o + t.bx.0..o + t.bx.1].copy_from_slice(&block[row * bw..(row + 1) * bw]);
+            }
         }
     }
     Ok(out)
@@ -363,6 +395,31 @@ fn local(sys: &GridSystem, radius: usize, boundary: Boundary) -> Result<Vec<f64>
 pub fn variance_local(sys: &GridSystem, radius: usize) -> Result<Vec<f64>> {
     validate(sys, false)?;
     local(sys, radius, Boundary::Conditioned)
+}
+
+/// [`variance_local`] of rows `rows.0 .. rows.1` of `sys`, a window of a larger grid whose first
+/// row is that grid's row `row_origin`: the blocks are the larger grid's, so where every block's
+/// window lies inside `sys` the values equal `variance_local` of the larger grid there, bit for bit
+/// (a tile job's rows; `sys` must hold the larger grid's principal submatrix, see
+/// `laplace::precision_at_fixed`).
+pub fn variance_local_rows(
+    sys: &GridSystem,
+    radius: usize,
+    row_origin: usize,
+    rows: (usize, usize),
+) -> Result<Vec<f64>> {
+    validate(sys, false)?;
+    if !(rows.0 <= rows.1 && rows.1 <= sys.height as usize) {
+        return Err(Error::Param(format!(
+            "internal: variance rows {rows:?} outside a grid of {} rows",
+            sys.height
+        )));
+    }
+    let part = RowPart {
+        phase: row_origin % LOCAL_BLOCK,
+        rows,
+    };
+    local_rows(sys, radius, Boundary::Conditioned, part)
 }
 
 /// Rigorous elementwise bounds `(lower, upper)` on `diag(H⁻¹)` from windows of margin `radius`: the

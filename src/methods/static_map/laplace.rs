@@ -107,6 +107,72 @@ pub struct NewtonReport {
     pub seconds: f64,
 }
 
+/// Field values held fixed just outside a window of whole rows: a Schwarz subdomain's Dirichlet
+/// data (`crate::methods::static_map::schwarz`). `south` is the grid row just below the window's
+/// first row, `north` the one just above its last; `None` where the window reaches the grid's
+/// edge. With both `None` the window is the whole problem.
+///
+/// The fixed cells add the prior's pair terms across the window's edge,
+/// `½ c Σ w_ij (x_i − f_j)²`: the window's energy is then the whole grid's with every cell outside
+/// the window frozen, and its Hessian the principal submatrix of the whole grid's.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct FixedRows {
+    /// The row below the window's first row (`width` values).
+    pub south: Option<Vec<f64>>,
+    /// The row above the window's last row.
+    pub north: Option<Vec<f64>>,
+}
+
+impl FixedRows {
+    /// Each pair across the window's edge: `(cell in the window, fixed value, weight w_ij)`.
+    fn pairs<'a>(
+        &'a self,
+        width: usize,
+        height: usize,
+        w_diag: f64,
+    ) -> impl Iterator<Item = (usize, f64, f64)> + 'a {
+        let rows = [(&self.south, 0), (&self.north, height.saturating_sub(1))];
+        rows.into_iter()
+            .filter_map(|(f, k)| f.as_ref().map(|f| (f, k)))
+            .flat_map(move |(f, k)| {
+                (0..width).flat_map(move |c| {
+                    let i = k * width + c;
+                    let orth = std::iter::once((i, f[c], 1.0));
+                    let left = (c > 0 && w_diag != 0.0).then(|| (i, f[c - 1], w_diag));
+                    let right = (c + 1 < width && w_diag != 0.0).then(|| (i, f[c + 1], w_diag));
+                    orth.chain(left).chain(right)
+                })
+            })
+    }
+
+    fn is_empty(&self) -> bool {
+        self.south.is_none() && self.north.is_none()
+    }
+
+    /// `½ c Σ w (x_i − f_j)²` over the pairs across the edge.
+    fn energy(&self, width: u32, height: u32, prior: &MrfPrior, x: &[f64]) -> f64 {
+        let s: f64 = self
+            .pairs(width as usize, height as usize, prior.w_diag)
+            .map(|(i, f, w)| w * (x[i] - f).powi(2))
+            .sum();
+        0.5 * prior.coupling * s
+    }
+
+    /// Add the pairs' curvature to `sys.d` and their gradient to `sys.b = −∇E` at `x`.
+    fn add_to(&self, sys: &mut GridSystem, x: &[f64]) {
+        let (w, h, wd, c) = (
+            sys.width as usize,
+            sys.height as usize,
+            sys.w_diag,
+            sys.coupling,
+        );
+        for (i, f, wij) in self.pairs(w, h, wd) {
+            sys.d[i] += c * wij;
+            sys.b[i] -= c * wij * (x[i] - f);
+        }
+    }
+}
+
 /// `½ c·xᵀ L_w x = β Σ_pairs w_ij (x_i − x_j)²` over the 8- (or 4-, `w_diag = 0`) neighbourhood.
 pub fn prior_quadratic(width: u32, height: u32, prior: &MrfPrior, x: &[f64]) -> f64 {
     let (w, h) = (width as usize, height as usize);
@@ -140,6 +206,11 @@ pub fn prior_quadratic(width: u32, height: u32, prior: &MrfPrior, x: &[f64]) -> 
 
 /// The posterior energy `E(x)` (module docs).
 pub fn energy(counts: &BeamCounts, model: &MrfModel, x: &[f64]) -> f64 {
+    energy_fixed(counts, model, x, &FixedRows::default())
+}
+
+/// [`energy`] of a window whose outside is held at `fixed`.
+pub fn energy_fixed(counts: &BeamCounts, model: &MrfModel, x: &[f64], fixed: &FixedRows) -> f64 {
     let g = &counts.geometry;
     let (prior, rates) = (&model.prior, &model.rates);
     let data: f64 = counts
@@ -156,12 +227,27 @@ pub fn energy(counts: &BeamCounts, model: &MrfModel, x: &[f64]) -> f64 {
             d + 0.5 * prior.lambda * (x - prior.mu0).powi(2)
         })
         .sum();
-    data + prior_quadratic(g.width, g.height, prior, x)
+    let edge = if fixed.is_empty() {
+        0.0
+    } else {
+        fixed.energy(g.width, g.height, prior, x)
+    };
+    data + prior_quadratic(g.width, g.height, prior, x) + edge
 }
 
 /// The Hessian `H(x)` as a grid system with right-hand side `−∇E(x)` (the Newton system); with
 /// sensor rates the data curvature is the Fisher information (module docs of `beam_model`).
 pub fn newton_system(counts: &BeamCounts, model: &MrfModel, x: &[f64]) -> GridSystem {
+    newton_system_fixed(counts, model, x, &FixedRows::default())
+}
+
+/// [`newton_system`] of a window whose outside is held at `fixed`.
+pub fn newton_system_fixed(
+    counts: &BeamCounts,
+    model: &MrfModel,
+    x: &[f64],
+    fixed: &FixedRows,
+) -> GridSystem {
     let g = &counts.geometry;
     let (prior, rates) = (&model.prior, &model.rates);
     let (d, gdata): (Vec<f64>, Vec<f64>) = counts
@@ -189,6 +275,9 @@ pub fn newton_system(counts: &BeamCounts, model: &MrfModel, x: &[f64]) -> GridSy
         .zip(&gdata)
         .zip(&lx)
         .for_each(|((b, gd), l)| *b = -(gd + l));
+    if !fixed.is_empty() {
+        fixed.add_to(&mut sys, x);
+    }
     sys
 }
 
@@ -239,9 +328,30 @@ pub fn newton_mrf(
     backend: Backend,
     max_tile_cells: Option<u64>,
 ) -> Result<(Vec<f64>, NewtonReport)> {
+    newton_mrf_fixed(
+        counts,
+        model,
+        x0,
+        opts,
+        backend,
+        max_tile_cells,
+        &FixedRows::default(),
+    )
+}
+
+/// [`newton_mrf`] on a window whose outside is held at `fixed` (a Schwarz subdomain solve).
+pub fn newton_mrf_fixed(
+    counts: &BeamCounts,
+    model: &MrfModel,
+    x0: Option<&[f64]>,
+    opts: &NewtonOptions,
+    backend: Backend,
+    max_tile_cells: Option<u64>,
+    fixed: &FixedRows,
+) -> Result<(Vec<f64>, NewtonReport)> {
     let t = Instant::now();
     let mut x = x0.map_or_else(|| initial_guess(counts, &model.prior), <[f64]>::to_vec);
-    let mut e = energy(counts, model, &x);
+    let mut e = energy_fixed(counts, model, &x, fixed);
     let mut rep = NewtonReport {
         energy: vec![e],
         solver_converged: true,
@@ -249,7 +359,7 @@ pub fn newton_mrf(
     };
     let mut g0 = None;
     for _ in 0..opts.max_steps {
-        let sys = newton_system(counts, model, &x);
+        let sys = newton_system_fixed(counts, model, &x, fixed);
         let gnorm = sys.b.par_iter().map(|v| v * v).sum::<f64>().sqrt();
         let g0v = *g0.get_or_insert(gnorm);
         if gnorm == 0.0 {
@@ -273,7 +383,7 @@ pub fn newton_mrf(
         let mut accepted = None;
         for _ in 0..40 {
             let trial: Vec<f64> = x.par_iter().zip(&dx).map(|(x, d)| x + alpha * d).collect();
-            let et = energy(counts, model, &trial);
+            let et = energy_fixed(counts, model, &trial, fixed);
             rep.stencil_passes += 1;
             if et <= e + 1e-4 * alpha * slope.min(0.0) && et.is_finite() {
                 accepted = Some((trial, et));
@@ -307,7 +417,18 @@ pub fn newton_mrf(
 
 /// The Laplace posterior precision at `x` (the Newton system's matrix; its `b` is unused).
 pub fn precision_at(counts: &BeamCounts, model: &MrfModel, x: &[f64]) -> GridSystem {
-    let mut sys = newton_system(counts, model, x);
+    precision_at_fixed(counts, model, x, &FixedRows::default())
+}
+
+/// [`precision_at`] of a window whose outside is held at `fixed`: the principal submatrix of the
+/// whole grid's precision.
+pub fn precision_at_fixed(
+    counts: &BeamCounts,
+    model: &MrfModel,
+    x: &[f64],
+    fixed: &FixedRows,
+) -> GridSystem {
+    let mut sys = newton_system_fixed(counts, model, x, fixed);
     sys.b.iter_mut().for_each(|b| *b = 0.0);
     sys
 }

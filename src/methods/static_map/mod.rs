@@ -11,6 +11,7 @@ pub mod grf_solve;
 pub mod laplace;
 pub mod mrf;
 pub mod ogm;
+pub mod schwarz;
 
 /// The static methods the CLI offers (`--method`).
 #[derive(

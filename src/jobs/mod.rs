@@ -18,6 +18,8 @@
 //! counts), `slurm/` (with `plan --slurm`). Tiles check the input against the manifest's stamp
 //! before they start.
 
+pub mod schwarz;
+
 use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -26,8 +28,10 @@ use crate::banded::{self, BandContext, BandSink, BandedReport};
 use crate::error::{Error, Location, Result};
 use crate::evidence::{AccumulateReport, Backend};
 use crate::grid::{GridGeometry, RowBand};
-use crate::mapping::{StaticConfig, geometry_for, survey_for};
+use crate::mapping::{StaticConfig, calibrated_config, count_static, geometry_for, survey_for};
 use crate::methods::static_map::StaticMethod;
+use crate::methods::static_map::beam_model::EvidenceModel;
+use crate::methods::static_map::schwarz::{CoarseReport, SchwarzOptions};
 use crate::output;
 
 /// The manifest's file name in a job folder.
@@ -59,10 +63,30 @@ pub struct Manifest {
     pub halo_rows: u32,
     /// The calibrated filter's μ₀ for every tile (`None` where the method has none).
     pub mu0: Option<f64>,
+    /// The calibrated `mrf-predict`'s parameters, fitted once by `plan` (`None` for other methods).
+    #[serde(default)]
+    pub mrf: Option<MrfFitted>,
+    /// The Schwarz iteration of a `mrf-predict` job (`None`: one wave of tiles, no rounds).
+    #[serde(default)]
+    pub schwarz: Option<SchwarzOptions>,
     /// Where `merge` writes the outputs (`--out` of `map_args`, absolute).
     pub out: PathBuf,
     /// The tiles, north to south.
     pub tiles: Vec<TileSpec>,
+}
+
+/// The calibrated MRF parameters `plan` fixed (μ₀ by the moment rule, the rest by `--fit auto`,
+/// or as given).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct MrfFitted {
+    /// β.
+    pub j: f64,
+    /// λ.
+    pub lambda: f64,
+    /// μ₀ (log odds).
+    pub mu0: f64,
+    /// Registration spread σ, metres.
+    pub reg_sigma: f64,
 }
 
 /// The input a job was planned on: tiles refuse a log that changed since.
@@ -88,7 +112,8 @@ pub struct TileSpec {
 }
 
 impl TileSpec {
-    fn band(&self) -> RowBand {
+    /// The tile's rows.
+    pub fn band(&self) -> RowBand {
         RowBand {
             row0: self.row0,
             rows: self.rows,
@@ -111,6 +136,12 @@ pub struct TileRecord {
     pub seconds: f64,
     /// Peak resident memory of the tile's process, bytes.
     pub peak_rss_bytes: Option<u64>,
+    /// Schwarz rounds before the layers (`mrf-predict` jobs).
+    #[serde(default)]
+    pub schwarz_rounds: Option<usize>,
+    /// The coarse step of the last round (`mrf-predict` jobs).
+    #[serde(default)]
+    pub schwarz_last: Option<CoarseReport>,
 }
 
 /// Size and CRC-32 of `path`, streamed.
@@ -150,12 +181,54 @@ pub fn plan(
     map_args: Vec<String>,
     cwd: PathBuf,
     out: PathBuf,
+    schwarz_opts: SchwarzOptions,
     progress: &indicatif::ProgressBar,
 ) -> Result<Manifest> {
-    let halo = banded::halo_rows(cfg)?;
+    let predict = cfg.method == StaticMethod::MrfPredict;
+    let halo = if predict {
+        if cfg.mrf.evidence != EvidenceModel::Bernoulli {
+            return Err(Error::Param(
+                "mrf-predict tiles run the calibrated model (the default --evidence bernoulli);                  the thesis's summed evidence is not tiled"
+                    .into(),
+            ));
+        }
+        schwarz_opts.validate()?;
+        0
+    } else {
+        banded::halo_rows(cfg)?
+    };
     let input = stamp(&cfg.input)?;
-    let (survey, _) = survey_for(cfg)?;
+    let (survey, survey_s) = survey_for(cfg)?;
     let geometry = geometry_for(cfg, &survey)?;
+    // mrf-predict: μ₀ and the fit from the whole grid's counts, once, for every tile.
+    let (halo, mrf) = if predict {
+        if geometry.len() <= crate::methods::static_map::mrf::VARIANCE_EXACT_CELLS {
+            return Err(Error::Param(format!(
+                "a {}×{} grid is small enough for one process (the whole-grid run computes its                  exact variance): run map static instead of tiles",
+                geometry.width, geometry.height
+            )));
+        }
+        let counted = count_static(cfg, backend, progress, &survey, survey_s)?;
+        let (mcfg, _) = calibrated_config(
+            cfg.method,
+            &counted.counts,
+            counted.fit_split.as_ref(),
+            cfg,
+            backend,
+        )?;
+        let reach = schwarz::registration_reach(mcfg.reg_sigma, geometry.resolution);
+        (
+            schwarz_opts.overlap + 1 + reach,
+            Some(MrfFitted {
+                j: mcfg.j,
+                lambda: mcfg.lambda,
+                mu0: mcfg.mu0,
+                reg_sigma: mcfg.reg_sigma,
+            }),
+        )
+    } else {
+        (halo, None)
+    };
     let band_rows = band_rows.unwrap_or_else(|| banded::auto_band_rows(&geometry));
     let (rows, bands) = banded::bands_of(&geometry, band_rows);
     // μ₀ from the first band's window, as the banded run computes it (needs the beams).
@@ -178,6 +251,8 @@ pub fn plan(
         band_rows: rows,
         halo_rows: halo,
         mu0,
+        mrf,
+        schwarz: predict.then_some(schwarz_opts),
         out,
         tiles: bands
             .iter()
@@ -190,9 +265,11 @@ pub fn plan(
             .collect(),
     };
     let tiles = job.join("tiles");
-    if tiles.exists() {
-        // A new plan invalidates every tile of the old one.
-        std::fs::remove_dir_all(&tiles).map_err(|e| Error::io(&tiles, e))?;
+    for old in [&tiles, &job.join("schwarz")] {
+        if old.exists() {
+            // A new plan invalidates every tile (and round) of the old one.
+            std::fs::remove_dir_all(old).map_err(|e| Error::io(old, e))?;
+        }
     }
     std::fs::create_dir_all(&tiles).map_err(|e| Error::io(&tiles, e))?;
     output::report::write_json(&job.join(MANIFEST), &manifest)?;
@@ -252,6 +329,11 @@ pub fn run_tile(
             m.tiles.len()
         ))
     })?;
+    if m.schwarz.is_some() {
+        return Err(Error::Param(
+            "internal: a Schwarz job's tiles run through jobs::schwarz::step".into(),
+        ));
+    }
     if tile_done(job, index) {
         return Ok(None);
     }
@@ -286,6 +368,8 @@ pub fn run_tile(
         beams: ctx.beams.len() as u64,
         seconds: clock.elapsed().as_secs_f64(),
         peak_rss_bytes: banded::peak_rss_bytes(),
+        schwarz_rounds: None,
+        schwarz_last: None,
     };
     // The record last: its presence marks the tile done.
     output::report::write_json(&json, &record)?;
@@ -325,6 +409,15 @@ pub fn merge(
         .filter(|t| !tile_done(job, t.index))
         .map(|t| t.index.to_string())
         .collect();
+    if !missing.is_empty() && m.schwarz.is_some() {
+        let done = schwarz::complete_rounds(m, job);
+        return Err(Error::Pending(format!(
+            "{} has finished {done} Schwarz round(s) (at most {} before the layers): run the              tiles again (`fieldmap tile {} --all`, or another array) and merge after them",
+            job.display(),
+            m.schwarz.map_or(0, |s| s.max_rounds),
+            job.display()
+        )));
+    }
     if !missing.is_empty() {
         return Err(Error::Param(format!(
             "{} of {} tiles not done yet (indices {}): run `fieldmap tile {} --index I` for them",
@@ -347,6 +440,7 @@ pub fn merge(
     let mut sink = BandSink::create(dir, cfg, &m.geometry)?;
     let mut accumulate = AccumulateReport::default();
     let (mut seconds_max, mut rss_max) = (0.0f64, None::<u64>);
+    let mut finals = Vec::new();
     for t in &m.tiles {
         let (exr, json) = tile_files(job, t.index);
         let record: TileRecord = output::report::read_json(&json, "a tile record")?;
@@ -382,10 +476,15 @@ pub fn merge(
             rep.timings_s[k] += r.timings_s[k];
         }
         rep.beams = record.beams;
-        accumulate = record.accumulate;
+        accumulate = record.accumulate.clone();
         seconds_max = seconds_max.max(record.seconds);
         rss_max = rss_max.max(record.peak_rss_bytes);
+        finals.push(record);
     }
+    let schwarz = match m.schwarz {
+        Some(_) => Some(schwarz::report(m, job, &finals)?),
+        None => None,
+    };
     let factor = sink.finish()?;
     rep.peak_rss_bytes = banded::peak_rss_bytes();
     let tiled = serde_json::json!({
@@ -394,6 +493,8 @@ pub fn merge(
         "tile_seconds_max": seconds_max,
         "tile_peak_rss_bytes_max": rss_max,
         "mu0": m.mu0,
+        "mrf": m.mrf,
+        "schwarz": schwarz,
     });
     banded::write_banded_report(
         dir,
@@ -445,13 +546,29 @@ pub fn write_slurm(
         q(exe),
         q(&job)
     );
+    // A Schwarz job's merge finds the next round pending (exit 75) until the iteration ends:
+    // it then submits the next wave of tiles and itself after them.
+    let run_merge = if m.schwarz.is_some() {
+        format!(
+            "set -uo pipefail\nrc=0\n{} merge {} --quiet || rc=$?\nif [ \"$rc\" -eq 75 ]; then\n  \
+             cd {}\n  array=$(sbatch --parsable tiles.sbatch) || exit 1\n  \
+             sbatch --parsable --dependency=afterok:\"${{array%%;*}}\" merge.sbatch || exit 1\n  \
+             exit 0\nfi\nexit \"$rc\"\n",
+            q(exe),
+            q(&job),
+            q(&dir)
+        )
+    } else {
+        format!(
+            "set -euo pipefail\nexec {} merge {} --quiet\n",
+            q(exe),
+            q(&job)
+        )
+    };
     let merge = format!(
-        "#!/bin/bash\n#SBATCH --job-name=fieldmap-merge\n#SBATCH --output={}/merge.log\n{}\
-         set -euo pipefail\nexec {} merge {} --quiet\n",
+        "#!/bin/bash\n#SBATCH --job-name=fieldmap-merge\n#SBATCH --output={}/merge-%j.log\n{}{run_merge}",
         dir.display(),
         mem.map_or(String::new(), |m| format!("#SBATCH --mem={m}\n")),
-        q(exe),
-        q(&job)
     );
     let submit = format!(
         "#!/bin/bash\n# Submit the tiles as a job array, then the merge once all of them succeeded.\n\
