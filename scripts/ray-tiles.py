@@ -10,6 +10,9 @@ fieldmap binary (--fieldmap; default the one on PATH). Tiles are idempotent (`fi
 skips a tile already done and writes atomically), so a retried task never merges a half-written
 tile. Needs the `ray` package (pip install ray).
 
+A `mrf-predict` job iterates (Schwarz rounds): the driver runs wave after wave of tiles until
+`fieldmap merge` stops answering 75 ("another round pending"), at most the manifest's rounds + 1.
+
 Testing: FIELDMAP_RAY_KILL_TILE=I makes the first attempt of tile I kill its fieldmap process
 mid-run with SIGKILL, to show the retry (scripts/ray-test).
 """
@@ -55,13 +58,14 @@ def main():
     ap.add_argument("--retries", type=int, default=3, help="retries per tile (default 3)")
     ap.add_argument("--cpus-per-tile", type=float, default=1.0)
     ap.add_argument("--gpus-per-tile", type=float, default=0.0)
-    ap.add_argument("--no-merge", action="store_true", help="run the tiles only")
+    ap.add_argument("--no-merge", action="store_true", help="run the tiles only (one wave; not for mrf-predict jobs, whose merge decides the next round)")
     args = ap.parse_args()
 
     job = os.path.abspath(args.job)
     fieldmap = os.path.abspath(args.fieldmap) if os.path.exists(args.fieldmap) else args.fieldmap
     with open(os.path.join(job, "manifest.json")) as f:
-        tiles = json.load(f)["tiles"]
+        manifest = json.load(f)
+    tiles = manifest["tiles"]
     kill_tile = int(os.environ.get("FIELDMAP_RAY_KILL_TILE", "-1"))
 
     ray.init(address=args.address, include_dashboard=False, log_to_driver=False)
@@ -71,21 +75,38 @@ def main():
         num_cpus=args.cpus_per_tile,
         num_gpus=args.gpus_per_tile,
     )
-    refs = [task.remote(fieldmap, job, t["index"], kill_tile) for t in tiles]
-    pending, failed = list(refs), []
-    while pending:
-        ready, pending = ray.wait(pending, num_returns=1)
-        try:
-            print(f"tile {ray.get(ready[0])} done", file=sys.stderr)
-        except Exception as e:  # the tile failed after its retries
-            failed.append(str(e))
+    schwarz = manifest.get("schwarz")
+    waves = schwarz["max_rounds"] + 1 if schwarz else 1
+    for wave in range(waves):
+        refs = [task.remote(fieldmap, job, t["index"], kill_tile) for t in tiles]
+        pending, failed = list(refs), []
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            try:
+                print(f"wave {wave + 1}: tile {ray.get(ready[0])} done", file=sys.stderr)
+            except Exception as e:  # the tile failed after its retries
+                failed.append(str(e))
+        if failed:
+            ray.shutdown()
+            print(f"{len(failed)} tiles failed:\n" + "\n".join(failed), file=sys.stderr)
+            return 1
+        if args.no_merge and not schwarz:
+            break
+        # Exit 75: the Schwarz iteration needs another wave before the layers.
+        rc = subprocess.run([fieldmap, "merge", job, "--quiet"]).returncode
+        if rc == 0:
+            print(f"merged {len(tiles)} tiles after {wave + 1} wave(s)", file=sys.stderr)
+            break
+        if rc != 75:
+            ray.shutdown()
+            print(f"fieldmap merge exited with {rc}", file=sys.stderr)
+            return 1
+    else:
+        if schwarz:
+            ray.shutdown()
+            print(f"not merged after {waves} waves", file=sys.stderr)
+            return 1
     ray.shutdown()
-    if failed:
-        print(f"{len(failed)} tiles failed:\n" + "\n".join(failed), file=sys.stderr)
-        return 1
-    if not args.no_merge:
-        subprocess.run([fieldmap, "merge", job, "--quiet"], check=True)
-        print(f"merged {len(tiles)} tiles", file=sys.stderr)
     return 0
 
 

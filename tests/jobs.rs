@@ -170,12 +170,18 @@ fn tile_jobs_refuse_what_they_cannot_run() {
         d.join("intel.log.gz"),
     )
     .unwrap();
-    // grf does not tile (yet); mrf-predict tiles only where the whole grid would not take the
-    // exact variance (then tiles could not reproduce it).
+    // grf tiles only at the evidence resolution; mrf-predict only where the whole grid would not
+    // take the exact variance (then tiles could not reproduce it).
     for (method, res, why) in [
-        ("grf", "0.1", "does not run in bands yet"),
+        (
+            "grf --query-resolution 0.05",
+            "0.1",
+            "--query-resolution is not tiled",
+        ),
         ("mrf-predict", "0.3", "small enough for one process"),
     ] {
+        let mut words: Vec<&str> = method.split(' ').collect();
+        let method = words.remove(0);
         let o = fieldmap(
             d,
             &[
@@ -191,7 +197,10 @@ fn tile_jobs_refuse_what_they_cannot_run() {
                 res,
                 "--out",
                 "m",
-            ],
+            ]
+            .into_iter()
+            .chain(words)
+            .collect::<Vec<_>>(),
         );
         assert!(!o.status.success(), "{method}");
         assert!(
@@ -238,15 +247,15 @@ fn tile_jobs_refuse_what_they_cannot_run() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("out of range"));
 }
 
-/// Issue 17's tolerance for the tiled `mrf-predict` against the whole-grid run: max |Δp|.
-const PREDICT_MAX_DP: f64 = 1e-3;
+/// Issue 17's tolerance for the tiled `mrf-predict` and `grf` against the whole-grid run: max |Δp|.
+const ITERATED_MAX_DP: f64 = 1e-3;
 
-/// `mrf-predict` on `log` at 0.1 m: the whole-grid run, and the job in tiles of `rows` rows
-/// through its Schwarz rounds. One wave by hand first: merge then says the next round is pending
+/// `method` (`mrf-predict` or `grf`) on `log` at 0.1 m: the whole-grid run, and the job in tiles
+/// of `rows` rows through its Schwarz rounds. One wave by hand first: merge then says the next round is pending
 /// (exit 75); a tile whose round record is lost (killed before it wrote it) runs that round
 /// again. Returns the largest |Δ| of `probability` and `beam_probability` and the report's
 /// `schwarz` block.
-fn predict_tiled(log: &str, rows: &str) -> (f64, f64, serde_json::Value) {
+fn iterated_tiled(log: &str, rows: &str, method: &str) -> (f64, f64, serde_json::Value) {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     std::fs::copy(data(log), d.join("log.gz")).unwrap();
@@ -254,7 +263,7 @@ fn predict_tiled(log: &str, rows: &str) -> (f64, f64, serde_json::Value) {
         "--input",
         "log.gz",
         "--method",
-        "mrf-predict",
+        method,
         "--resolution",
         "0.1",
         "--backend",
@@ -313,25 +322,41 @@ fn predict_tiled(log: &str, rows: &str) -> (f64, f64, serde_json::Value) {
     )
 }
 
-fn check_predict(log: &str, rows: &str) {
-    let (dp, dbeam, s) = predict_tiled(log, rows);
+fn check_iterated(log: &str, rows: &str, method: &str) {
+    let (dp, dbeam, s) = iterated_tiled(log, rows, method);
     eprintln!(
-        "{log}: tiles of {rows} rows, {} Schwarz rounds, max |Δp| {dp:.2e}, max |Δ beam p| \
+        "{method} on {log}: tiles of {rows} rows, {} Schwarz rounds, max |Δp| {dp:.2e}, max |Δ beam p| \
          {dbeam:.2e}, changes {}",
         s["rounds"], s["change"]
     );
     assert_eq!(s["converged"], true, "{s}");
     assert!(s["rounds"].as_u64().unwrap() >= 2, "{s}");
-    assert!(dp <= PREDICT_MAX_DP, "max |Δp| {dp:.3e} > {PREDICT_MAX_DP}");
-    assert!(dbeam <= PREDICT_MAX_DP, "max |Δ beam p| {dbeam:.3e}");
+    assert!(
+        dp <= ITERATED_MAX_DP,
+        "max |Δp| {dp:.3e} > {ITERATED_MAX_DP}"
+    );
+    assert!(dbeam <= ITERATED_MAX_DP, "max |Δ beam p| {dbeam:.3e}");
 }
+
+const INTEL: &str = "intel-lab-gfs-corrected/intel-corrected.log.gz";
+const FR079: &str = "fr079-gfs-corrected/freiburg-079-corrected.log.gz";
 
 #[test]
 fn a_tiled_mrf_predict_job_matches_the_whole_grid_run_on_intel() {
-    check_predict("intel-lab-gfs-corrected/intel-corrected.log.gz", "96");
+    check_iterated(INTEL, "96", "mrf-predict");
 }
 
 #[test]
 fn a_tiled_mrf_predict_job_matches_the_whole_grid_run_on_fr079() {
-    check_predict("fr079-gfs-corrected/freiburg-079-corrected.log.gz", "48");
+    check_iterated(FR079, "48", "mrf-predict");
+}
+
+#[test]
+fn a_tiled_grf_job_matches_the_whole_grid_run_on_intel() {
+    check_iterated(INTEL, "96", "grf");
+}
+
+#[test]
+fn a_tiled_grf_job_matches_the_whole_grid_run_on_fr079() {
+    check_iterated(FR079, "48", "grf");
 }

@@ -66,7 +66,10 @@ pub struct Manifest {
     /// The calibrated `mrf-predict`'s parameters, fitted once by `plan` (`None` for other methods).
     #[serde(default)]
     pub mrf: Option<MrfFitted>,
-    /// The Schwarz iteration of a `mrf-predict` job (`None`: one wave of tiles, no rounds).
+    /// The calibrated `grf`'s parameters and local-map plan, fixed by `plan` (`None` for other methods).
+    #[serde(default)]
+    pub grf: Option<crate::methods::static_map::grf_tiles::GrfFitted>,
+    /// The Schwarz iteration of a `mrf-predict` or `grf` job (`None`: one wave of tiles, no rounds).
     #[serde(default)]
     pub schwarz: Option<SchwarzOptions>,
     /// Where `merge` writes the outputs (`--out` of `map_args`, absolute).
@@ -185,7 +188,18 @@ pub fn plan(
     progress: &indicatif::ProgressBar,
 ) -> Result<Manifest> {
     let predict = cfg.method == StaticMethod::MrfPredict;
-    let halo = if predict {
+    let grf = cfg.method == StaticMethod::Grf;
+    let halo = if grf {
+        if cfg.grf.evidence != EvidenceModel::Bernoulli || cfg.grf.refine != 1 {
+            return Err(Error::Param(
+                "grf tiles run the calibrated model (the default --evidence bernoulli) at the \
+                 evidence resolution: neither --evidence summed nor --query-resolution is tiled"
+                    .into(),
+            ));
+        }
+        schwarz_opts.validate()?;
+        0
+    } else if predict {
         if cfg.mrf.evidence != EvidenceModel::Bernoulli {
             return Err(Error::Param(
                 "mrf-predict tiles run the calibrated model (the default --evidence bernoulli);                  the thesis's summed evidence is not tiled"
@@ -229,6 +243,34 @@ pub fn plan(
     } else {
         (halo, None)
     };
+    // grf: the same, and the local-map plan (core side, margin) of the whole grid.
+    let (halo, grf_fitted) = if grf {
+        let counted = count_static(cfg, backend, progress, &survey, survey_s)?;
+        let mut gcfg = cfg.grf;
+        if gcfg.fit == crate::methods::static_map::mrf::FitMode::Auto {
+            let split = counted
+                .fit_split
+                .as_ref()
+                .ok_or_else(|| Error::Param("grf: --fit auto needs the fit split".into()))?;
+            gcfg = crate::methods::static_map::fit::fit_grf(split, &gcfg, backend)?.0;
+        }
+        let beams =
+            crate::methods::static_map::beam_model::BeamCounts::from_counts(&counted.counts)
+                .registered(gcfg.reg_sigma / geometry.resolution);
+        let setup = crate::methods::static_map::grf_laplace::setup(&beams, &gcfg, backend);
+        let fitted = crate::methods::static_map::grf_tiles::GrfFitted::of(
+            &setup,
+            gcfg.kernel,
+            gcfg.reg_sigma,
+        );
+        let reach = schwarz::registration_reach(gcfg.reg_sigma, geometry.resolution);
+        (
+            schwarz_opts.overlap + fitted.margin + fitted.tile + reach,
+            Some(fitted),
+        )
+    } else {
+        (halo, None)
+    };
     let band_rows = band_rows.unwrap_or_else(|| banded::auto_band_rows(&geometry));
     let (rows, bands) = banded::bands_of(&geometry, band_rows);
     // μ₀ from the first band's window, as the banded run computes it (needs the beams).
@@ -252,7 +294,8 @@ pub fn plan(
         halo_rows: halo,
         mu0,
         mrf,
-        schwarz: predict.then_some(schwarz_opts),
+        grf: grf_fitted,
+        schwarz: (predict || grf).then_some(schwarz_opts),
         out,
         tiles: bands
             .iter()

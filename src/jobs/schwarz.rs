@@ -305,12 +305,7 @@ fn iterate_after(
     let sums: Vec<(RowBand, &BlockSums)> =
         records.iter().map(|r| (r.tile.band(), &r.sums)).collect();
     let (e, coarse) = schwarz::coarse_correction(grid, &mcfg.model().prior, &sums, &seams)?;
-    let mut x = Vec::with_capacity(ring.rows as usize * w as usize);
-    for t in &sorted {
-        if let Some(part) = intersect(ring, t.band()) {
-            x.extend(read_rows(&round_files(job, round, t.index).0, w, t, part)?);
-        }
-    }
+    let mut x = read_iterate(m, job, round, ring)?;
     grid.prolong(&e, ring, &mut x);
     Ok((x, coarse, change, records))
 }
@@ -341,12 +336,17 @@ pub fn step(
     if round_files(job, done + 1, index).1.exists() {
         return Ok(Step::Waiting { round: done + 1 });
     }
-    let mcfg = fitted_config(m, cfg)?;
-    let model = mcfg.model();
     let g = m.geometry;
-    let win = schwarz::windows(g.height, tile.band(), opts.overlap);
     let t_ev = Instant::now();
     let (counts, cwin, counted) = window_counts(m, job, cfg, backend, &tile, progress)?;
+    if m.method == crate::methods::static_map::StaticMethod::Grf {
+        return grf_step(
+            m, job, cfg, backend, tile, done, counts, cwin, counted, clock,
+        );
+    }
+    let mcfg = fitted_config(m, cfg)?;
+    let model = mcfg.model();
+    let win = schwarz::windows(g.height, tile.band(), opts.overlap);
     let beams = BeamCounts::from_counts(&counts).registered(mcfg.reg_sigma / g.resolution);
     let evidence_s = t_ev.elapsed().as_secs_f64();
     let solve_beams = schwarz::beams_rows(&beams, &g, cwin, win.solve);
@@ -372,29 +372,10 @@ pub fn step(
             &model,
             cfg.ogm.break_even(),
         )?;
-        let (exr, json) = tile_files(job, index);
-        output::write_exr(&exr, &layers)?;
-        let mut timings_s = [0.0; 5];
-        timings_s[2] = evidence_s;
-        timings_s[3] = t_m.elapsed().as_secs_f64();
-        let record = TileRecord {
-            tile,
-            report: BandedReport {
-                solver_converged: converged,
-                timings_s,
-                ..BandedReport::default()
-            },
-            accumulate: counted.accumulate,
-            beams: counted.beams,
-            seconds: clock.elapsed().as_secs_f64(),
-            peak_rss_bytes: banded::peak_rss_bytes(),
-            schwarz_rounds: Some(done),
-            schwarz_last: coarse,
-        };
-        output::report::write_json(&json, &record)?;
-        return Ok(Step::Final {
-            record: Box::new(record),
-        });
+        let timings = [evidence_s, t_m.elapsed().as_secs_f64()];
+        return finish(
+            job, tile, layers, converged, done, coarse, counted, timings, clock,
+        );
     }
     let newton = NewtonOptions {
         solve: mcfg.solve,
@@ -412,30 +393,186 @@ pub fn step(
         backend,
         cfg.max_tile_cells,
     )?;
-    let round = done + 1;
-    let (f64_path, json) = round_files(job, round, index);
+    write_round(
+        job,
+        tile,
+        done + 1,
+        r.z,
+        r.change,
+        r.sums,
+        r.newton.steps,
+        coarse,
+        clock,
+    )
+}
+
+/// Write tile `tile`'s round `round`: its values, then its record (which marks it done); drop its
+/// values of round − 2, which no tile reads any more.
+#[expect(clippy::too_many_arguments, reason = "the record's fields")]
+fn write_round(
+    job: &Path,
+    tile: TileSpec,
+    round: usize,
+    z: Vec<f64>,
+    change: f64,
+    sums: BlockSums,
+    newton_steps: usize,
+    coarse_before: Option<CoarseReport>,
+    clock: Instant,
+) -> Result<Step> {
+    let (f64_path, json) = round_files(job, round, tile.index);
     let dir = round_dir(job, round);
     std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
-    output::write_atomic_bytes(&f64_path, &f64_bytes(&r.z))?;
+    output::write_atomic_bytes(&f64_path, &f64_bytes(&z))?;
     let record = RoundRecord {
         round,
         tile,
-        change: r.change,
-        sums: r.sums,
-        newton_steps: r.newton.steps,
-        coarse_before: coarse,
+        change,
+        sums,
+        newton_steps,
+        coarse_before,
         seconds: clock.elapsed().as_secs_f64(),
         peak_rss_bytes: banded::peak_rss_bytes(),
     };
     output::report::write_json(&json, &record)?;
     if round >= 3 {
-        // Round − 2's values: every tile has finished round − 1, the last to read them.
-        let old = round_files(job, round - 2, index).0;
-        let _ = std::fs::remove_file(old);
+        // Every tile has finished round − 1, the last round to read round − 2's values.
+        let _ = std::fs::remove_file(round_files(job, round - 2, tile.index).0);
     }
     Ok(Step::Round {
         record: Box::new(record),
     })
+}
+
+/// Write tile `tile`'s layers and its final record (`tiles/`, as any method's tile).
+/// `timings`: evidence and method seconds.
+#[expect(clippy::too_many_arguments, reason = "the record's fields")]
+fn finish(
+    job: &Path,
+    tile: TileSpec,
+    layers: crate::grid::LayerSet,
+    converged: bool,
+    rounds: usize,
+    coarse: Option<CoarseReport>,
+    counted: Counted,
+    timings: [f64; 2],
+    clock: Instant,
+) -> Result<Step> {
+    let (exr, json) = tile_files(job, tile.index);
+    output::write_exr(&exr, &layers)?;
+    let mut timings_s = [0.0; 5];
+    timings_s[2] = timings[0];
+    timings_s[3] = timings[1];
+    let record = TileRecord {
+        tile,
+        report: BandedReport {
+            solver_converged: converged,
+            timings_s,
+            ..BandedReport::default()
+        },
+        accumulate: counted.accumulate,
+        beams: counted.beams,
+        seconds: clock.elapsed().as_secs_f64(),
+        peak_rss_bytes: banded::peak_rss_bytes(),
+        schwarz_rounds: Some(rounds),
+        schwarz_last: coarse,
+    };
+    output::report::write_json(&json, &record)?;
+    Ok(Step::Final {
+        record: Box::new(record),
+    })
+}
+
+/// The values of rows `rows` after round `round`, from the tiles' files.
+fn read_iterate(m: &Manifest, job: &Path, round: usize, rows: RowBand) -> Result<Vec<f64>> {
+    let mut sorted: Vec<&TileSpec> = m.tiles.iter().collect();
+    sorted.sort_by_key(|t| t.row0);
+    let mut x = Vec::with_capacity(rows.rows as usize * m.geometry.width as usize);
+    for t in sorted {
+        if let Some(part) = intersect(rows, t.band()) {
+            x.extend(read_rows(
+                &round_files(job, round, t.index).0,
+                m.geometry.width,
+                t,
+                part,
+            )?);
+        }
+    }
+    Ok(x)
+}
+
+/// A `grf` tile's step (module docs of `methods::static_map::grf_tiles`): no coarse level, the
+/// round's iterate on the regression window read from the tiles' files.
+#[expect(clippy::too_many_arguments, reason = "the step's state")]
+fn grf_step(
+    m: &Manifest,
+    job: &Path,
+    cfg: &StaticConfig,
+    backend: Backend,
+    tile: TileSpec,
+    done: usize,
+    counts: Counts,
+    cwin: RowBand,
+    counted: Counted,
+    clock: Instant,
+) -> Result<Step> {
+    use crate::methods::static_map::grf_tiles;
+    let opts = m
+        .schwarz
+        .ok_or_else(|| Error::Param("the manifest has no Schwarz options".into()))?;
+    let fitted = m
+        .grf
+        .ok_or_else(|| Error::Param("the manifest has no fitted grf parameters".into()))?;
+    let g = m.geometry;
+    let setup = fitted.setup(backend);
+    let win = grf_tiles::windows(
+        g.height,
+        tile.band(),
+        opts.overlap,
+        fitted.tile,
+        fitted.margin,
+    );
+    let t_ev = Instant::now();
+    let beams = BeamCounts::from_counts(&counts).registered(fitted.reg_sigma / g.resolution);
+    let beams = schwarz::beams_rows(&beams, &g, cwin, win.regress);
+    let evidence_s = t_ev.elapsed().as_secs_f64();
+    let t_m = Instant::now();
+    let (x, converged) = if done == 0 {
+        (
+            crate::methods::static_map::grf_laplace::start(&beams, setup.mu0),
+            false,
+        )
+    } else {
+        let change = m
+            .tiles
+            .iter()
+            .map(|t| read_record(job, done, t).map(|r| r.change))
+            .collect::<Result<Vec<f64>>>()?
+            .into_iter()
+            .fold(0.0f64, f64::max);
+        (read_iterate(m, job, done, win.regress)?, change < opts.tol)
+    };
+    if converged || done >= opts.max_rounds {
+        let own = counts_rows(&counts, cwin, tile.band());
+        let layers =
+            grf_tiles::tile_layers(&g, &win, &own, &beams, &x, &setup, cfg.ogm.break_even())?;
+        let timings = [evidence_s, t_m.elapsed().as_secs_f64()];
+        return finish(
+            job, tile, layers, converged, done, None, counted, timings, clock,
+        );
+    }
+    let (z, change, steps) = grf_tiles::tile_round(&g, &win, &beams, &x, &setup)?;
+    write_round(
+        job,
+        tile,
+        done + 1,
+        z,
+        change,
+        BlockSums::default(),
+        steps,
+        None,
+        clock,
+    )
 }
 
 /// Rows `part` of counts laid out on rows `of`.
@@ -483,6 +620,9 @@ pub fn report(m: &Manifest, job: &Path, finals: &[TileRecord]) -> Result<Schwarz
         }
         .unwrap_or_default();
         rep.push(change, coarse, steps);
+    }
+    if m.method == crate::methods::static_map::StaticMethod::Grf {
+        rep.coarse.clear(); // grf has no coarse level
     }
     rep.seconds = 0.0;
     Ok(rep)

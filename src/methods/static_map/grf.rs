@@ -462,7 +462,7 @@ pub fn grf(
 
 /// `hits`, `misses` and `observed` of the evidence cell each query cell of `set` (the evidence grid
 /// refined `rho` times) lies in.
-fn push_evidence_layers(set: &mut LayerSet, counts: &Counts, rho: u32) {
+pub(crate) fn push_evidence_layers(set: &mut LayerSet, counts: &Counts, rho: u32) {
     let (g, q) = (counts.geometry, set.geometry);
     let parent = |i: usize| {
         let (qr, qc) = (i / q.width as usize, i % q.width as usize);

@@ -119,7 +119,7 @@ pub(crate) fn setup(beams: &BeamCounts, cfg: &GrfConfig, backend: Backend) -> Se
 }
 
 /// Jeffreys-smoothed log-odds frequency per cell (clamped to ±8), μ₀ where unobserved.
-fn start(beams: &BeamCounts, mu0: f64) -> Vec<f64> {
+pub(crate) fn start(beams: &BeamCounts, mu0: f64) -> Vec<f64> {
     beams
         .hits
         .par_iter()
@@ -137,7 +137,7 @@ fn start(beams: &BeamCounts, mu0: f64) -> Vec<f64> {
 
 /// The pseudo-observations at `x`: `(ỹ, 1/W)` per training cell, `None` elsewhere; and `W` (the
 /// Fisher information: the exact curvature without sensor rates).
-fn pseudo(
+pub(crate) fn pseudo(
     beams: &BeamCounts,
     rates: &SensorRates,
     x: &[f64],
@@ -158,16 +158,45 @@ fn pseudo(
         .unzip()
 }
 
-/// `F(x, a)` of the module docs over training cells.
-fn objective(beams: &BeamCounts, rates: &SensorRates, x: &[f64], a: &[f64], mu0: f64) -> f64 {
-    beams
-        .hits
+/// `F(x, a)` of the module docs over the training cells among `cells`.
+fn objective(
+    beams: &BeamCounts,
+    rates: &SensorRates,
+    x: &[f64],
+    a: &[f64],
+    mu0: f64,
+    cells: std::ops::Range<usize>,
+) -> f64 {
+    let r = cells;
+    beams.hits[r.clone()]
         .par_iter()
-        .zip(&beams.misses)
-        .zip(x.par_iter().zip(a))
+        .zip(&beams.misses[r.clone()])
+        .zip(x[r.clone()].par_iter().zip(&a[r]))
         .filter(|((h, m), _)| **h + **m >= N_MIN)
         .map(|((&h, &m), (&x, &a))| rates.neg_log_lik(h, m, x) + 0.5 * a * (x - mu0))
         .sum()
+}
+
+/// How far Newton goes, and which cells it moves.
+#[derive(Debug, Clone)]
+pub(crate) struct NewtonScope {
+    /// Most steps.
+    pub(crate) max_steps: usize,
+    /// Stop when no training cell moves by more (log odds).
+    pub(crate) step_tol: f64,
+    /// The cells Newton moves (a row window of a tile job); the others keep `x0`'s values, and
+    /// their pseudo-observations stay those of `x0`. `None`: every cell.
+    pub(crate) free: Option<std::ops::Range<usize>>,
+}
+
+impl Default for NewtonScope {
+    fn default() -> Self {
+        NewtonScope {
+            max_steps: MAX_STEPS,
+            step_tol: STEP_TOL,
+            free: None,
+        }
+    }
 }
 
 /// The result of [`newton_grf`]: the mode and its Laplace variance on the evidence grid.
@@ -186,7 +215,20 @@ pub(crate) fn newton_grf(
     rep: &mut GrfReport,
     what: &str,
 ) -> Result<GrfMode> {
+    newton_grf_scoped(beams, setup, x0, rep, what, &NewtonScope::default())
+}
+
+/// [`newton_grf`] within `scope`.
+pub(crate) fn newton_grf_scoped(
+    beams: &BeamCounts,
+    setup: &Setup,
+    x0: Option<&[f64]>,
+    rep: &mut GrfReport,
+    what: &str,
+    scope: &NewtonScope,
+) -> Result<GrfMode> {
     let t = Instant::now();
+    let free = scope.free.clone().unwrap_or(0..beams.geometry.len());
     let mu0 = setup.mu0;
     let g = beams.geometry;
     let tile_rows = g.height.div_ceil(setup.plan.tile) as u64;
@@ -208,7 +250,18 @@ pub(crate) fn newton_grf(
         );
         let (data, w) = pseudo(beams, &setup.rates, x);
         let (m, v) = predict_tiles(&g, &data, setup.params, &setup.plan, rep, &bar, variance)?;
-        let m: Vec<f64> = m.into_iter().map(f64::from).collect();
+        // Cells outside the scope keep their values.
+        let m: Vec<f64> = m
+            .into_iter()
+            .enumerate()
+            .map(|(i, v)| {
+                if free.contains(&i) {
+                    f64::from(v)
+                } else {
+                    x[i]
+                }
+            })
+            .collect();
         // Representer a = W (ỹ − x⁺) on training cells.
         let a = data
             .par_iter()
@@ -225,9 +278,9 @@ pub(crate) fn newton_grf(
         None => regress(&start(beams, mu0), false, rep)?,
     };
     report.regressions = 1;
-    let mut f = objective(beams, &setup.rates, &x, &a, mu0);
+    let mut f = objective(beams, &setup.rates, &x, &a, mu0, free.clone());
     report.energy.push(f);
-    for _ in 0..MAX_STEPS {
+    for _ in 0..scope.max_steps {
         let (xn, _, an) = regress(&x, false, rep)?;
         report.regressions += 1;
         let mut alpha = 1.0;
@@ -243,7 +296,7 @@ pub(crate) fn newton_grf(
                 .zip(&an)
                 .map(|(o, n)| o + alpha * (n - o))
                 .collect();
-            let fa = objective(beams, &setup.rates, &xa, &aa, mu0);
+            let fa = objective(beams, &setup.rates, &xa, &aa, mu0, free.clone());
             if fa <= f && fa.is_finite() {
                 accepted = Some((xa, aa, fa));
                 break;
@@ -254,11 +307,10 @@ pub(crate) fn newton_grf(
             report.converged = true;
             break;
         };
-        let moved = beams
-            .hits
+        let moved = beams.hits[free.clone()]
             .par_iter()
-            .zip(&beams.misses)
-            .zip(x.par_iter().zip(&xa))
+            .zip(&beams.misses[free.clone()])
+            .zip(x[free.clone()].par_iter().zip(&xa[free.clone()]))
             .filter(|((h, m), _)| **h + **m >= N_MIN)
             .map(|(_, (o, n))| (n - o).abs())
             .reduce(|| 0.0, f64::max);
@@ -269,7 +321,7 @@ pub(crate) fn newton_grf(
         report.energy.push(f);
         report.alpha.push(alpha);
         report.max_step.push(moved);
-        if moved < STEP_TOL {
+        if moved < scope.step_tol {
             report.converged = true;
             break;
         }

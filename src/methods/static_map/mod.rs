@@ -8,6 +8,7 @@ pub mod grf_band;
 pub mod grf_envelope;
 pub mod grf_laplace;
 pub mod grf_solve;
+pub mod grf_tiles;
 pub mod laplace;
 pub mod mrf;
 pub mod ogm;
