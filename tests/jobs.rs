@@ -176,7 +176,7 @@ fn tile_jobs_refuse_what_they_cannot_run() {
         (
             "grf --query-resolution 0.05",
             "0.1",
-            "--query-resolution is not tiled",
+            "--query-resolution is tiled",
         ),
         ("mrf-predict", "0.3", "small enough for one process"),
     ] {
