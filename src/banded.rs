@@ -16,7 +16,8 @@
 //! `ρ^k ≤` [`HALO_EPSILON`], so a banded filter equals the whole-grid one to far below f32
 //! precision (18 rows at the defaults; tested against the whole-grid solve in `tests/methods.rs`).
 //! `mrf-predict` couples every cell to every other through the unobserved regions (that is its
-//! point), so it cannot be banded and is refused with a message.
+//! point), so it cannot be banded in one pass and is refused with a message; tile jobs iterate it
+//! instead (`crate::jobs::schwarz`), as they do `grf`.
 
 use std::path::Path;
 use std::time::Instant;

@@ -190,15 +190,7 @@ pub struct StaticRun {
     pub fit_split: Option<FitSplit>,
 }
 
-/// The counts of a fit's training and validation scans ([`evidence::FitPart`]); `counts` of a run
-/// is their sum.
-#[derive(Debug, Clone)]
-pub struct FitSplit {
-    /// Counts of the training part.
-    pub train: Counts,
-    /// Counts of the validation part.
-    pub valid: Counts,
-}
+pub use crate::methods::static_map::fit::FitSplit;
 
 /// Fit a grid to survey bounds (plus margin) or use explicit bounds.
 pub fn geometry_for(cfg: &StaticConfig, survey: &Survey) -> Result<GridGeometry> {

@@ -11,7 +11,7 @@ use wgpu::util::DeviceExt as _;
 use super::evidence::LLVMPIPE_LOOP_LIMIT;
 use super::{Gpu, KernelId, readback};
 use crate::error::{Error, Result};
-use crate::methods::dynamic::hmm_mrf::{MapEmOps, MapEmState};
+use crate::methods::dynamic::map_em::{MapEmOps, MapEmState};
 
 /// One cell range of the E-step: its repacked codes and bind group.
 struct StatsRange {

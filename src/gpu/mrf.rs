@@ -41,7 +41,7 @@ use super::{Gpu, KernelId, readback};
 
 mod mg;
 use crate::error::{Error, Result};
-use crate::solver::{GridSystem, SolveOptions, SolveReport, SolverKind};
+use crate::solver::system::{GridSystem, SolveOptions, SolveReport, SolverKind};
 
 /// Usage of every storage buffer here: bound to kernels, filled by uploads and halo copies, read back.
 const STORAGE: wgpu::BufferUsages = wgpu::BufferUsages::STORAGE

@@ -5,6 +5,8 @@
 //!
 //! A tile is one row band of the banded run ([`crate::banded`]) with its halo: `ogm` per cell,
 //! `mrf-filter` with the halo that bounds the filter's reach to [`crate::banded::HALO_EPSILON`].
+//! `mrf-predict` and `grf` tiles iterate, one round per wave of tiles ([`schwarz`]); `merge`
+//! answers [`Error::Pending`] (exit 75) until their last wave has written the layers.
 //! Every tile job prepares the log's beams against the whole grid, counts its window and runs the
 //! method there, exactly as the banded run does for that band, so the merged outputs equal the
 //! banded run's (tested bit for bit: `tests/jobs.rs`). The parameters a run would derive from the

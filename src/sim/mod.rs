@@ -71,6 +71,7 @@ mod dynamic;
 mod io;
 mod layout;
 mod movers;
+pub mod objects;
 mod raycast;
 mod scene;
 

@@ -8,7 +8,7 @@
 
 use kernels_ref::rng::SplitMix64;
 
-use super::dynamic::{CellRange, DynamicObject};
+use super::objects::{CellRange, DynamicObject};
 use super::scene::{MIN_CLEARANCE, StaticScene};
 use crate::scan::Pose2;
 

@@ -7,7 +7,7 @@ use std::time::Instant;
 use crate::cpu::{Order, mrf_apply, mrf_residual, mrf_sweep};
 use rayon::prelude::*;
 
-use super::{GridSystem, SolveOptions, SolveReport, SolverKind};
+use super::system::{GridSystem, SolveOptions, SolveReport, SolverKind};
 
 /// Solve `H x = b` from `x0` (zeros if `None`); returns `x` (row-major, no halo) and a report.
 /// Errors only for [`SolverKind::Mg`] on a system that is not positive definite.

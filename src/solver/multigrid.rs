@@ -36,7 +36,8 @@ use faer::sparse::linalg::solvers::Llt;
 use faer::{MatMut, Side};
 use rayon::prelude::*;
 
-use super::{GridSystem, SolveOptions, SolveReport, SolverKind, exact};
+use super::exact;
+use super::system::{GridSystem, SolveOptions, SolveReport, SolverKind};
 use crate::Result;
 
 /// Scale of the coarse-grid correction.

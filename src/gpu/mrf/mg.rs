@@ -26,8 +26,9 @@ use super::{
 };
 use crate::error::{Error, Result};
 use crate::gpu::{Gpu, KernelId};
+use crate::solver::exact;
 use crate::solver::multigrid::{CORRECTION_SCALE, coarsen};
-use crate::solver::{GridSystem, exact};
+use crate::solver::system::GridSystem;
 
 /// Stop coarsening on the GPU at this many cells: the coarsest level is a dense `n × n` product
 /// (256 KiB of f32 at 256 cells; each invocation reads `n` words).

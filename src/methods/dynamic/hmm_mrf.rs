@@ -36,6 +36,7 @@ use rayon::prelude::*;
 use crate::error::{Error, Result};
 use crate::evidence::Backend;
 use crate::methods::dynamic::hmm::HmmConfig;
+pub use crate::methods::dynamic::map_em::{MapEmOps, MapEmState};
 use crate::methods::dynamic::sequence::Sequences;
 
 /// Where the MRF prior's energy lives (G.1).
@@ -130,32 +131,6 @@ pub struct HmmMrfReport {
 
 fn logit(p: f64) -> f64 {
     (p / (1.0 - p)).ln()
-}
-
-/// What a backend keeps of a MAP-EM run at the end: the parameters `(u, v)` and the E-step state
-/// (counts, log-likelihood, ρ₁, observations) of every cell.
-pub struct MapEmState {
-    /// `(u, v) = (logit p01, logit p10)` per cell.
-    pub uv: Vec<[f64; 2]>,
-    /// The last E-step's statistics per cell.
-    pub stats: Vec<HmmStats>,
-}
-
-/// The operations of one MAP-EM iteration, each a kernel with a CPU reference of the same name.
-pub trait MapEmOps {
-    /// `hmm_stats`: the E-step at the current parameters (ρ₁ of observed cells updated).
-    fn e_step(&mut self) -> Result<()>;
-    /// `hmm_mrf_grad`: gradient records at the current parameters.
-    fn gradient(&mut self) -> Result<()>;
-    /// `hmm_mrf_objective`: `[Σ data, Σ prior, Σ loglik, max |g|]` at `θ + α d`.
-    fn objective(&mut self, alpha: f64) -> Result<[f64; 4]>;
-    /// `hmm_mrf_step`: `θ ← θ + α d`.
-    fn step(&mut self, alpha: f64) -> Result<()>;
-    /// `[u, v, g_u, g_v]` of `cells` at the current parameters and last gradient (optimisation
-    /// traces; the GPU reads its buffers back, so it is for a handful of cells in experiments).
-    fn watch(&mut self, cells: &[usize]) -> Result<Vec<[f64; 4]>>;
-    /// The final state.
-    fn state(&mut self) -> Result<MapEmState>;
 }
 
 /// The CPU backend: the references, with the E-step's statistics kept in f64.

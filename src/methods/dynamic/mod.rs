@@ -9,6 +9,7 @@ pub mod experiment;
 pub mod hmm;
 pub mod hmm_grf;
 pub mod hmm_mrf;
+pub mod map_em;
 pub mod sequence;
 pub mod trace;
 

@@ -25,7 +25,7 @@ use std::time::Instant;
 
 use rayon::prelude::*;
 
-use super::beam_model::{BeamCounts, SensorRates, heldout_log_lik, predictive};
+use super::beam_model::{BeamCounts, heldout_log_lik, predictive};
 use super::grf::{GrfConfig, GrfReport};
 use super::grf_laplace;
 use super::laplace::{NewtonOptions, newton_mrf, precision_at};
@@ -33,7 +33,16 @@ use super::mrf::{MrfConfig, posterior_variance};
 use crate::error::{Error, Result};
 use crate::evidence::{Backend, Counts};
 use crate::grid::GridGeometry;
-use crate::mapping::FitSplit;
+
+/// The counts of a fit's training and validation scans ([`crate::evidence::FitPart`]); `counts`
+/// of a run is their sum.
+#[derive(Debug, Clone)]
+pub struct FitSplit {
+    /// Counts of the training part.
+    pub train: Counts,
+    /// Counts of the validation part.
+    pub valid: Counts,
+}
 
 /// The coarse β grid of the first search (log-spaced half-decades).
 pub const BETA_GRID: [f64; 7] = [0.003, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0];
@@ -64,45 +73,7 @@ pub const SF2_SCALES: [f64; 3] = [0.5, 2.0, 4.0];
 /// GRF length-scales tried (support radius of the compact kernels; ℓ of SE/OU), in cells.
 pub const ELL_CELLS: [f64; 3] = [3.0, 4.5, 6.0];
 
-/// One candidate of the search.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
-pub struct FitPoint {
-    /// β.
-    pub beta: f64,
-    /// Registration spread, metres.
-    pub reg_sigma: f64,
-    /// MRF methods: λ (0 for grf).
-    pub lambda: f64,
-    /// Sensor rates.
-    pub rates: SensorRates,
-    /// GRF only: ℓ in metres.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub ell: Option<f64>,
-    /// GRF only: `s_f²`.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub sf2: Option<f64>,
-    /// Mean held-out log likelihood per beam-cell incidence (higher is better).
-    pub heldout_log_lik: f64,
-    /// Newton steps of the candidate's map.
-    pub newton_steps: usize,
-    /// Seconds for the candidate.
-    pub seconds: f64,
-}
-
-/// What the fit did (`report.json` → `calibrated.fit` / `grf.fit`).
-#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
-pub struct FitReport {
-    /// Every candidate, in the order evaluated: the search curve.
-    pub curve: Vec<FitPoint>,
-    /// Index of the chosen candidate in `curve`.
-    pub best: usize,
-    /// Columns `c0..c1`, rows `k0..k1` of the window fitted on (`None`: the whole grid).
-    pub window: Option<[u32; 4]>,
-    /// Validation beam-cell incidences in the fitted region.
-    pub valid_incidences: f64,
-    /// Seconds for the whole fit.
-    pub seconds: f64,
-}
+pub use super::fit_report::{FitPoint, FitReport};
 
 /// The fit's data: training counts and validation counts, cut to the fitted window.
 pub(crate) struct FitData {

@@ -372,7 +372,7 @@ pub struct GrfReport {
     /// The calibrated model's Newton iteration (bernoulli evidence).
     pub newton: Option<super::grf_laplace::GrfNewtonReport>,
     /// The hyperparameter fit (`--fit auto`).
-    pub fit: Option<super::fit::FitReport>,
+    pub fit: Option<super::fit_report::FitReport>,
     /// μ₀ used (log odds).
     pub mu0: f64,
     /// Registration spread used, metres.

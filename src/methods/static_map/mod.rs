@@ -3,6 +3,7 @@
 
 pub mod beam_model;
 pub mod fit;
+pub mod fit_report;
 pub mod grf;
 pub mod grf_band;
 pub mod grf_envelope;

@@ -411,7 +411,7 @@ pub struct CalibratedReport {
     /// Seconds for the Laplace variance.
     pub variance_s: f64,
     /// The hyperparameter fit (`--fit auto`).
-    pub fit: Option<crate::methods::static_map::fit::FitReport>,
+    pub fit: Option<crate::methods::static_map::fit_report::FitReport>,
 }
 
 /// The calibrated `mrf-predict` / `mrf-filter` (B.3b; the model by [`MrfConfig::model`], which
