@@ -9,7 +9,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Parser};
 
 use super::MapStaticArgs;
-use super::commands::{in_input, map_static_config, progress, resolve_backend};
+use super::config::{in_input, map_static_config, progress, resolve_backend};
 use crate::evidence::Backend;
 use crate::jobs::{self, Manifest};
 use crate::mapping::StaticConfig;

@@ -2,6 +2,7 @@
 //! ([`crate::mapping::StaticConfig`], …) before any work starts; `run` is one `match`.
 
 mod commands;
+mod config;
 mod jobs;
 mod robot;
 
