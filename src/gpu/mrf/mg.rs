@@ -21,8 +21,9 @@
 use kernels_ref::types::{MgParams, MrfParams};
 use wgpu::util::DeviceExt as _;
 
-use super::{
-    Band, begin, bind, colour_cells, dispatch, range, storage_init, storage_zeroed, uniform,
+use super::Band;
+use super::buffers::{
+    begin, bind, colour_cells, dispatch, range, storage_init, storage_zeroed, uniform,
 };
 use crate::error::{Error, Result};
 use crate::gpu::{Gpu, KernelId};
