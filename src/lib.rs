@@ -9,6 +9,7 @@
 
 pub mod banded;
 pub mod cpu;
+pub mod dynamic_mapping;
 pub mod error;
 pub mod eval;
 pub mod evidence;

@@ -1,11 +1,12 @@
 //! The dynamic map end to end on the simulated dynamic scene (door, boxes and furniture switching by
 //! known Markov chains, one step per lap): the claims the README makes about `hmm`, measured.
 
+use fieldmap::dynamic_mapping::run_dynamic;
 use fieldmap::evidence::Backend;
 use fieldmap::mapping::StaticConfig;
 use fieldmap::methods::dynamic::hmm::{HmmConfig, class};
 use fieldmap::methods::dynamic::sequence::Step;
-use fieldmap::methods::dynamic::{DynamicConfig, DynamicMethod, run_dynamic};
+use fieldmap::methods::dynamic::{DynamicConfig, DynamicMethod};
 use fieldmap::{eval, sim};
 use kernels_ref::types::hmm_code;
 
@@ -515,7 +516,7 @@ fn hmm_grf_on_the_gpu_matches_the_cpu() {
 /// ≥ 0.9, accuracy on static cells ≥ 0.98.
 #[test]
 fn hmm_finds_what_moves_on_ten_random_scenes() {
-    use fieldmap::methods::dynamic::detection;
+    use fieldmap::dynamic_mapping::detection;
     let dir = tempfile::tempdir().unwrap();
     let rows =
         detection::detection_table(Backend::Cpu, dir.path(), &indicatif::ProgressBar::hidden())

@@ -137,11 +137,17 @@ fn map_dynamic(a: MapDynamicArgs) -> Result<()> {
     let pb = progress(a.evidence.quiet, "dynamic map: scans");
     let input = cfg.base.input.clone();
     let context = |e| in_input(e, &input);
-    let run = dynamic::run_dynamic(&cfg, backend, &pb).map_err(context)?;
+    let run = crate::dynamic_mapping::run_dynamic(&cfg, backend, &pb).map_err(context)?;
     pb.finish_and_clear();
     let set = output::set::OutputSet::begin(&a.out)?;
-    dynamic::write_dynamic_outputs(set.dir(), &cfg, &run, backend, serde_json::Value::Null)
-        .with_context(|| format!("writing outputs to {}", a.out.display()))?;
+    crate::dynamic_mapping::write_dynamic_outputs(
+        set.dir(),
+        &cfg,
+        &run,
+        backend,
+        serde_json::Value::Null,
+    )
+    .with_context(|| format!("writing outputs to {}", a.out.display()))?;
     set.commit()
         .with_context(|| format!("moving the outputs into {}", a.out.display()))?;
     if !a.evidence.quiet {

@@ -252,7 +252,7 @@ fn demo_static(a: &DemoArgs, backend: Backend, full: bool) -> Result<()> {
 /// `hmm_finds_what_moves_on_ten_random_scenes`): writes `detection/table.md`, each case's scene
 /// and map; prints the table.
 fn demo_detection(dir: &Path, backend: Backend, quiet: bool) -> Result<()> {
-    use crate::methods::dynamic::detection;
+    use crate::dynamic_mapping::detection;
     let pb = progress(quiet, "detection");
     let rows = detection::detection_table(backend, dir, &pb)?;
     pb.finish_and_clear();
@@ -351,7 +351,7 @@ fn demo_seeds(dir: &Path, backend: Backend, full: bool) -> Result<()> {
 /// dynamic --method hmm` on it, its previews (the thesis's Figs 5.4–5.6 and 5.19: observations,
 /// p01/p10, expected duration, class) and the HMM row of Table 5.5 against the truth.
 fn demo_dynamic(dir: &Path, backend: Backend, quiet: bool, table_5_5: bool) -> Result<()> {
-    use crate::methods::dynamic::{self, DynamicConfig, DynamicMethod, hmm, sequence::Step};
+    use crate::methods::dynamic::{DynamicConfig, DynamicMethod, hmm, sequence::Step};
     let cfg = sim::DynamicConfig::default();
     let (scene, scans) = sim::simulate_dynamic(&cfg)?;
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -372,13 +372,13 @@ fn demo_dynamic(dir: &Path, backend: Backend, quiet: bool, table_5_5: bool) -> R
     };
     let pb = progress(quiet, "hmm");
     let t = Instant::now();
-    let run = dynamic::run_dynamic(&dcfg, backend, &pb)?;
+    let run = crate::dynamic_mapping::run_dynamic(&dcfg, backend, &pb)?;
     let secs = t.elapsed().as_secs_f64();
     pb.finish_and_clear();
     let truth = sim::read_dynamic_truth(dir)?;
     let m = eval::eval_dynamic(&run.layers, &truth, DEMO_WELL_OBSERVED)?;
     let extra = serde_json::json!({ "demo": { "truth": m } });
-    dynamic::write_dynamic_outputs(&dir.join("hmm"), &dcfg, &run, backend, extra)?;
+    crate::dynamic_mapping::write_dynamic_outputs(&dir.join("hmm"), &dcfg, &run, backend, extra)?;
     let f = |v: Option<f64>| v.map_or("  –  ".to_string(), |v| format!("{v:.4}"));
     println!(
         "dynamic scene: {} laps × {} scans, objects switching by known Markov chains; one step per lap; \
@@ -443,7 +443,8 @@ fn demo_table_5_5(
     backend: Backend,
     quiet: bool,
 ) -> Result<()> {
-    use crate::methods::dynamic::{DynamicMethod, experiment};
+    use crate::dynamic_mapping::experiment;
+    use crate::methods::dynamic::DynamicMethod;
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let pb = progress(quiet, "table 5.5");
     // The priors' M-steps are f64 (hmm-mrf's kernels, the GRF update): on lavapipe the CPU

@@ -11,12 +11,9 @@
 use kernels_ref::types::hmm_code;
 use rayon::prelude::*;
 
-use crate::error::Result;
-use crate::evidence::Backend;
-use crate::evidence::steps::{self, StepCounts, unpack};
 pub use crate::evidence::steps::{MAX_STEPS, Step};
-use crate::grid::{GridGeometry, RowBand};
-use crate::mapping::{StaticConfig, geometry_for, survey_for};
+use crate::evidence::steps::{StepCounts, unpack};
+use crate::grid::GridGeometry;
 
 use super::emission::CountEmission;
 
@@ -294,47 +291,6 @@ pub fn viterbi_path(llr: &[f64], switch: f64) -> Vec<bool> {
 
 /// `ln 10`: a step that favours a state by a likelihood ratio above 10 saw it.
 pub const DECISIVE: f64 = std::f64::consts::LN_10;
-
-/// Count the beams of `cfg.input` per step and code them under `emission` (every row of the grid
-/// `cfg` describes): the sequences tests and experiments start from.
-pub fn build_sequences(
-    cfg: &StaticConfig,
-    step: Step,
-    emission: &CountEmission,
-    backend: Backend,
-    progress: &indicatif::ProgressBar,
-) -> Result<Sequences> {
-    let counts = build_counts(cfg, step, backend, progress, None)?;
-    Ok(Sequences::from_counts(&counts, emission))
-}
-
-/// The per-step counts of `cfg.input` in the rows `window` (`None`: all) of `cfg`'s grid.
-pub fn build_counts(
-    cfg: &StaticConfig,
-    step: Step,
-    backend: Backend,
-    progress: &indicatif::ProgressBar,
-    window: Option<RowBand>,
-) -> Result<StepCounts> {
-    let (survey, _) = survey_for(cfg)?;
-    let geometry = geometry_for(cfg, &survey)?;
-    let window = window.unwrap_or(RowBand {
-        row0: 0,
-        rows: geometry.height,
-    });
-    steps::step_counts(
-        &cfg.input,
-        &cfg.read,
-        &cfg.sensor,
-        cfg.max_tile_cells,
-        step,
-        backend,
-        progress,
-        &survey,
-        geometry,
-        window,
-    )
-}
 
 #[cfg(test)]
 mod tests {

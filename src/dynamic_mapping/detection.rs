@@ -16,8 +16,9 @@ use crate::evidence::Backend;
 use crate::mapping::StaticConfig;
 use crate::sim;
 
-use super::sequence::Step;
-use super::{DynamicConfig, DynamicMethod, run_dynamic};
+use super::run_dynamic;
+use crate::methods::dynamic::sequence::Step;
+use crate::methods::dynamic::{DynamicConfig, DynamicMethod};
 
 /// The fixed list: five seeds × the two rate settings.
 pub const DETECTION_SEEDS: [u64; 5] = [1, 2, 3, 4, 5];

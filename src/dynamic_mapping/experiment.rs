@@ -13,13 +13,14 @@ use std::time::Instant;
 
 use kernels_ref::rng::SplitMix64;
 
-use super::{DynamicConfig, DynamicMethod, DynamicRun, Fit, fit, trace, write_dynamic_outputs};
+use super::write_dynamic_outputs;
 use crate::error::{Error, Result};
 use crate::eval::{DynamicMetrics, eval_dynamic_between, eval_dynamic_cells};
 use crate::evidence::Backend;
 use crate::grid::LayerSet;
 use crate::methods::dynamic::hmm::class;
 use crate::methods::dynamic::sequence::Sequences;
+use crate::methods::dynamic::{DynamicConfig, DynamicMethod, DynamicRun, Fit, fit, trace};
 use crate::output::plot::{Panel, SERIES_RGB, write_line_plots};
 
 /// Fraction of the well-observed truth-dynamic cells whose observations are removed.
@@ -184,8 +185,8 @@ pub fn run(
     let mut mrf_trace = Vec::new();
     // hmm-mrf twice: with the default prior (on probabilities) and with G.1's log-odds prior, the
     // comparison that chose the default. Traces and parameter maps come from the first.
-    let logit = super::hmm_mrf::HmmMrfConfig {
-        space: super::hmm_mrf::PriorSpace::Logit,
+    let logit = crate::methods::dynamic::hmm_mrf::HmmMrfConfig {
+        space: crate::methods::dynamic::hmm_mrf::PriorSpace::Logit,
         ..base.mrf
     };
     for (label, method, mrf) in [
@@ -271,7 +272,7 @@ pub fn run(
     let truth10: Vec<f32> = t10.to_vec();
     let mut panels: Vec<&[f32]> = vec![&truth01];
     let mut labels = vec!["truth p01".to_string()];
-    let cli_name = |m: &super::DynamicMethod| {
+    let cli_name = |m: &crate::methods::dynamic::DynamicMethod| {
         clap::ValueEnum::to_possible_value(m).map_or(format!("{m:?}"), |v| v.get_name().to_owned())
     };
     for (name, l) in &maps {

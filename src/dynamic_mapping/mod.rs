@@ -1,0 +1,356 @@
+//! The dynamic mapping job end to end (the twin of [`crate::mapping`] for `map dynamic`): survey
+//! the log, count the per-step evidence in bands of rows, code the sequences, fit the method
+//! ([`crate::methods::dynamic::fit`]) and write the outputs. The method layer sees sequences only;
+//! reading the log happens here.
+
+pub mod detection;
+pub mod experiment;
+
+use std::path::Path;
+use std::time::Instant;
+
+use crate::error::{Error, Result};
+use crate::evidence::Backend;
+use crate::evidence::steps::{self, StepCounts};
+use crate::grid::{GridGeometry, LayerSet, RowBand};
+use crate::mapping::{StaticConfig, geometry_for, survey_for};
+use crate::methods::dynamic::emission::CountEmission;
+use crate::methods::dynamic::hmm::{self, EmReport, HmmConfig};
+use crate::methods::dynamic::sequence::{Sequences, Step};
+use crate::methods::dynamic::{DynamicConfig, DynamicMethod, DynamicRun, emission, fit, hmm_grf};
+use crate::output;
+use crate::output::png::ColorScale;
+
+/// Build the sequences of `cfg` and fit the method.
+pub fn run_dynamic(
+    cfg: &DynamicConfig,
+    backend: Backend,
+    progress: &indicatif::ProgressBar,
+) -> Result<DynamicRun> {
+    cfg.hmm.validate()?;
+    let t = Instant::now();
+    let (survey, _) = crate::mapping::survey_for(&cfg.base)?;
+    let geometry = crate::mapping::geometry_for(&cfg.base, &survey)?;
+    // Counts take 2 B per cell-step and codes 1 B while both are held; past the budget, cells are
+    // processed in bands of rows, each with its own pass over the log (the layers, ~28 B per cell,
+    // are kept whole).
+    let steps = crate::evidence::steps::count_steps(&cfg.base.input, &cfg.base.read, cfg.step)?;
+    let budget_cells = (cfg.codes_budget_bytes.unwrap_or(CODES_BUDGET_BYTES)
+        / (BYTES_PER_CELL_STEP * steps.max(1)))
+    .max(geometry.width as u64);
+    let bands = crate::grid::row_bands(&geometry, budget_cells);
+    check_memory(cfg, &geometry, steps, budget_cells)?;
+    let coupled = match cfg.method {
+        DynamicMethod::Hmm => None,
+        DynamicMethod::HmmMrf => Some("hmm-mrf couples every cell"),
+        DynamicMethod::HmmGrf => Some("hmm-grf couples cells across local maps"),
+    };
+    if let Some(what) = coupled
+        && bands.len() > 1
+    {
+        return Err(Error::Param(format!(
+            "{what} and cannot run in bands of rows: its {} × {steps} codes need more than \
+             --codes-budget-mib allows",
+            geometry.len()
+        )));
+    }
+    let mut layers: Option<LayerSet> = None;
+    let (mut em, mut sequences_s) = (EmReport::default(), t.elapsed().as_secs_f64());
+    let mut mrf_reports = Vec::new();
+    let mut grf_reports = Vec::new();
+    let mut last = None;
+    let mut chosen: Option<emission::EmissionReport> = None;
+    let mut priors = Vec::new();
+    for band in &bands {
+        let t = Instant::now();
+        let counts = crate::evidence::steps::step_counts(
+            &cfg.base.input,
+            &cfg.base.read,
+            &cfg.base.sensor,
+            cfg.base.max_tile_cells,
+            cfg.step,
+            backend,
+            progress,
+            &survey,
+            geometry,
+            *band,
+        )?;
+        // The emission is fitted on the first band's counts and kept for the others (one emission
+        // per map).
+        let em_choice = match &chosen {
+            Some(r) => r.clone(),
+            None => emission::choose(cfg.emission, &counts)?,
+        };
+        let seqs = Sequences::from_counts(&counts, &em_choice.emission);
+        drop(counts);
+        chosen.get_or_insert(em_choice);
+        sequences_s += t.elapsed().as_secs_f64();
+        progress.reset();
+        // Later bands keep the first band's prior share of dynamic cells, as they keep its
+        // emission.
+        let band_cfg = match priors.first() {
+            Some(&p) if cfg.hmm.prior_dynamic.is_none() => DynamicConfig {
+                hmm: HmmConfig {
+                    prior_dynamic: Some(p),
+                    ..cfg.hmm
+                },
+                ..cfg.clone()
+            },
+            _ => cfg.clone(),
+        };
+        let fit = fit(&seqs, &band_cfg, backend, &[], progress)?;
+        let (part, e) = (fit.layers, fit.em);
+        priors.push(fit.prior_dynamic);
+        mrf_reports.extend(fit.mrf);
+        grf_reports.extend(fit.grf);
+        let whole = layers.get_or_insert_with(|| {
+            let mut set = LayerSet::new(geometry);
+            for l in &part.layers {
+                set.push(&l.name, vec![f32::NAN; geometry.len()]);
+            }
+            set
+        });
+        let offset = band.row0 as usize * geometry.width as usize;
+        for (w, p) in whole.layers.iter_mut().zip(&part.layers) {
+            w.data[offset..offset + p.data.len()].copy_from_slice(&p.data);
+        }
+        em.merge(&e);
+        last = Some(seqs);
+    }
+    Ok(DynamicRun {
+        sequences: last.expect("at least one band"),
+        layers: layers.expect("at least one band"),
+        em,
+        sequences_s,
+        emission: chosen.expect("at least one band"),
+        prior_dynamic: priors,
+        bands: bands.len(),
+        mrf: mrf_reports,
+        grf: grf_reports,
+    })
+}
+
+/// Counts and codes held in memory at once by default: 2 GiB.
+pub const CODES_BUDGET_BYTES: u64 = 2 << 30;
+
+/// Bytes per cell a run holds whatever the banding: the output layers (9 × f32), the EM state
+/// (32 B), the model-selection log-likelihoods and observation counts (12 B), and the layers' copy
+/// while they are written (a margin: 36 B).
+pub const BYTES_PER_CELL: u64 = 116;
+
+/// Refuse, before allocating, a run that needs more memory than the machine has available
+/// (`/proc/meminfo`'s `MemAvailable`; no check where it cannot be read): the whole-grid layers
+/// ([`BYTES_PER_CELL`]) plus one band's counts and codes. The error names the grid, the bytes and
+/// the flags that help.
+fn check_memory(
+    cfg: &DynamicConfig,
+    geometry: &GridGeometry,
+    steps: u64,
+    band_cells: u64,
+) -> Result<()> {
+    let cells = geometry.len() as u64;
+    let need = cells.saturating_mul(BYTES_PER_CELL).saturating_add(
+        band_cells
+            .min(cells)
+            .saturating_mul(BYTES_PER_CELL_STEP * steps),
+    );
+    let Some(avail) = crate::grid::available_memory() else {
+        return Ok(());
+    };
+    if need <= avail {
+        return Ok(());
+    }
+    let gib = |b: u64| b as f64 / (1u64 << 30) as f64;
+    Err(Error::Grid(format!(
+        "{}: a {} × {} grid at {} m ({} cells, {steps} steps) needs about {:.1} GiB, {:.1} GiB \
+         are available: choose --bounds, a coarser --resolution or a longer --step{}",
+        cfg.base.input.display(),
+        geometry.width,
+        geometry.height,
+        geometry.resolution,
+        cells,
+        gib(need),
+        gib(avail),
+        if cfg.base.bounds.is_none() {
+            " (the default bounds cover every pose and return of the log)"
+        } else {
+            ""
+        }
+    )))
+}
+
+/// Bytes per cell-step while a band's counts (2 B) are coded (1 B).
+pub const BYTES_PER_CELL_STEP: u64 = 3;
+
+/// Class colours of `class.png`, indexed by code: unobserved blue-grey (as in every preview), static
+/// free white, static occupied black, dynamic orange.
+pub const CLASS_RGB: [[u8; 3]; 4] = [
+    output::png::UNKNOWN_RGB,
+    [255, 255, 255],
+    [0, 0, 0],
+    [230, 120, 20],
+];
+
+/// Write `map.exr` (every layer), the previews (`p01.png`, `p10.png`, `occupancy.png`, `p_dynamic.png`,
+/// `expected_duration.png` on a log scale, `observations.png`, `class.png` with a legend, and for
+/// `hmm-grf` `logit_p01_var.png`, `logit_p10_var.png`) and `report.json` into `dir`, each atomically.
+pub fn write_dynamic_outputs(
+    dir: &Path,
+    cfg: &DynamicConfig,
+    run: &DynamicRun,
+    backend: Backend,
+    extra: serde_json::Value,
+) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    let t = Instant::now();
+    let set = &run.layers;
+    let g = set.geometry;
+    let layer = |name: &str| {
+        set.get(name)
+            .ok_or_else(|| Error::Param(format!("the method produced no {name} layer")))
+    };
+    output::exr::write_exr(&dir.join("map.exr"), set)?;
+    let unit = ColorScale::Viridis {
+        min: 0.0,
+        max: 1.0,
+        log: false,
+    };
+    for name in ["p01", "p10", "occupancy", "p_dynamic"] {
+        output::png::write_layer_png(&dir.join(format!("{name}.png")), &g, layer(name)?, unit)?;
+    }
+    // Durations span from 1 step to "forever" (static cells): log scale clipped at 10·ζ (F.5).
+    let zeta = run.sequences.n_steps.max(2) as f32;
+    let dur: Vec<f32> = layer("expected_duration")?
+        .iter()
+        .map(|&d| {
+            if d.is_nan() {
+                d
+            } else {
+                d.clamp(1.0, 10.0 * zeta)
+            }
+        })
+        .collect();
+    output::png::write_layer_png(
+        &dir.join("expected_duration.png"),
+        &g,
+        &dur,
+        ColorScale::Viridis {
+            min: 1.0,
+            max: 10.0 * zeta,
+            log: true,
+        },
+    )?;
+    // hmm-grf's posterior variances of the log-odds maps: 0 to the largest (at most s_f² where
+    // nothing is known).
+    for name in [hmm_grf::U_VAR, hmm_grf::V_VAR] {
+        if let Some(v) = set.get(name) {
+            let max = v
+                .iter()
+                .copied()
+                .filter(|x| x.is_finite())
+                .fold(1e-6f32, f32::max);
+            output::png::write_layer_png(
+                &dir.join(format!("{name}.png")),
+                &g,
+                v,
+                ColorScale::Viridis {
+                    min: 0.0,
+                    max,
+                    log: false,
+                },
+            )?;
+        }
+    }
+    let obs = layer("observations")?;
+    let obs_max = obs.iter().copied().fold(1.0f32, f32::max);
+    output::png::write_layer_png(
+        &dir.join("observations.png"),
+        &g,
+        obs,
+        ColorScale::Viridis {
+            min: 0.0,
+            max: obs_max,
+            log: false,
+        },
+    )?;
+    let classes: Vec<u8> = layer("class")?.iter().map(|&c| c as u8).collect();
+    let legend: Vec<(&str, [u8; 3])> = hmm::class::NAMES
+        .iter()
+        .zip(CLASS_RGB)
+        .map(|(n, c)| (*n, c))
+        .collect();
+    output::png::write_class_png(&dir.join("class.png"), &g, &classes, &CLASS_RGB, &legend)?;
+    let mut counts = [0u64; 4];
+    for &c in &classes {
+        counts[(c as usize).min(3)] += 1;
+    }
+    let write_s = t.elapsed().as_secs_f64();
+    let report = serde_json::json!({
+        "fieldmap_version": env!("CARGO_PKG_VERSION"),
+        "command": std::env::args().collect::<Vec<_>>(),
+        "inputs": [{ "path": cfg.base.input }],
+        "method": cfg.method,
+        "parameters": cfg,
+        "geometry": g,
+        "steps": {
+            "count": run.sequences.n_steps,
+            "step": cfg.step,
+            "scans_per_step": run.sequences.scans_per_step,
+            "scans_out_of_order": run.sequences.scans_out_of_order,
+        },
+        "beams_used": run.sequences.beams,
+        "bands": run.bands,
+        "duration_threshold_steps": cfg.hmm.duration_threshold(run.sequences.n_steps),
+        "classes": hmm::class::NAMES.iter().zip(counts).map(|(n, c)| (n.to_string(), c)).collect::<std::collections::BTreeMap<_, _>>(),
+        "em": run.em,
+        "emission": run.emission,
+        "prior_dynamic": run.prior_dynamic,
+        "hmm_mrf": run.mrf,
+        "hmm_grf": run.grf,
+        "backend": { "used": backend.name(), "device": backend.device_name() },
+        "timings_s": { "sequences": run.sequences_s, "em": run.em.em_s, "write": write_s },
+        "extra": extra,
+    });
+    output::report::write_json(&dir.join("report.json"), &report)
+}
+
+/// Count the beams of `cfg.input` per step and code them under `emission` (every row of the grid
+/// `cfg` describes): the sequences tests and experiments start from.
+pub fn build_sequences(
+    cfg: &StaticConfig,
+    step: Step,
+    emission: &CountEmission,
+    backend: Backend,
+    progress: &indicatif::ProgressBar,
+) -> Result<Sequences> {
+    let counts = build_counts(cfg, step, backend, progress, None)?;
+    Ok(Sequences::from_counts(&counts, emission))
+}
+
+/// The per-step counts of `cfg.input` in the rows `window` (`None`: all) of `cfg`'s grid.
+pub fn build_counts(
+    cfg: &StaticConfig,
+    step: Step,
+    backend: Backend,
+    progress: &indicatif::ProgressBar,
+    window: Option<RowBand>,
+) -> Result<StepCounts> {
+    let (survey, _) = survey_for(cfg)?;
+    let geometry = geometry_for(cfg, &survey)?;
+    let window = window.unwrap_or(RowBand {
+        row0: 0,
+        rows: geometry.height,
+    });
+    steps::step_counts(
+        &cfg.input,
+        &cfg.read,
+        &cfg.sensor,
+        cfg.max_tile_cells,
+        step,
+        backend,
+        progress,
+        &survey,
+        geometry,
+        window,
+    )
+}
