@@ -291,7 +291,7 @@ fn local(sys: &GridSystem, radius: usize, boundary: Boundary) -> Result<Vec<f64>
         phase: 0,
         rows: (0, sys.height as usize),
     };
-    local_rows(sys, radius, boundary, rows)
+    local_rows(sys, radius, boundary, rows, true)
 }
 
 /// [`local`] of the rows `part.rows` only (returned row-major, those rows alone).
@@ -300,6 +300,7 @@ fn local_rows(
     radius: usize,
     boundary: Boundary,
     part: RowPart,
+    share_uniform: bool,
 ) -> Result<Vec<f64>> {
     let (w, h) = (sys.width as usize, sys.height as usize);
     let tiles = tiles(w, h, radius, part);
@@ -318,59 +319,35 @@ fn local_rows(
             symbolic_simplicial(&assemble_parts(ww, wh, 1.0, sys.w_diag, &ones, &[]))
         })
         .collect::<Result<Vec<_>>>()?;
+    let block_of = |t: &Tile| window_block(sys, t, boundary, &shapes, &symbolics);
+    // Windows whose diagonal holds one value throughout (far from any data) give the same block
+    // wherever they lie with the same shape and the same sides on the grid's edge: one
+    // factorisation per such class, the same arithmetic, so the same bits.
+    let keys: Vec<Option<UniformKey>> = if share_uniform {
+        tiles.par_iter().map(|t| uniform_key(sys, t)).collect()
+    } else {
+        vec![None; tiles.len()]
+    };
+    let mut classes: std::collections::HashMap<UniformKey, usize> = Default::default();
+    let mut reps = Vec::new();
+    for (i, k) in keys.iter().enumerate() {
+        if let Some(k) = k {
+            classes.entry(*k).or_insert_with(|| {
+                reps.push(i);
+                reps.len() - 1
+            });
+        }
+    }
+    let shared = reps
+        .par_iter()
+        .map(|&i| block_of(&tiles[i]))
+        .collect::<Result<Vec<_>>>()?;
     let results = tiles
         .par_iter()
-        .map(|t| {
-            let (ww, wh) = (t.wx.1 - t.wx.0, t.wy.1 - t.wy.0);
-            let mut d = Vec::with_capacity(ww * wh);
-            let mut extra = vec![0.0; ww * wh];
-            for k in t.wy.0..t.wy.1 {
-                for c in t.wx.0..t.wx.1 {
-                    d.push(sys.d[k * w + c]);
-                    if boundary == Boundary::Free {
-                        continue;
-                    }
-                    // Couplings to grid neighbours outside the window stay on the diagonal.
-                    let mut out_w = 0.0;
-                    for dy in -1..=1isize {
-                        for dx in -1..=1isize {
-                            let (c2, k2) = (c as isize + dx, k as isize + dy);
-                            if (dx, dy) == (0, 0)
-                                || c2 < 0
-                                || k2 < 0
-                                || c2 >= w as isize
-                                || k2 >= h as isize
-                            {
-                                continue;
-                            }
-                            let (c2, k2) = (c2 as usize, k2 as usize);
-                            if (t.wx.0..t.wx.1).contains(&c2) && (t.wy.0..t.wy.1).contains(&k2) {
-                                continue;
-                            }
-                            out_w += if dx != 0 && dy != 0 { sys.w_diag } else { 1.0 };
-                        }
-                    }
-                    extra[(k - t.wy.0) * ww + (c - t.wx.0)] = sys.coupling * out_w;
-                }
-            }
-            let spd = sys.coupling > 0.0 && d.iter().chain(&extra).any(|v| *v > 0.0)
-                || d.iter().zip(&extra).all(|(a, b)| a + b > 0.0);
-            let v = if spd {
-                let hm = assemble_parts(ww, wh, sys.coupling, sys.w_diag, &d, &extra);
-                // shapes is sorted and holds this shape.
-                let s = shapes.partition_point(|x| *x < (ww, wh));
-                diag_inverse(&hm, &symbolics[s])?
-            } else {
-                // A free window without any data: its precision is singular, the bound infinite.
-                vec![f64::INFINITY; ww * wh]
-            };
-            let mut block = Vec::with_capacity((t.bx.1 - t.bx.0) * (t.by.1 - t.by.0));
-            for k in t.by.0..t.by.1 {
-                for c in t.bx.0..t.bx.1 {
-                    block.push(v[(k - t.wy.0) * ww + (c - t.wx.0)]);
-                }
-            }
-            Ok(block)
+        .zip(&keys)
+        .map(|(t, k)| match k {
+            Some(k) => Ok(shared[classes[k]].clone()),
+            None => block_of(t),
         })
         .collect::<Result<Vec<_>>>()?;
     let (r0, r1) = part.rows;
@@ -385,6 +362,102 @@ fn local_rows(
         }
     }
     Ok(out)
+}
+
+/// What fixes a window's block when its diagonal is uniform: the value's bits, the window's shape,
+/// the block's place in it, and which of the window's sides lie on the grid's edge (they decide
+/// the couplings folded onto its diagonal).
+type UniformKey = (u64, [usize; 6], [bool; 4]);
+
+fn uniform_key(sys: &GridSystem, t: &Tile) -> Option<UniformKey> {
+    let w = sys.width as usize;
+    let d0 = sys.d[t.wy.0 * w + t.wx.0].to_bits();
+    for k in t.wy.0..t.wy.1 {
+        if sys.d[k * w + t.wx.0..k * w + t.wx.1]
+            .iter()
+            .any(|v| v.to_bits() != d0)
+        {
+            return None;
+        }
+    }
+    Some((
+        d0,
+        [
+            t.wx.1 - t.wx.0,
+            t.wy.1 - t.wy.0,
+            t.bx.0 - t.wx.0,
+            t.by.0 - t.wy.0,
+            t.bx.1 - t.bx.0,
+            t.by.1 - t.by.0,
+        ],
+        [
+            t.wx.0 == 0,
+            t.wx.1 == w,
+            t.wy.0 == 0,
+            t.wy.1 == sys.height as usize,
+        ],
+    ))
+}
+
+/// The variances of block `t` from its window (module docs).
+fn window_block(
+    sys: &GridSystem,
+    t: &Tile,
+    boundary: Boundary,
+    shapes: &[(usize, usize)],
+    symbolics: &[SymbolicCholesky<usize>],
+) -> Result<Vec<f64>> {
+    let (w, h) = (sys.width as usize, sys.height as usize);
+    let (ww, wh) = (t.wx.1 - t.wx.0, t.wy.1 - t.wy.0);
+    let mut d = Vec::with_capacity(ww * wh);
+    let mut extra = vec![0.0; ww * wh];
+    for k in t.wy.0..t.wy.1 {
+        for c in t.wx.0..t.wx.1 {
+            d.push(sys.d[k * w + c]);
+            if boundary == Boundary::Free {
+                continue;
+            }
+            // Couplings to grid neighbours outside the window stay on the diagonal.
+            let mut out_w = 0.0;
+            for dy in -1..=1isize {
+                for dx in -1..=1isize {
+                    let (c2, k2) = (c as isize + dx, k as isize + dy);
+                    if (dx, dy) == (0, 0)
+                        || c2 < 0
+                        || k2 < 0
+                        || c2 >= w as isize
+                        || k2 >= h as isize
+                    {
+                        continue;
+                    }
+                    let (c2, k2) = (c2 as usize, k2 as usize);
+                    if (t.wx.0..t.wx.1).contains(&c2) && (t.wy.0..t.wy.1).contains(&k2) {
+                        continue;
+                    }
+                    out_w += if dx != 0 && dy != 0 { sys.w_diag } else { 1.0 };
+                }
+            }
+            extra[(k - t.wy.0) * ww + (c - t.wx.0)] = sys.coupling * out_w;
+        }
+    }
+    let spd = sys.coupling > 0.0 && d.iter().chain(&extra).any(|v| *v > 0.0)
+        || d.iter().zip(&extra).all(|(a, b)| a + b > 0.0);
+    let v = if spd {
+        let hm = assemble_parts(ww, wh, sys.coupling, sys.w_diag, &d, &extra);
+        // shapes is sorted and holds this shape.
+        let s = shapes.partition_point(|x| *x < (ww, wh));
+        diag_inverse(&hm, &symbolics[s])?
+    } else {
+        // A free window without any data: its precision is singular, the bound infinite.
+        vec![f64::INFINITY; ww * wh]
+    };
+    let mut block = Vec::with_capacity((t.bx.1 - t.bx.0) * (t.by.1 - t.by.0));
+    for k in t.by.0..t.by.1 {
+        for c in t.bx.0..t.bx.1 {
+            block.push(v[(k - t.wy.0) * ww + (c - t.wx.0)]);
+        }
+    }
+    Ok(block)
 }
 
 /// Approximate posterior marginal variances for grids of any size: per [`LOCAL_BLOCK`]² block, the
@@ -419,7 +492,7 @@ pub fn variance_local_rows(
         phase: row_origin % LOCAL_BLOCK,
         rows,
     };
-    local_rows(sys, radius, Boundary::Conditioned, part)
+    local_rows(sys, radius, Boundary::Conditioned, part, true)
 }
 
 /// Rigorous elementwise bounds `(lower, upper)` on `diag(H⁻¹)` from windows of margin `radius`: the
@@ -439,6 +512,53 @@ pub(crate) mod tests {
     use crate::solver::exact::tests::random_system;
     use faer::linalg::solvers::Solve;
     use kernels_ref::rng::SplitMix64;
+
+    /// Windows far from data share one factorisation per class (`uniform_key`): the result is
+    /// bit for bit the one computed window by window, for both closures, on a grid of 53 × 47
+    /// (not multiples of the block) with a uniform background and a few patches of data.
+    #[test]
+    fn shared_uniform_windows_change_no_bit() {
+        let (w, h) = (53usize, 47usize);
+        let mut rng = SplitMix64::new(17);
+        let mut d = vec![1e-3; w * h];
+        for (c0, k0) in [(3usize, 4usize), (30, 20), (45, 40)] {
+            for k in k0..(k0 + 5).min(h) {
+                for c in c0..(c0 + 6).min(w) {
+                    d[k * w + c] = rng.range(0.0, 5.0);
+                }
+            }
+        }
+        let sys = GridSystem {
+            width: w as u32,
+            height: h as u32,
+            coupling: 0.7,
+            w_diag: 1.0,
+            d,
+            b: vec![0.0; w * h],
+        };
+        for boundary in [Boundary::Conditioned, Boundary::Free] {
+            for part in [
+                RowPart {
+                    phase: 0,
+                    rows: (0, h),
+                },
+                RowPart {
+                    phase: 5,
+                    rows: (9, 30),
+                },
+            ] {
+                let shared = local_rows(&sys, 8, boundary, part, true).unwrap();
+                let each = local_rows(&sys, 8, boundary, part, false).unwrap();
+                assert!(
+                    shared
+                        .iter()
+                        .zip(&each)
+                        .all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "{boundary:?} {part:?}"
+                );
+            }
+        }
+    }
 
     /// Dense `H` straight from the definition (pair loop).
     pub(crate) fn dense(sys: &GridSystem) -> Vec<Vec<f64>> {
