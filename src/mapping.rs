@@ -509,6 +509,29 @@ pub fn calibrated_config(
     Ok((mcfg, fit))
 }
 
+/// The calibrated `grf`'s configuration for the run: with `--fit auto` (bernoulli evidence) the
+/// fitted ℓ, `s_f²` and registration spread (needs the run's fit split), else as given. Shared by
+/// the whole-grid run and `fieldmap plan`.
+pub fn calibrated_grf_config(
+    split: Option<&FitSplit>,
+    cfg: &StaticConfig,
+    backend: Backend,
+) -> Result<(GrfConfig, Option<fit::FitReport>)> {
+    let gcfg = cfg.grf;
+    if gcfg.evidence != EvidenceModel::Bernoulli || gcfg.fit != FitMode::Auto {
+        return Ok((gcfg, None));
+    }
+    let split = split.ok_or_else(|| {
+        Error::Param(
+            "grf: --fit auto needs the run's fit split; pass --fit off with explicit values \
+             instead"
+                .into(),
+        )
+    })?;
+    let (c, rep) = fit::fit_grf(split, &gcfg, backend)?;
+    Ok((c, Some(rep)))
+}
+
 /// Run `method` on evidence `counts`: the method step of a static run, shared by `map static` and
 /// `demo` (which maps one simulation with every method from the same counts).
 pub fn apply_method(
@@ -522,21 +545,7 @@ pub fn apply_method(
         StaticMethod::Ogm => (ogm::ogm(counts, &cfg.ogm)?, MethodReport::default()),
         StaticMethod::Grf => {
             cfg.ogm.validate()?;
-            let mut gcfg = cfg.grf;
-            let fitted = if gcfg.evidence == EvidenceModel::Bernoulli && gcfg.fit == FitMode::Auto {
-                let split = split.ok_or_else(|| {
-                    Error::Param(
-                        "grf: --fit auto needs the run's fit split; pass --fit off with explicit \
-                         values instead"
-                            .into(),
-                    )
-                })?;
-                let (c, rep) = fit::fit_grf(split, &gcfg, backend)?;
-                gcfg = c;
-                Some(rep)
-            } else {
-                None
-            };
+            let (gcfg, fitted) = calibrated_grf_config(split, cfg, backend)?;
             let (layers, mut rep) = grf::grf(
                 counts,
                 &cfg.ogm,

@@ -30,7 +30,9 @@ use crate::banded::{self, BandContext, BandSink, BandedReport};
 use crate::error::{Error, Location, Result};
 use crate::evidence::{AccumulateReport, Backend};
 use crate::grid::{GridGeometry, RowBand};
-use crate::mapping::{StaticConfig, calibrated_config, count_static, geometry_for, survey_for};
+use crate::mapping::{
+    StaticConfig, calibrated_config, calibrated_grf_config, count_static, geometry_for, survey_for,
+};
 use crate::methods::static_map::StaticMethod;
 use crate::methods::static_map::beam_model::EvidenceModel;
 use crate::methods::static_map::schwarz::{CoarseReport, SchwarzOptions};
@@ -92,6 +94,18 @@ pub struct MrfFitted {
     pub mu0: f64,
     /// Registration spread σ, metres.
     pub reg_sigma: f64,
+}
+
+impl Manifest {
+    /// Tile `index`, or an error naming the job's range.
+    pub fn tile(&self, index: usize) -> Result<TileSpec> {
+        self.tiles.get(index).copied().ok_or_else(|| {
+            Error::Param(format!(
+                "tile index {index} out of range: the job has tiles 0..{}",
+                self.tiles.len()
+            ))
+        })
+    }
 }
 
 /// The input a job was planned on: tiles refuse a log that changed since.
@@ -189,89 +203,89 @@ pub fn plan(
     schwarz_opts: SchwarzOptions,
     progress: &indicatif::ProgressBar,
 ) -> Result<Manifest> {
-    let predict = cfg.method == StaticMethod::MrfPredict;
-    let grf = cfg.method == StaticMethod::Grf;
-    let halo = if grf {
-        if cfg.grf.evidence != EvidenceModel::Bernoulli || cfg.grf.refine != 1 {
-            return Err(Error::Param(
-                "grf tiles run the calibrated model (the default --evidence bernoulli) at the \
-                 evidence resolution: neither --evidence summed nor --query-resolution is tiled"
-                    .into(),
-            ));
+    // Refuse what cannot tile before reading the log.
+    let iterated = match cfg.method {
+        StaticMethod::Grf => {
+            if cfg.grf.evidence != EvidenceModel::Bernoulli || cfg.grf.refine != 1 {
+                return Err(Error::Param(
+                    "grf tiles run the calibrated model (the default --evidence bernoulli) at \
+                     the evidence resolution: neither --evidence summed nor --query-resolution \
+                     is tiled"
+                        .into(),
+                ));
+            }
+            true
         }
-        schwarz_opts.validate()?;
-        0
-    } else if predict {
-        if cfg.mrf.evidence != EvidenceModel::Bernoulli {
-            return Err(Error::Param(
-                "mrf-predict tiles run the calibrated model (the default --evidence bernoulli);                  the thesis's summed evidence is not tiled"
-                    .into(),
-            ));
+        StaticMethod::MrfPredict => {
+            if cfg.mrf.evidence != EvidenceModel::Bernoulli {
+                return Err(Error::Param(
+                    "mrf-predict tiles run the calibrated model (the default --evidence \
+                     bernoulli); the thesis's summed evidence is not tiled"
+                        .into(),
+                ));
+            }
+            true
         }
-        schwarz_opts.validate()?;
-        0
-    } else {
-        banded::halo_rows(cfg)?
+        _ => {
+            banded::halo_rows(cfg)?;
+            false
+        }
     };
+    if iterated {
+        schwarz_opts.validate()?;
+    }
     let input = stamp(&cfg.input)?;
     let (survey, survey_s) = survey_for(cfg)?;
     let geometry = geometry_for(cfg, &survey)?;
-    // mrf-predict: μ₀ and the fit from the whole grid's counts, once, for every tile.
-    let (halo, mrf) = if predict {
-        if geometry.len() <= crate::methods::static_map::mrf::VARIANCE_EXACT_CELLS {
-            return Err(Error::Param(format!(
-                "a {}×{} grid is small enough for one process (the whole-grid run computes its                  exact variance): run map static instead of tiles",
-                geometry.width, geometry.height
-            )));
-        }
-        let counted = count_static(cfg, backend, progress, &survey, survey_s)?;
-        let (mcfg, _) = calibrated_config(
-            cfg.method,
-            &counted.counts,
-            counted.fit_split.as_ref(),
-            cfg,
-            backend,
-        )?;
-        let reach = schwarz::registration_reach(mcfg.reg_sigma, geometry.resolution);
-        (
-            schwarz_opts.overlap + 1 + reach,
-            Some(MrfFitted {
+    // The iterated methods: μ₀ and the fit from the whole grid's counts, once, for every tile;
+    // their halo is the count window the tiles' solves need.
+    let (halo, mrf, grf) = match cfg.method {
+        StaticMethod::MrfPredict => {
+            if geometry.len() <= crate::methods::static_map::mrf::VARIANCE_EXACT_CELLS {
+                return Err(Error::Param(format!(
+                    "a {}×{} grid is small enough for one process (the whole-grid run computes \
+                     its exact variance): run map static instead of tiles",
+                    geometry.width, geometry.height
+                )));
+            }
+            let counted = count_static(cfg, backend, progress, &survey, survey_s)?;
+            let (mcfg, _) = calibrated_config(
+                cfg.method,
+                &counted.counts,
+                counted.fit_split.as_ref(),
+                cfg,
+                backend,
+            )?;
+            let reach = schwarz::registration_reach(mcfg.reg_sigma, geometry.resolution);
+            let fitted = MrfFitted {
                 j: mcfg.j,
                 lambda: mcfg.lambda,
                 mu0: mcfg.mu0,
                 reg_sigma: mcfg.reg_sigma,
-            }),
-        )
-    } else {
-        (halo, None)
-    };
-    // grf: the same, and the local-map plan (core side, margin) of the whole grid.
-    let (halo, grf_fitted) = if grf {
-        let counted = count_static(cfg, backend, progress, &survey, survey_s)?;
-        let mut gcfg = cfg.grf;
-        if gcfg.fit == crate::methods::static_map::mrf::FitMode::Auto {
-            let split = counted
-                .fit_split
-                .as_ref()
-                .ok_or_else(|| Error::Param("grf: --fit auto needs the fit split".into()))?;
-            gcfg = crate::methods::static_map::fit::fit_grf(split, &gcfg, backend)?.0;
+            };
+            (schwarz_opts.overlap + 1 + reach, Some(fitted), None)
         }
-        let beams =
-            crate::methods::static_map::beam_model::BeamCounts::from_counts(&counted.counts)
-                .registered(gcfg.reg_sigma / geometry.resolution);
-        let setup = crate::methods::static_map::grf_laplace::setup(&beams, &gcfg, backend);
-        let fitted = crate::methods::static_map::grf_tiles::GrfFitted::of(
-            &setup,
-            gcfg.kernel,
-            gcfg.reg_sigma,
-        );
-        let reach = schwarz::registration_reach(gcfg.reg_sigma, geometry.resolution);
-        (
-            schwarz_opts.overlap + fitted.margin + fitted.tile + reach,
-            Some(fitted),
-        )
-    } else {
-        (halo, None)
+        StaticMethod::Grf => {
+            // And the local-map plan (core side, margin) of the whole grid.
+            let counted = count_static(cfg, backend, progress, &survey, survey_s)?;
+            let (gcfg, _) = calibrated_grf_config(counted.fit_split.as_ref(), cfg, backend)?;
+            let beams =
+                crate::methods::static_map::beam_model::BeamCounts::from_counts(&counted.counts)
+                    .registered(gcfg.reg_sigma / geometry.resolution);
+            let setup = crate::methods::static_map::grf_laplace::setup(&beams, &gcfg, backend);
+            let fitted = crate::methods::static_map::grf_tiles::GrfFitted::of(
+                &setup,
+                gcfg.kernel,
+                gcfg.reg_sigma,
+            );
+            let reach = schwarz::registration_reach(gcfg.reg_sigma, geometry.resolution);
+            (
+                schwarz_opts.overlap + fitted.margin + fitted.tile + reach,
+                None,
+                Some(fitted),
+            )
+        }
+        _ => (banded::halo_rows(cfg)?, None, None),
     };
     let band_rows = band_rows.unwrap_or_else(|| banded::auto_band_rows(&geometry));
     let (rows, bands) = banded::bands_of(&geometry, band_rows);
@@ -296,8 +310,8 @@ pub fn plan(
         halo_rows: halo,
         mu0,
         mrf,
-        grf: grf_fitted,
-        schwarz: (predict || grf).then_some(schwarz_opts),
+        grf,
+        schwarz: iterated.then_some(schwarz_opts),
         out,
         tiles: bands
             .iter()
@@ -368,12 +382,7 @@ pub fn run_tile(
     progress: &indicatif::ProgressBar,
 ) -> Result<Option<TileRecord>> {
     let clock = Instant::now();
-    let tile = *m.tiles.get(index).ok_or_else(|| {
-        Error::Param(format!(
-            "tile index {index} out of range: the job has tiles 0..{}",
-            m.tiles.len()
-        ))
-    })?;
+    let tile = m.tile(index)?;
     if m.schwarz.is_some() {
         return Err(Error::Param(
             "internal: a Schwarz job's tiles run through jobs::schwarz::step".into(),

@@ -77,6 +77,12 @@ pub enum Step {
     },
 }
 
+/// The Schwarz options of job `m` (an iterating job's manifest has them).
+fn schwarz_options(m: &Manifest) -> Result<crate::methods::static_map::schwarz::SchwarzOptions> {
+    m.schwarz
+        .ok_or_else(|| Error::Param("the manifest has no Schwarz options".into()))
+}
+
 /// The configuration every tile of job `m` runs: the run's, with the plan's fitted values and no fit.
 pub fn fitted_config(m: &Manifest, cfg: &StaticConfig) -> Result<MrfConfig> {
     let f = m
@@ -272,7 +278,7 @@ fn iterate_after(
     mcfg: &MrfConfig,
     round: usize,
     ring: RowBand,
-) -> Result<(Vec<f64>, CoarseReport, f64, Vec<RoundRecord>)> {
+) -> Result<(Vec<f64>, CoarseReport, f64)> {
     let w = m.geometry.width;
     let records: Vec<RoundRecord> = m
         .tiles
@@ -307,7 +313,7 @@ fn iterate_after(
     let (e, coarse) = schwarz::coarse_correction(grid, &mcfg.model().prior, &sums, &seams)?;
     let mut x = read_iterate(m, job, round, ring)?;
     grid.prolong(&e, ring, &mut x);
-    Ok((x, coarse, change, records))
+    Ok((x, coarse, change))
 }
 
 /// Run the next step of tile `index` of the Schwarz job `m` (module docs).
@@ -320,18 +326,11 @@ pub fn step(
     progress: &indicatif::ProgressBar,
 ) -> Result<Step> {
     let clock = Instant::now();
-    let tile = *m.tiles.get(index).ok_or_else(|| {
-        Error::Param(format!(
-            "tile index {index} out of range: the job has tiles 0..{}",
-            m.tiles.len()
-        ))
-    })?;
+    let tile = m.tile(index)?;
     if tile_done(job, index) {
         return Ok(Step::Skipped);
     }
-    let opts = m
-        .schwarz
-        .ok_or_else(|| Error::Param("the manifest has no Schwarz options".into()))?;
+    let opts = schwarz_options(m)?;
     let done = complete_rounds(m, job);
     if round_files(job, done + 1, index).1.exists() {
         return Ok(Step::Waiting { round: done + 1 });
@@ -357,7 +356,7 @@ pub fn step(
         let ring_beams = schwarz::beams_rows(&beams, &g, cwin, win.ring);
         (schwarz::start(&ring_beams, &model), None, false)
     } else {
-        let (x, coarse, change, _) = iterate_after(m, job, &grid, &mcfg, done, win.ring)?;
+        let (x, coarse, change) = iterate_after(m, job, &grid, &mcfg, done, win.ring)?;
         let met = change < opts.tol && coarse.step_max < opts.tol;
         (x, Some(coarse), met)
     };
@@ -517,9 +516,7 @@ fn grf_step(
     clock: Instant,
 ) -> Result<Step> {
     use crate::methods::static_map::grf_tiles;
-    let opts = m
-        .schwarz
-        .ok_or_else(|| Error::Param("the manifest has no Schwarz options".into()))?;
+    let opts = schwarz_options(m)?;
     let fitted = m
         .grf
         .ok_or_else(|| Error::Param("the manifest has no fitted grf parameters".into()))?;
@@ -593,9 +590,7 @@ fn counts_rows(c: &Counts, of: RowBand, part: RowBand) -> Counts {
 
 /// The whole iteration's report from the job's records (for `merge`), with the tiles' final records.
 pub fn report(m: &Manifest, job: &Path, finals: &[TileRecord]) -> Result<SchwarzReport> {
-    let opts = m
-        .schwarz
-        .ok_or_else(|| Error::Param("the manifest has no Schwarz options".into()))?;
+    let opts = schwarz_options(m)?;
     let rounds = finals
         .iter()
         .filter_map(|r| r.schwarz_rounds)
@@ -624,6 +619,5 @@ pub fn report(m: &Manifest, job: &Path, finals: &[TileRecord]) -> Result<Schwarz
     if m.method == crate::methods::static_map::StaticMethod::Grf {
         rep.coarse.clear(); // grf has no coarse level
     }
-    rep.seconds = 0.0;
     Ok(rep)
 }

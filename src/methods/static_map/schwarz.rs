@@ -186,6 +186,7 @@ fn fixed_rows(x_ring: &[f64], width: u32, win: &TileWindows) -> FixedRows {
 /// tile's first row (the last block row of a tile may be shorter).
 #[derive(Debug, Clone)]
 pub struct CoarseGrid {
+    width: u32,
     block: u32,
     ncols: usize,
     /// Column widths of the block columns.
@@ -233,6 +234,7 @@ impl CoarseGrid {
             .map(|j| block.min(geometry.width - j * block))
             .collect();
         Ok(CoarseGrid {
+            width: geometry.width,
             block,
             ncols,
             col_width,
@@ -265,8 +267,7 @@ impl CoarseGrid {
 
     /// Add `P e` to `x`, laid out on rows `band` of the grid (`width` = the grid's).
     pub fn prolong(&self, e: &[f64], band: RowBand, x: &mut [f64]) {
-        let w = self.col_width.iter().map(|&c| c as usize).sum::<usize>();
-        for (k, row) in x.chunks_exact_mut(w).enumerate() {
+        for (k, row) in x.chunks_exact_mut(self.width as usize).enumerate() {
             let r = band.row0 + k as u32;
             for (c, v) in row.iter_mut().enumerate() {
                 *v += e[self.index(r, c as u32)];
@@ -400,7 +401,7 @@ pub fn coarse_correction(
         e.iter_mut().for_each(|v| *v *= s);
     }
     Ok((
-        e.clone(),
+        e,
         CoarseReport {
             cells: n,
             iterations,
