@@ -7,6 +7,7 @@
 //! [`mapping`] strings these together; [`sim`] and [`eval`] make and score test worlds; [`robot`] is
 //! the serial capture, localisation and pose-uncertain input of a small robot.
 
+pub mod alloc;
 pub mod banded;
 pub mod cpu;
 pub mod dynamic_mapping;

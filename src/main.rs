@@ -4,6 +4,11 @@ use std::process::ExitCode;
 
 use clap::{CommandFactory, FromArgMatches};
 
+/// Huge pages for the large grids' vectors (`fieldmap::alloc`'s docs: half the run time of a big
+/// tile went to page faults).
+#[global_allocator]
+static GLOBAL: fieldmap::alloc::HugePages = fieldmap::alloc::HugePages;
+
 fn main() -> ExitCode {
     let matches = fieldmap_cli::Cli::command().get_matches();
     if let Some(msg) = fieldmap_cli::ignored_flags(&matches) {

@@ -119,10 +119,32 @@ fn symbolic_simplicial(h: &SparseColMat<usize, f64>) -> Result<SymbolicCholesky<
     .map_err(|e| Error::Param(format!("sparse Cholesky analysis failed: {e:?}")))
 }
 
-/// `diag(h⁻¹)` in `h`'s own ordering, from a simplicial symbolic factorisation of `h`'s pattern.
+/// A window shape's symbolic factorisation and the [`TakahashiPlan`] of its pattern, shared by
+/// every window of that shape.
+struct ShapeFactor {
+    symbolic: SymbolicCholesky<usize>,
+    plan: TakahashiPlan,
+}
+
+impl ShapeFactor {
+    fn new(h: &SparseColMat<usize, f64>) -> Result<Self> {
+        let symbolic = symbolic_simplicial(h)?;
+        let SymbolicCholeskyRaw::Simplicial(simp) = symbolic.raw() else {
+            return Err(Error::Param(
+                "internal: selected inversion needs a simplicial factor".into(),
+            ));
+        };
+        let plan = TakahashiPlan::new(simp.col_ptr(), simp.row_idx())?;
+        Ok(ShapeFactor { symbolic, plan })
+    }
+}
+
+/// `diag(h⁻¹)` in `h`'s own ordering, from a simplicial symbolic factorisation of `h`'s pattern;
+/// with `plan` (that pattern's) the selected inversion reads only the entries it needs.
 fn diag_inverse(
     h: &SparseColMat<usize, f64>,
     symbolic: &SymbolicCholesky<usize>,
+    plan: Option<&TakahashiPlan>,
 ) -> Result<Vec<f64>> {
     let SymbolicCholeskyRaw::Simplicial(simp) = symbolic.raw() else {
         return Err(Error::Param(
@@ -144,7 +166,10 @@ fn diag_inverse(
             Default::default(),
         )
         .map_err(|e| llt_error(e.into()))?;
-    let zdiag = takahashi_diag(simp.col_ptr(), simp.row_idx(), &l);
+    let zdiag = match plan {
+        Some(plan) => takahashi_diag_planned(simp.col_ptr(), simp.row_idx(), &l, plan),
+        None => takahashi_diag(simp.col_ptr(), simp.row_idx(), &l),
+    };
     let n = zdiag.len();
     let mut out = vec![0.0; n];
     match symbolic.perm() {
@@ -210,6 +235,92 @@ fn takahashi_diag(col_ptr: &[usize], row_idx: &[usize], l: &[f64]) -> Vec<f64> {
     (0..n).map(|j| z[col_ptr[j]]).collect()
 }
 
+/// Where [`takahashi_diag`]'s recursion reads `Z`, precomputed for one pattern (a window shape's,
+/// shared by all its windows): for column `j` with off-diagonal rows `P = (r_0 < … < r_{m−1})` and
+/// each `a`, the storage positions of rows `r_{a+1} … r_{m−1}` in column `r_a` — they all lie there,
+/// as `P ∩ (r_a, n) ⊆ struct(L_:r_a)` (the clique property). Columns in the recursion's order, last
+/// first; `Σ_j m_j (m_j − 1) / 2` positions (≈ 0.2 M for a 32 × 32 window with diagonal pairs).
+/// The generic recursion scans all of column `r_a`, most of it off `P`, through dense masks; with
+/// the plan the window blocks of [`variance_local`] skip those terms, which multiply exact zeros,
+/// so the result is the same to the bit (tested) at half the time.
+struct TakahashiPlan {
+    pos: Vec<u32>,
+}
+
+impl TakahashiPlan {
+    fn new(col_ptr: &[usize], row_idx: &[usize]) -> Result<Self> {
+        let n = col_ptr.len() - 1;
+        if row_idx.len() > u32::MAX as usize {
+            return Err(Error::Param("internal: factor too large for a plan".into()));
+        }
+        let mut pos = Vec::new();
+        for j in (0..n).rev() {
+            let rows = &row_idx[col_ptr[j] + 1..col_ptr[j + 1]];
+            for (a, &c) in rows.iter().enumerate() {
+                let base = col_ptr[c] + 1;
+                let col = &row_idx[base..col_ptr[c + 1]];
+                let mut k = 0;
+                for &r in &rows[a + 1..] {
+                    while k < col.len() && col[k] < r {
+                        k += 1;
+                    }
+                    if col.get(k) != Some(&r) {
+                        return Err(Error::Param(
+                            "internal: factor pattern not closed under elimination".into(),
+                        ));
+                    }
+                    pos.push((base + k) as u32);
+                    k += 1;
+                }
+            }
+        }
+        Ok(TakahashiPlan { pos })
+    }
+}
+
+/// [`takahashi_diag`] reading `Z` through `plan` (that pattern's [`TakahashiPlan`]): the same
+/// operations in the same order, less the terms that multiply an exact zero of the dense masks.
+fn takahashi_diag_planned(
+    col_ptr: &[usize],
+    row_idx: &[usize],
+    l: &[f64],
+    plan: &TakahashiPlan,
+) -> Vec<f64> {
+    let n = col_ptr.len() - 1;
+    let mut z = vec![0.0; l.len()];
+    // y over P's own positions (the generic version's y restricted to P).
+    let mut y: Vec<f64> = Vec::new();
+    let mut next = 0;
+    for j in (0..n).rev() {
+        let (s, e) = (col_ptr[j], col_ptr[j + 1]);
+        let ljj = l[s];
+        let rows = &row_idx[s + 1..e];
+        let vals = &l[s + 1..e];
+        let m = rows.len();
+        y.clear();
+        y.resize(m, 0.0);
+        for (a, (&c, &lc)) in rows.iter().zip(vals).enumerate() {
+            let run = &plan.pos[next..next + (m - a - 1)];
+            next += m - a - 1;
+            let mut acc = z[col_ptr[c]] * lc;
+            for ((&p, &lb), yb) in run.iter().zip(&vals[a + 1..]).zip(&mut y[a + 1..]) {
+                let zrc = z[p as usize];
+                acc += zrc * lb;
+                *yb += zrc * lc;
+            }
+            y[a] += acc;
+        }
+        let mut sum = 0.0;
+        for (a, &v) in vals.iter().enumerate() {
+            let zij = -y[a] / ljj;
+            z[s + 1 + a] = zij;
+            sum += v * zij;
+        }
+        z[s] = (1.0 / ljj - sum) / ljj;
+    }
+    (0..n).map(|j| z[col_ptr[j]]).collect()
+}
+
 /// Exact posterior marginal variances `diag(H⁻¹)` (one per cell, row-major), by sparse Cholesky and
 /// Takahashi selected inversion. Errors ([`crate::Error::Param`]): a malformed or singular system, or
 /// more than [`VARIANCE_EXACT_MAX_CELLS`] cells (use [`variance_local`]). `b` is not used.
@@ -231,7 +342,7 @@ pub fn variance_exact(sys: &GridSystem) -> Result<Vec<f64>> {
         &[],
     );
     let symbolic = symbolic_simplicial(&h)?;
-    diag_inverse(&h, &symbolic)
+    diag_inverse(&h, &symbolic, None)
 }
 
 /// How [`local`] closes a window.
@@ -304,8 +415,8 @@ fn local_rows(
 ) -> Result<Vec<f64>> {
     let (w, h) = (sys.width as usize, sys.height as usize);
     let tiles = tiles(w, h, radius, part);
-    // Identical window shapes share the ordering and symbolic factorisation (the pattern depends on
-    // the shape only).
+    // Identical window shapes share the ordering, symbolic factorisation and Takahashi plan (the
+    // pattern depends on the shape only).
     let mut shapes: Vec<(usize, usize)> = tiles
         .iter()
         .map(|t| (t.wx.1 - t.wx.0, t.wy.1 - t.wy.0))
@@ -316,7 +427,7 @@ fn local_rows(
         .par_iter()
         .map(|&(ww, wh)| {
             let ones = vec![1.0; ww * wh];
-            symbolic_simplicial(&assemble_parts(ww, wh, 1.0, sys.w_diag, &ones, &[]))
+            ShapeFactor::new(&assemble_parts(ww, wh, 1.0, sys.w_diag, &ones, &[]))
         })
         .collect::<Result<Vec<_>>>()?;
     let block_of = |t: &Tile| window_block(sys, t, boundary, &shapes, &symbolics);
@@ -405,7 +516,7 @@ fn window_block(
     t: &Tile,
     boundary: Boundary,
     shapes: &[(usize, usize)],
-    symbolics: &[SymbolicCholesky<usize>],
+    symbolics: &[ShapeFactor],
 ) -> Result<Vec<f64>> {
     let (w, h) = (sys.width as usize, sys.height as usize);
     let (ww, wh) = (t.wx.1 - t.wx.0, t.wy.1 - t.wy.0);
@@ -446,7 +557,8 @@ fn window_block(
         let hm = assemble_parts(ww, wh, sys.coupling, sys.w_diag, &d, &extra);
         // shapes is sorted and holds this shape.
         let s = shapes.partition_point(|x| *x < (ww, wh));
-        diag_inverse(&hm, &symbolics[s])?
+        let f = &symbolics[s];
+        diag_inverse(&hm, &f.symbolic, Some(&f.plan))?
     } else {
         // A free window without any data: its precision is singular, the bound infinite.
         vec![f64::INFINITY; ww * wh]
@@ -555,6 +667,39 @@ pub(crate) mod tests {
                         .zip(&each)
                         .all(|(a, b)| a.to_bits() == b.to_bits()),
                     "{boundary:?} {part:?}"
+                );
+            }
+        }
+    }
+
+    /// The planned selected inversion of the window blocks gives the generic recursion's
+    /// variances bit for bit, on windows of every shape a 45 × 38 grid has (edges, corners,
+    /// both neighbourhoods), random precisions with unobserved cells.
+    #[test]
+    fn planned_takahashi_changes_no_bit() {
+        let mut rng = SplitMix64::new(29);
+        for w_diag in [0.0, 0.5] {
+            for (ww, wh) in [(32, 32), (24, 32), (32, 21), (13, 30), (45, 38)] {
+                let d: Vec<f64> = (0..ww * wh)
+                    .map(|_| {
+                        if rng.range(0.0, 1.0) < 0.3 {
+                            1e-3
+                        } else {
+                            rng.range(0.05, 3.0)
+                        }
+                    })
+                    .collect();
+                let h = assemble_parts(ww, wh, 1.3, w_diag, &d, &[]);
+                let ones = vec![1.0; ww * wh];
+                let f = ShapeFactor::new(&assemble_parts(ww, wh, 1.0, w_diag, &ones, &[])).unwrap();
+                let planned = diag_inverse(&h, &f.symbolic, Some(&f.plan)).unwrap();
+                let generic = diag_inverse(&h, &f.symbolic, None).unwrap();
+                assert!(
+                    planned
+                        .iter()
+                        .zip(&generic)
+                        .all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "{ww} × {wh}, w_diag {w_diag}"
                 );
             }
         }
