@@ -75,6 +75,10 @@ pub enum Error {
     /// method's next round): not a failure; the binary exits with 75 (EX_TEMPFAIL).
     #[error("not finished: {0}")]
     Pending(String),
+    /// Two maps compared unequal (`compare`): not a failure of the run; the binary exits with 1,
+    /// as `cmp` does.
+    #[error("maps differ: {0}")]
+    Differ(String),
 }
 
 impl Error {

@@ -79,6 +79,14 @@ fn assert_same_outputs(dir: &Path) {
     );
     assert_eq!(a.geometry, b.geometry);
     assert_eq!(a.layers, b.layers, "every layer bit for bit");
+    // `compare`, streamed, agrees: exit 0 at tolerance 0, no cell differing.
+    let c = fieldmap(dir, &["compare", "single", "merged", "--quiet"]);
+    ok(&c, "compare");
+    let table = String::from_utf8_lossy(&c.stdout);
+    assert!(
+        table.lines().skip(2).all(|l| l.trim_end().ends_with(" 0")),
+        "{table}"
+    );
     for f in ["map.pgm", "map.yaml", "probability.png"] {
         assert_eq!(
             std::fs::read(dir.join("single").join(f)).unwrap(),

@@ -92,6 +92,10 @@ pub enum Command {
     Convert(ConvertArgs),
     /// Score a map against ground truth or held-out beams.
     Eval(EvalArgs),
+    /// Compare two maps layer by layer, streamed (any size): per layer the largest |a − b| and
+    /// where, the cells whose bits differ and those beyond --tolerance. Exits 1 when a layer is
+    /// beyond it or the grids or layer sets differ, as `cmp` does.
+    Compare(CompareArgs),
     /// Rewrite a static map's ROS export (map.pgm + map.yaml) at other thresholds, from its
     /// map.exr, without recomputing the map.
     Export(ExportArgs),
@@ -704,6 +708,24 @@ pub struct EvalArgs {
     /// p > 0.5 and on cells the ROS export marks occupied).
     #[arg(long, requires = "heldout")]
     pub baselines: bool,
+}
+
+/// `compare` flags.
+#[derive(Debug, Args)]
+pub struct CompareArgs {
+    /// A map folder (its map.exr) or an .exr file.
+    pub a: PathBuf,
+    /// The other map.
+    pub b: PathBuf,
+    /// Largest |a − b| allowed per cell (NaN on one side only is always beyond it).
+    #[arg(long, default_value_t = 0.0)]
+    pub tolerance: f64,
+    /// Write the comparison as JSON here (atomically) besides printing it.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Quiet: no progress bar.
+    #[arg(long)]
+    pub quiet: bool,
 }
 
 /// `info` flags.

@@ -15,11 +15,13 @@
 //! * A metric over an empty set is `None` (`null` in JSON), never NaN.
 
 mod baselines;
+mod compare;
 mod dynamic;
 mod heldout;
 mod truth;
 
 pub use baselines::{Baseline, baselines};
+pub use compare::{CompareReport, LayerDiff, compare_maps, map_exr};
 pub use dynamic::{
     DetectionMetrics, DynamicMetrics, eval_detection, eval_dynamic, eval_dynamic_between,
     eval_dynamic_cells,

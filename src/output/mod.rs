@@ -12,6 +12,7 @@
 
 pub mod atomic;
 pub mod exr;
+pub mod exr_blocks;
 pub mod plot;
 pub mod png;
 pub mod report;
