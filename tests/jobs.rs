@@ -339,6 +339,18 @@ fn check_iterated(log: &str, rows: &str, method: &str) {
     );
     assert_eq!(s["converged"], true, "{s}");
     assert!(s["rounds"].as_u64().unwrap() >= 2, "{s}");
+    // Per round, the slowest tile and the largest tile memory.
+    let per_round = |k: &str| s[k].as_array().map_or(0, Vec::len) as u64;
+    assert_eq!(
+        per_round("tile_seconds_max"),
+        s["rounds"].as_u64().unwrap(),
+        "{s}"
+    );
+    assert_eq!(
+        per_round("tile_peak_rss_bytes_max"),
+        s["rounds"].as_u64().unwrap(),
+        "{s}"
+    );
     assert!(
         dp <= ITERATED_MAX_DP,
         "max |Δp| {dp:.3e} > {ITERATED_MAX_DP}"

@@ -8,8 +8,8 @@ use super::config::{
     in_input, map_static_config, progress, resolve_backend, spool_stdin, static_config,
 };
 use super::{
-    Cli, Command, CompareArgs, ConvertArgs, EvalArgs, ExportArgs, InfoArgs, MapCommand,
-    MapDynamicArgs, MapStaticArgs, SimDynamicArgs, SimStaticArgs, SimulateCommand,
+    Cli, Command, ConvertArgs, EvalArgs, ExportArgs, InfoArgs, MapCommand, MapDynamicArgs,
+    MapStaticArgs, SimDynamicArgs, SimStaticArgs, SimulateCommand,
 };
 use crate::banded;
 use crate::evidence::{NoReturn, SensorConfig};
@@ -39,7 +39,8 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Convert(a) => convert(a),
         Command::Eval(a) => eval_cmd(a),
-        Command::Compare(a) => compare_cmd(a),
+        Command::Compare(a) => super::compare::compare_cmd(a),
+        Command::Digest(a) => super::compare::digest_cmd(a),
         Command::Export(a) => export_cmd(a),
         Command::Bench(a) if a.hmm.is_some() => {
             let cells = a.hmm.unwrap_or(0);
@@ -434,51 +435,6 @@ fn export_cmd(a: ExportArgs) -> Result<()> {
         "{}: map.pgm + map.yaml ({method}, occupied_thresh {occupied}, free_thresh {free}): {ros} occupied cells",
         a.map.display()
     );
-    Ok(())
-}
-
-fn compare_cmd(a: CompareArgs) -> Result<()> {
-    let pb = progress(a.quiet, "blocks");
-    let rep = eval::compare_maps(&a.a, &a.b, a.tolerance, &pb)?;
-    pb.finish_and_clear();
-    println!(
-        "{} vs {}: {}×{} cells, {} blocks, tolerance {}",
-        rep.a.display(),
-        rep.b.display(),
-        rep.width,
-        rep.height,
-        rep.blocks,
-        rep.tolerance
-    );
-    println!(
-        "{:<20} {:>12} {:>14} {:>14} {:>14}",
-        "layer", "max |Δ|", "at [col, row]", "bits differ", "beyond"
-    );
-    for l in &rep.layers {
-        let at =
-            l.at.map_or_else(|| "-".to_string(), |[c, r]| format!("[{c}, {r}]"));
-        println!(
-            "{:<20} {:>12.3e} {:>14} {:>14} {:>14}",
-            l.name, l.max_abs, at, l.differing, l.beyond
-        );
-    }
-    if let Some(path) = &a.json {
-        output::report::write_json(path, &rep)?;
-    }
-    if !rep.within() {
-        let worst: Vec<String> = rep
-            .layers
-            .iter()
-            .filter(|l| l.beyond > 0)
-            .map(|l| format!("{} ({} cells)", l.name, l.beyond))
-            .collect();
-        return Err(crate::Error::Differ(format!(
-            "beyond the tolerance {} in {}",
-            rep.tolerance,
-            worst.join(", ")
-        ))
-        .into());
-    }
     Ok(())
 }
 

@@ -2,6 +2,7 @@
 //! ([`crate::mapping::StaticConfig`], …) before any work starts; `run` is one `match`.
 
 mod commands;
+mod compare;
 mod config;
 mod demo;
 mod jobs;
@@ -95,7 +96,12 @@ pub enum Command {
     /// Compare two maps layer by layer, streamed (any size): per layer the largest |a − b| and
     /// where, the cells whose bits differ and those beyond --tolerance. Exits 1 when a layer is
     /// beyond it or the grids or layer sets differ, as `cmp` does.
+    /// A map may also be a digest (`fieldmap digest`'s JSON): then the other map is digested in
+    /// the same bands and the bits compared band by band.
     Compare(CompareArgs),
+    /// Write a map's fingerprint (a few kB of JSON: per band of rows and per layer a CRC-32 of
+    /// the bits and sums), for `compare` against a later run without keeping this map.
+    Digest(DigestArgs),
     /// Rewrite a static map's ROS export (map.pgm + map.yaml) at other thresholds, from its
     /// map.exr, without recomputing the map.
     Export(ExportArgs),
@@ -723,6 +729,23 @@ pub struct CompareArgs {
     /// Write the comparison as JSON here (atomically) besides printing it.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Quiet: no progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// `digest` flags.
+#[derive(Debug, Args)]
+pub struct DigestArgs {
+    /// A map folder (its map.exr) or an .exr file.
+    pub map: PathBuf,
+    /// Where to write the digest (JSON, atomically).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Rows per band (from the north edge; a multiple of 16, the EXR block height). The default
+    /// is the tile and band height of 65 536-wide grids.
+    #[arg(long, default_value_t = 512)]
+    pub band_rows: u32,
     /// Quiet: no progress bar.
     #[arg(long)]
     pub quiet: bool,

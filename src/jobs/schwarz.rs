@@ -615,6 +615,10 @@ pub fn report(m: &Manifest, job: &Path, finals: &[TileRecord]) -> Result<Schwarz
         }
         .unwrap_or_default();
         rep.push(change, coarse, steps);
+        rep.tile_seconds_max
+            .push(recs.iter().fold(0.0f64, |a, x| a.max(x.seconds)));
+        rep.tile_peak_rss_bytes_max
+            .push(recs.iter().map(|x| x.peak_rss_bytes).max().flatten());
     }
     if m.method == crate::methods::static_map::StaticMethod::Grf {
         rep.coarse.clear(); // grf has no coarse level

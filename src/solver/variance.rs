@@ -29,10 +29,13 @@
 //!   precision (the dropped energy terms are sums of squares, minimised over the outside values), hence
 //!   an **upper bound**; it is much worse wherever a window holds no observation (only `λ` pins it,
 //!   `~1/(λ·|W|)`). [`variance_local_bounds`] returns both; [`variance_local`] the lower bound, the
-//!   better estimate by far (table below). Identical window shapes share one AMD ordering and symbolic
-//!   factorisation; windows run in parallel (rayon), memory `O(window fill)` per thread. Measured time
-//!   at the default radius (2 shared cores): 150×150 ≈ 0.25 s, 500×500 ≈ 1.3–2.8 s, 1000×1000 ≈
-//!   6–11 s.
+//!   better estimate by far (table below). Identical window shapes share one AMD ordering, symbolic
+//!   factorisation and [`TakahashiPlan`]; windows whose diagonal is uniform share the whole block;
+//!   windows run in parallel (rayon), memory `O(window fill)` per thread. Measured time at the
+//!   default radius (2 shared cores, before the plan): 150×150 ≈ 0.25 s, 500×500 ≈ 1.3–2.8 s,
+//!   1000×1000 ≈ 6–11 s. The plan halved the inversion's share: 1 024 random 32 × 32 windows with
+//!   diagonal pairs, one thread, 1.80 → 0.83 s (2026-12-25); the numeric factorisation (faer's) is
+//!   now about half of what is left.
 //!
 //! ## Measured error of [`variance_local`]
 //!

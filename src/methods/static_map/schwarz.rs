@@ -677,6 +677,12 @@ pub struct SchwarzReport {
     pub newton_steps_max: Vec<usize>,
     /// Seconds (in one process).
     pub seconds: f64,
+    /// Per round of a tile job: its slowest tile's wall seconds (empty in one process).
+    #[serde(default)]
+    pub tile_seconds_max: Vec<f64>,
+    /// Per round of a tile job: its largest tile peak memory, bytes (empty in one process).
+    #[serde(default)]
+    pub tile_peak_rss_bytes_max: Vec<Option<u64>>,
 }
 
 impl SchwarzReport {
