@@ -236,12 +236,14 @@ fn diff_block(
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
     use crate::grid::LayerSet;
     use crate::output::write_exr;
 
-    fn map(w: u32, h: u32, seed: u32) -> LayerSet {
+    /// A two-layer test map (probability-like values, a variance with NaN); `eval`'s other
+    /// tests share it.
+    pub(in crate::eval) fn map(w: u32, h: u32, seed: u32) -> LayerSet {
         let g = GridGeometry::new(-1.5, 2.0, 0.05, w, h).unwrap();
         let mut set = LayerSet::new(g);
         let n = g.len();
@@ -260,7 +262,8 @@ mod tests {
         set
     }
 
-    fn dir() -> PathBuf {
+    /// A fresh temporary folder.
+    pub(in crate::eval) fn dir() -> PathBuf {
         let d = std::env::temp_dir().join(format!(
             "fieldmap-compare-{}-{}",
             std::process::id(),

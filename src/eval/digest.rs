@@ -330,40 +330,8 @@ pub fn compare_digests(a: &MapDigest, b: &MapDigest) -> Result<Vec<DigestDiff>> 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::grid::{GridGeometry, LayerSet};
+    use crate::eval::compare::tests::{dir, map};
     use crate::output::write_exr;
-
-    fn map(w: u32, h: u32) -> LayerSet {
-        let g = GridGeometry::new(-1.5, 2.0, 0.05, w, h).unwrap();
-        let mut set = LayerSet::new(g);
-        let n = g.len();
-        set.push(
-            "probability",
-            (0..n)
-                .map(|i| ((i as u32).wrapping_mul(2_654_435_761) % 1000) as f32 / 1000.0)
-                .collect(),
-        );
-        set.push(
-            "variance",
-            (0..n)
-                .map(|i| if i % 7 == 0 { f32::NAN } else { i as f32 })
-                .collect(),
-        );
-        set
-    }
-
-    fn dir() -> PathBuf {
-        let d = std::env::temp_dir().join(format!(
-            "fieldmap-digest-{}-{}",
-            std::process::id(),
-            std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .unwrap()
-                .as_nanos()
-        ));
-        std::fs::create_dir_all(&d).unwrap();
-        d
-    }
 
     /// The digest follows its stated definition (CRC-32 of the band's rows north first, NaN
     /// count, min / max / sum of the rest), equal maps give equal digests, and one changed cell
@@ -373,7 +341,7 @@ mod tests {
     fn digest_pins_the_changed_band() {
         let d = dir();
         let (w, h) = (37usize, 53usize);
-        let base = map(w as u32, h as u32);
+        let base = map(w as u32, h as u32, 0);
         write_exr(&d.join("a.exr"), &base).unwrap();
         write_exr(&d.join("b.exr"), &base).unwrap();
         let pb = indicatif::ProgressBar::hidden();
