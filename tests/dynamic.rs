@@ -105,7 +105,7 @@ fn truth_layers(t: &sim::DynamicTruth, scene: &sim::DynamicScene) -> fieldmap::g
 #[test]
 fn hmm_classifies_doors_and_boxes_dynamic_and_walls_static() {
     let (run, scene, truth) = dynamic_run(Backend::Cpu);
-    assert_eq!(run.sequences.n_steps, 100);
+    assert_eq!(run.steps.n_steps, 100);
     let m = eval::eval_dynamic(&run.layers, &truth_layers(&truth, &scene), 20).unwrap();
     eprintln!("{m:#?}");
     eprintln!("EM: {:?}", run.em);

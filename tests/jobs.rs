@@ -380,3 +380,170 @@ fn a_tiled_grf_job_matches_the_whole_grid_run_on_intel() {
 fn a_tiled_grf_job_matches_the_whole_grid_run_on_fr079() {
     check_iterated(FR079, "48", "grf");
 }
+
+/// `map dynamic` (method hmm, the emission and the prior share of dynamic cells fitted) on the
+/// simulated dynamic scene in bands of rows (a 1 MiB codes budget: 100 steps × 327 cells a row
+/// give 30 bands of 10 rows), and the same arguments as a dynamic job. The southernmost bands see
+/// too little to fit an emission to, so both fit it on a band north of them: plan writes that
+/// band as its tile; that tile, deleted, is rerun from the manifest's fixed values to the same layers;
+/// the merged outputs equal the single run's bit for bit.
+#[test]
+fn a_tiled_hmm_job_merges_to_the_single_dynamic_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    ok(
+        &fieldmap(d, &["simulate", "dynamic", "--out", "sim", "-q"]),
+        "simulate dynamic",
+    );
+    let map = |out: &'static str, method: &'static str| {
+        vec![
+            "--method",
+            method,
+            "--input",
+            "sim/sim.log",
+            "--step",
+            "38.4s",
+            "--codes-budget-mib",
+            "1",
+            "--backend",
+            "cpu",
+            "-q",
+            "--out",
+            out,
+        ]
+    };
+    let with = |head: &[&'static str], out, method| {
+        head.iter()
+            .copied()
+            .chain(map(out, method))
+            .collect::<Vec<_>>()
+    };
+    ok(
+        &fieldmap(d, &with(&["map", "dynamic"], "single", "hmm")),
+        "map dynamic",
+    );
+    let plan = [
+        "plan",
+        "--job",
+        "job",
+        "--dynamic",
+        "--slurm",
+        "--quiet",
+        "--",
+    ];
+    ok(
+        &fieldmap(d, &with(&plan, "merged", "hmm")),
+        "plan --dynamic",
+    );
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(d.join("job/manifest.json")).unwrap()).unwrap();
+    let tiles = manifest["tiles"].as_array().unwrap().len();
+    assert!(tiles >= 3, "{tiles} tiles");
+    assert!(d.join("job/slurm/tiles.sbatch").exists());
+    let k = manifest["dynamic"]["fitted_tile"].as_u64().unwrap();
+    assert!(k >= 1, "the emission fitted north of the first band");
+    // Plan's fitted tile, then the same tile rerun from the manifest.
+    let (exr, json) = (
+        d.join(format!("job/tiles/{k:05}.exr")),
+        d.join(format!("job/tiles/{k:05}.json")),
+    );
+    let planned = read_exr(&exr).unwrap();
+    std::fs::remove_file(&json).unwrap();
+    ok(
+        &fieldmap(d, &["tile", "job", "--all", "--jobs", "2", "--quiet"]),
+        "tile --all",
+    );
+    let rerun = read_exr(&exr).unwrap();
+    assert_same_bits(&planned, &rerun, "the fitted tile rerun");
+    ok(&fieldmap(d, &["merge", "job", "--quiet"]), "merge");
+    assert_same_bits(
+        &read_exr(&d.join("single/map.exr")).unwrap(),
+        &read_exr(&d.join("merged/map.exr")).unwrap(),
+        "the merged map",
+    );
+    for f in ["class.png", "p01.png", "expected_duration.png"] {
+        assert_eq!(
+            std::fs::read(d.join("single").join(f)).unwrap(),
+            std::fs::read(d.join("merged").join(f)).unwrap(),
+            "{f} byte for byte"
+        );
+    }
+    let report = |dir: &str| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(d.join(dir).join("report.json")).unwrap()).unwrap()
+    };
+    let (rs, rm) = (report("single"), report("merged"));
+    assert_eq!(rs["bands"].as_u64(), Some(tiles as u64));
+    for k in [
+        "bands",
+        "prior_dynamic",
+        "emission",
+        "classes",
+        "steps",
+        "beams_used",
+    ] {
+        let (mut s, mut m) = (rs[k].clone(), rm[k].clone());
+        if k == "emission" {
+            // The fit's time is the run's own.
+            s["seconds"] = 0.into();
+            m["seconds"] = 0.into();
+        }
+        assert_eq!(s, m, "report.json {k}");
+    }
+    assert_eq!(
+        rs["em"]["cells_estimated"], rm["em"]["cells_estimated"],
+        "EM's cells"
+    );
+    assert_eq!(rm["extra"]["tiled"]["tiles"].as_u64(), Some(tiles as u64));
+    // The spatial priors couple every cell: refused, naming what to do.
+    let o = fieldmap(d, &with(&plan, "m2", "hmm-mrf"));
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("couples every cell") && err.contains("one process"),
+        "{err}"
+    );
+    // A dynamic job's tiles are the single run's bands: --tile-rows is refused.
+    let o = fieldmap(
+        d,
+        &with(
+            &[
+                "plan",
+                "--job",
+                "j3",
+                "--dynamic",
+                "--tile-rows",
+                "32",
+                "--",
+            ],
+            "m3",
+            "hmm",
+        ),
+    );
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--tile-rows"));
+}
+
+/// Same grid, same layers in the same order, every cell's bits equal (NaN included); else the
+/// layers that differ and in how many cells.
+fn assert_same_bits(a: &fieldmap::grid::LayerSet, b: &fieldmap::grid::LayerSet, what: &str) {
+    assert_eq!(a.geometry, b.geometry, "{what}: the grid");
+    let names =
+        |s: &fieldmap::grid::LayerSet| s.layers.iter().map(|l| l.name.clone()).collect::<Vec<_>>();
+    assert_eq!(names(a), names(b), "{what}: the layers");
+    let differ: Vec<(String, usize)> = a
+        .layers
+        .iter()
+        .zip(&b.layers)
+        .map(|(x, y)| {
+            let n = x
+                .data
+                .iter()
+                .zip(&y.data)
+                .filter(|(p, q)| p.to_bits() != q.to_bits())
+                .count();
+            (x.name.clone(), n)
+        })
+        .filter(|d| d.1 > 0)
+        .collect();
+    assert!(differ.is_empty(), "{what}: cells differ in {differ:?}");
+}

@@ -5,7 +5,7 @@ use std::path::Path;
 use anyhow::{Context, Result, bail};
 
 use super::config::{
-    in_input, map_static_config, progress, resolve_backend, spool_stdin, static_config,
+    in_input, map_dynamic_config, map_static_config, progress, resolve_backend, spool_stdin,
 };
 use super::{
     Cli, Command, ConvertArgs, EvalArgs, ExportArgs, InfoArgs, MapCommand, MapDynamicArgs,
@@ -15,7 +15,7 @@ use crate::banded;
 use crate::evidence::{NoReturn, SensorConfig};
 use crate::log::ReadOptions;
 use crate::mapping::{geometry_for, run_static_surveyed, survey_for, write_static_outputs};
-use crate::methods::static_map::{StaticMethod, ogm::OgmParams};
+use crate::methods::static_map::ogm::OgmParams;
 use crate::{eval, output, sim};
 
 /// Run a parsed command line.
@@ -105,36 +105,8 @@ pub fn run(cli: Cli) -> Result<()> {
 }
 
 fn map_dynamic(a: MapDynamicArgs) -> Result<()> {
-    use crate::methods::dynamic::{self, DynamicConfig, hmm::HmmConfig};
-    let (input, _spooled) = spool_stdin(a.input)?;
-    let base = static_config(input, StaticMethod::Ogm, &a.evidence)?;
-    let grf = crate::methods::dynamic::hmm_grf::HmmGrfConfig {
-        prior_mean: a.prior_mean,
-        ..crate::methods::dynamic::hmm_grf::HmmGrfConfig::from_grf(&base.grf)
-    };
-    let cfg = DynamicConfig {
-        base,
-        method: a.method,
-        step: a.step,
-        hmm: HmmConfig {
-            rate_prior: a.rate_prior,
-            prior_dynamic: a.prior_dynamic,
-            p_dynamic_threshold: a.p_dynamic_threshold,
-            max_iter: a.em_max_iters,
-            ..HmmConfig::default()
-        },
-        emission: a.emission.0,
-        codes_budget_bytes: a.codes_budget_mib.map(|m| m << 20),
-        mrf: crate::methods::dynamic::hmm_mrf::HmmMrfConfig {
-            beta: a.prior_beta,
-            space: a.prior_space,
-            ..Default::default()
-        },
-        grf,
-    };
-    if cfg.method == dynamic::DynamicMethod::HmmGrf && cfg.base.grf.refine != 1 {
-        bail!("hmm-grf predicts at the evidence resolution: --query-resolution does not apply");
-    }
+    let (input, _spooled) = spool_stdin(a.input.clone())?;
+    let cfg = map_dynamic_config(&a, input)?;
     let backend = resolve_backend(a.evidence.backend, a.evidence.quiet)?;
     let pb = progress(a.evidence.quiet, "dynamic map: scans");
     let input = cfg.base.input.clone();
@@ -159,7 +131,7 @@ fn map_dynamic(a: MapDynamicArgs) -> Result<()> {
             "{}: {} steps × {}×{} cells at {} m, {} observations; EM: {} cells, {} converged, \
              {:.1} iterations on average (max {}), {:.1} s; sequences {:.1} s → {}",
             cfg.base.input.display(),
-            run.sequences.n_steps,
+            run.steps.n_steps,
             g.width,
             g.height,
             g.resolution,

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-use super::{EvidenceArgs, MapStaticArgs};
+use super::{EvidenceArgs, MapDynamicArgs, MapStaticArgs};
 use crate::evidence::{Backend, BackendChoice, SensorConfig};
 use crate::log::ReadOptions;
 use crate::mapping::StaticConfig;
@@ -193,5 +193,42 @@ pub(super) fn map_static_config(a: &MapStaticArgs, input: PathBuf) -> Result<Sta
     cfg.ros_free = a.ros_free;
     let (occupied, free) = cfg.ros_thresholds();
     output::ros::check_thresholds(occupied, free).context("--ros-occupied / --ros-free")?;
+    Ok(cfg)
+}
+
+/// `map dynamic`'s configuration (`input`: the log, stdin already spooled).
+pub(super) fn map_dynamic_config(
+    a: &MapDynamicArgs,
+    input: PathBuf,
+) -> Result<crate::methods::dynamic::DynamicConfig> {
+    use crate::methods::dynamic::{DynamicConfig, DynamicMethod, hmm::HmmConfig, hmm_grf, hmm_mrf};
+    let base = static_config(input, StaticMethod::Ogm, &a.evidence)?;
+    let grf = hmm_grf::HmmGrfConfig {
+        prior_mean: a.prior_mean,
+        ..hmm_grf::HmmGrfConfig::from_grf(&base.grf)
+    };
+    let cfg = DynamicConfig {
+        base,
+        method: a.method,
+        step: a.step,
+        hmm: HmmConfig {
+            rate_prior: a.rate_prior,
+            prior_dynamic: a.prior_dynamic,
+            p_dynamic_threshold: a.p_dynamic_threshold,
+            max_iter: a.em_max_iters,
+            ..HmmConfig::default()
+        },
+        emission: a.emission.0,
+        codes_budget_bytes: a.codes_budget_mib.map(|m| m << 20),
+        mrf: hmm_mrf::HmmMrfConfig {
+            beta: a.prior_beta,
+            space: a.prior_space,
+            ..Default::default()
+        },
+        grf,
+    };
+    if cfg.method == DynamicMethod::HmmGrf && cfg.base.grf.refine != 1 {
+        bail!("hmm-grf predicts at the evidence resolution: --query-resolution does not apply");
+    }
     Ok(cfg)
 }

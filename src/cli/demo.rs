@@ -422,7 +422,9 @@ fn demo_dynamic(dir: &Path, backend: Backend, quiet: bool, table_5_5: bool) -> R
     }
     demo_table_5_5(
         &dir.join("table5_5"),
-        &run.sequences,
+        run.sequences
+            .as_ref()
+            .expect("run_dynamic keeps the sequences"),
         &run.emission,
         &truth,
         &dcfg,

@@ -1,6 +1,7 @@
-//! `plan`, `tile` and `merge`: a static map as tile jobs (`crate::jobs`). The job's `map static`
-//! arguments are kept verbatim in the manifest and parsed again by every tile and by the merge,
-//! with the same parser and validation as `map static` itself.
+//! `plan`, `tile` and `merge`: a static or dynamic map as tile jobs (`crate::jobs`). The job's
+//! `map static` (or, with `plan --dynamic`, `map dynamic`) arguments are kept verbatim in the
+//! manifest and parsed again by every tile and by the merge, with the same parser and validation
+//! as the map command itself.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command};
@@ -8,11 +9,12 @@ use std::process::{Child, Command};
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser};
 
-use super::MapStaticArgs;
-use super::config::{in_input, map_static_config, progress, resolve_backend};
+use super::config::{in_input, map_dynamic_config, map_static_config, progress, resolve_backend};
+use super::{MapDynamicArgs, MapStaticArgs};
 use crate::evidence::Backend;
 use crate::jobs::{self, Manifest};
 use crate::mapping::StaticConfig;
+use crate::methods::dynamic::DynamicConfig;
 use crate::methods::static_map::schwarz::{self, SchwarzOptions};
 
 /// `fieldmap plan`.
@@ -25,6 +27,12 @@ pub struct PlanArgs {
     /// else tiles of about 32 Mi cells (as banded runs).
     #[arg(long)]
     pub tile_rows: Option<u32>,
+    /// The map arguments are `map dynamic`'s (method hmm). The tiles are the bands of rows that
+    /// map dynamic would process one after another (set by its --codes-budget-mib); plan fits
+    /// the band that fixes the emission and the prior for the others (the first with counts
+    /// enough, from the south) and writes it as its tile.
+    #[arg(long, conflicts_with = "tile_rows")]
+    pub dynamic: bool,
     /// Also write Slurm scripts: JOB/slurm/tiles.sbatch (a job array over the tiles),
     /// merge.sbatch and submit.sh (the array, then the merge with --dependency=afterok).
     #[arg(long)]
@@ -53,7 +61,8 @@ pub struct PlanArgs {
     /// Quiet: no progress, no summary.
     #[arg(long)]
     pub quiet: bool,
-    /// The job's `map static` arguments, after `--` (`--input` a file, not stdin).
+    /// The job's `map static` arguments (with --dynamic, `map dynamic`'s), after `--` (`--input`
+    /// a file, not stdin).
     #[arg(last = true, required = true)]
     pub map_args: Vec<String>,
 }
@@ -102,6 +111,30 @@ fn parse_map_args(args: &[String]) -> Result<MapStaticArgs> {
         .map_err(|e| anyhow::anyhow!("the job's map static arguments: {e}"))
 }
 
+/// `map dynamic`'s parser, for a dynamic job's arguments.
+#[derive(Debug, Parser)]
+#[command(name = "fieldmap map dynamic", no_binary_name = true)]
+struct MapDynamicArgsOnly {
+    #[command(flatten)]
+    a: MapDynamicArgs,
+}
+
+fn parse_dynamic_args(args: &[String]) -> Result<MapDynamicArgs> {
+    MapDynamicArgsOnly::try_parse_from(args)
+        .map(|m| m.a)
+        .map_err(|e| anyhow::anyhow!("the job's map dynamic arguments: {e}"))
+}
+
+/// A dynamic job's configuration and backend, its relative paths resolved in the plan's folder.
+fn dynamic_job_config(m: &Manifest, quiet: bool) -> Result<(DynamicConfig, Backend)> {
+    let mut a = parse_dynamic_args(&m.map_args)?;
+    let input = m.cwd.join(&a.input);
+    a.evidence.quiet |= quiet;
+    let cfg = map_dynamic_config(&a, input)?;
+    let backend = resolve_backend(a.evidence.backend, a.evidence.quiet)?;
+    Ok((cfg, backend))
+}
+
 /// The job's configuration and backend, its relative paths resolved in the plan's folder.
 fn job_config(m: &Manifest, quiet: bool) -> Result<(MapStaticArgs, StaticConfig, Backend)> {
     let mut a = parse_map_args(&m.map_args)?;
@@ -113,36 +146,11 @@ fn job_config(m: &Manifest, quiet: bool) -> Result<(MapStaticArgs, StaticConfig,
 }
 
 pub(super) fn plan(p: PlanArgs) -> Result<()> {
-    let mut a = parse_map_args(&p.map_args)?;
-    if a.input.as_os_str() == "-" {
-        bail!("plan: --input - (stdin) cannot be read by every tile: give the log as a file");
-    }
-    a.evidence.quiet |= p.quiet;
-    let cwd = std::env::current_dir().context("the current folder")?;
-    let cfg = map_static_config(&a, a.input.clone())?;
-    let backend = resolve_backend(a.evidence.backend, a.evidence.quiet)?;
-    let input = cfg.input.clone();
-    let context = |e| in_input(e, &input);
-    let pb = progress(a.evidence.quiet, "plan: scans");
-    let out = cwd.join(&a.out);
-    let m = jobs::plan(
-        &cfg,
-        backend,
-        p.tile_rows.or(a.band_rows),
-        &p.job,
-        p.map_args.clone(),
-        cwd,
-        out,
-        SchwarzOptions {
-            overlap: p.schwarz_overlap,
-            block: p.schwarz_block,
-            tol: p.schwarz_tol,
-            max_rounds: p.schwarz_max_rounds,
-        },
-        &pb,
-    )
-    .map_err(context)?;
-    pb.finish_and_clear();
+    let m = if p.dynamic {
+        plan_dynamic(&p)?
+    } else {
+        plan_static(&p)?
+    };
     let submit = if p.slurm {
         let exe = std::env::current_exe().context("the fieldmap binary's path")?;
         Some(jobs::write_slurm(
@@ -180,6 +188,58 @@ pub(super) fn plan(p: PlanArgs) -> Result<()> {
     Ok(())
 }
 
+fn plan_dynamic(p: &PlanArgs) -> Result<Manifest> {
+    let mut a = parse_dynamic_args(&p.map_args)?;
+    if a.input.as_os_str() == "-" {
+        bail!("plan: --input - (stdin) cannot be read by every tile: give the log as a file");
+    }
+    a.evidence.quiet |= p.quiet;
+    let cwd = std::env::current_dir().context("the current folder")?;
+    let cfg = map_dynamic_config(&a, a.input.clone())?;
+    let backend = resolve_backend(a.evidence.backend, a.evidence.quiet)?;
+    let input = cfg.base.input.clone();
+    let pb = progress(a.evidence.quiet, "plan: the fitted band's scans");
+    let out = cwd.join(&a.out);
+    let m = jobs::dynamic::plan(&cfg, backend, &p.job, p.map_args.clone(), cwd, out, &pb)
+        .map_err(|e| in_input(e, &input))?;
+    pb.finish_and_clear();
+    Ok(m)
+}
+
+fn plan_static(p: &PlanArgs) -> Result<Manifest> {
+    let mut a = parse_map_args(&p.map_args)?;
+    if a.input.as_os_str() == "-" {
+        bail!("plan: --input - (stdin) cannot be read by every tile: give the log as a file");
+    }
+    a.evidence.quiet |= p.quiet;
+    let cwd = std::env::current_dir().context("the current folder")?;
+    let cfg = map_static_config(&a, a.input.clone())?;
+    let backend = resolve_backend(a.evidence.backend, a.evidence.quiet)?;
+    let input = cfg.input.clone();
+    let context = |e| in_input(e, &input);
+    let pb = progress(a.evidence.quiet, "plan: scans");
+    let out = cwd.join(&a.out);
+    let m = jobs::plan(
+        &cfg,
+        backend,
+        p.tile_rows.or(a.band_rows),
+        &p.job,
+        p.map_args.clone(),
+        cwd,
+        out,
+        SchwarzOptions {
+            overlap: p.schwarz_overlap,
+            block: p.schwarz_block,
+            tol: p.schwarz_tol,
+            max_rounds: p.schwarz_max_rounds,
+        },
+        &pb,
+    )
+    .map_err(context)?;
+    pb.finish_and_clear();
+    Ok(m)
+}
+
 /// The tile index from the flags or the scheduler's environment.
 fn tile_index(t: &TileArgs) -> Result<usize> {
     if let Some(i) = t.index {
@@ -211,6 +271,9 @@ pub(super) fn tile(t: TileArgs) -> Result<()> {
         return tile_all(&dir, &m, t.jobs.max(1), t.quiet);
     }
     let index = tile_index(&t)?;
+    if m.dynamic.is_some() {
+        return tile_dynamic(&dir, &m, index, t.quiet);
+    }
     let (_, cfg, backend) = job_config(&m, t.quiet)?;
     let pb = progress(t.quiet, &format!("tile {index}: scans"));
     let input = cfg.input.clone();
@@ -242,7 +305,25 @@ pub(super) fn tile(t: TileArgs) -> Result<()> {
         .map_err(|e| in_input(e, &input))
         .with_context(|| format!("tile {index} of {}", dir.display()))?;
     pb.finish_and_clear();
-    if !t.quiet {
+    tile_summary(index, done, t.quiet);
+    Ok(())
+}
+
+fn tile_dynamic(dir: &Path, m: &Manifest, index: usize, quiet: bool) -> Result<()> {
+    let (cfg, backend) = dynamic_job_config(m, quiet)?;
+    let pb = progress(quiet, &format!("tile {index}: scans"));
+    let input = cfg.base.input.clone();
+    let done = jobs::dynamic::run_tile(m, dir, &cfg, backend, index, &pb)
+        .map_err(|e| in_input(e, &input))
+        .with_context(|| format!("tile {index} of {}", dir.display()))?;
+    pb.finish_and_clear();
+    tile_summary(index, done, quiet);
+    Ok(())
+}
+
+/// A tile's wall time and peak memory, or that it was skipped.
+fn tile_summary(index: usize, done: Option<jobs::TileRecord>, quiet: bool) {
+    if !quiet {
         match done {
             Some(r) => eprintln!(
                 "tile {index}: rows {}..{} in {:.1} s, peak memory {}",
@@ -257,7 +338,6 @@ pub(super) fn tile(t: TileArgs) -> Result<()> {
             None => eprintln!("tile {index}: already done, skipped"),
         }
     }
-    Ok(())
 }
 
 /// Every tile not done yet, `jobs` child processes at a time (`fieldmap tile JOB --index I`); for
@@ -363,6 +443,9 @@ fn tile_wave(dir: &Path, m: &Manifest, jobs: usize, quiet: bool) -> Result<()> {
 
 pub(super) fn merge(g: MergeArgs) -> Result<()> {
     let (dir, m) = job_dir(&g.job)?;
+    if m.dynamic.is_some() {
+        return merge_dynamic(&dir, &m, g.quiet);
+    }
     let (_, cfg, backend) = job_config(&m, g.quiet)?;
     let input = cfg.input.clone();
     let set = crate::output::set::OutputSet::begin(&m.out)?;
@@ -376,6 +459,35 @@ pub(super) fn merge(g: MergeArgs) -> Result<()> {
             rep.bands,
             m.out.display(),
             rep.observed_cells
+        );
+    }
+    Ok(())
+}
+
+fn merge_dynamic(dir: &Path, m: &Manifest, quiet: bool) -> Result<()> {
+    let (cfg, backend) = dynamic_job_config(m, quiet)?;
+    let input = cfg.base.input.clone();
+    let (run, seconds_max, rss_max) =
+        jobs::dynamic::merge(m, dir).map_err(|e| in_input(e, &input))?;
+    let set = crate::output::set::OutputSet::begin(&m.out)?;
+    let tiled = serde_json::json!({ "tiled": {
+        "job": dir,
+        "tiles": m.tiles.len(),
+        "tile_seconds_max": seconds_max,
+        "tile_peak_rss_bytes_max": rss_max,
+        "merge_peak_rss_bytes": crate::banded::peak_rss_bytes(),
+    }});
+    crate::dynamic_mapping::write_dynamic_outputs(set.dir(), &cfg, &run, backend, tiled)
+        .with_context(|| format!("writing outputs to {}", m.out.display()))?;
+    set.commit()
+        .with_context(|| format!("moving the outputs into {}", m.out.display()))?;
+    if !quiet {
+        eprintln!(
+            "{}: {} tiles merged → {} ({} cells estimated)",
+            dir.display(),
+            m.tiles.len(),
+            m.out.display(),
+            run.em.cells_estimated
         );
     }
     Ok(())

@@ -230,7 +230,8 @@ pub fn run(
             detection: crate::eval::eval_detection(&layers, truth)?,
         };
         let run = DynamicRun {
-            sequences: edited.clone(),
+            sequences: None,
+            steps: edited.stats(),
             layers,
             em,
             sequences_s: 0.0,

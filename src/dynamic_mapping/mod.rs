@@ -27,25 +27,92 @@ pub fn run_dynamic(
     backend: Backend,
     progress: &indicatif::ProgressBar,
 ) -> Result<DynamicRun> {
-    cfg.hmm.validate()?;
     let t = Instant::now();
-    let (survey, _) = crate::mapping::survey_for(&cfg.base)?;
-    let geometry = crate::mapping::geometry_for(&cfg.base, &survey)?;
-    // Counts take 2 B per cell-step and codes 1 B while both are held; past the budget, cells are
-    // processed in bands of rows, each with its own pass over the log (the layers, ~28 B per cell,
-    // are kept whole).
-    let steps = crate::evidence::steps::count_steps(&cfg.base.input, &cfg.base.read, cfg.step)?;
-    let budget_cells = (cfg.codes_budget_bytes.unwrap_or(CODES_BUDGET_BYTES)
+    let plan = dynamic_bands(cfg)?;
+    check_memory(cfg, &plan.geometry, plan.steps, plan.band_cells)?;
+    let mut layers: Option<LayerSet> = None;
+    let (mut em, mut sequences_s) = (EmReport::default(), t.elapsed().as_secs_f64());
+    let mut mrf_reports = Vec::new();
+    let mut grf_reports = Vec::new();
+    let mut last = None;
+    let mut first: Option<(emission::EmissionReport, f64)> = None;
+    let mut priors = vec![f64::NAN; plan.bands.len()];
+    // Bands before the one that fits the emission (too sparse to fit it), done after it.
+    let mut deferred = Vec::new();
+    let mut order: Vec<usize> = (0..plan.bands.len()).rev().collect();
+    while let Some(k) = order.pop() {
+        let fixed = first.as_ref().map(|(e, p)| (e, *p));
+        let may_defer = k + 1 < plan.bands.len();
+        let Some(f) = fit_band(
+            cfg,
+            backend,
+            &plan,
+            plan.bands[k],
+            fixed,
+            may_defer,
+            progress,
+        )?
+        else {
+            deferred.push(k);
+            continue;
+        };
+        sequences_s += f.sequences_s;
+        priors[k] = f.prior_dynamic;
+        mrf_reports.extend(f.mrf);
+        grf_reports.extend(f.grf);
+        let whole = layers.get_or_insert_with(|| empty_layers(plan.geometry, &f.layers));
+        place_band(whole, plan.bands[k], &f.layers);
+        em.merge(&f.em);
+        if first.is_none() {
+            first = Some((f.emission, f.prior_dynamic));
+            order.append(&mut deferred);
+        }
+        last = Some(f.sequences);
+    }
+    let sequences = last.expect("at least one band");
+    Ok(DynamicRun {
+        steps: sequences.stats(),
+        sequences: Some(sequences),
+        layers: layers.expect("at least one band"),
+        em,
+        sequences_s,
+        emission: first.expect("at least one band").0,
+        prior_dynamic: priors,
+        bands: plan.bands.len(),
+        mrf: mrf_reports,
+        grf: grf_reports,
+    })
+}
+
+/// The banding of a dynamic run: the log's survey, the grid and the bands of rows its codes
+/// budget allows (one band: all cells at once).
+pub struct DynamicBands {
+    /// The log's survey.
+    pub survey: crate::evidence::Survey,
+    /// The whole grid.
+    pub geometry: GridGeometry,
+    /// The log's time steps.
+    pub steps: u64,
+    /// Cells per band.
+    pub band_cells: u64,
+    /// The bands, from row 0 (south) up: the first with counts enough fixes the emission and the
+    /// prior share of dynamic cells for the others.
+    pub bands: Vec<RowBand>,
+}
+
+/// The bands of `cfg`: counts take 2 B per cell-step and codes 1 B while both are held; past the
+/// budget, cells are processed in bands of rows, each with its own pass over the log (the
+/// layers, ~28 B per cell, are kept whole). Refuses to band the methods that couple cells.
+pub fn dynamic_bands(cfg: &DynamicConfig) -> Result<DynamicBands> {
+    cfg.hmm.validate()?;
+    let (survey, _) = survey_for(&cfg.base)?;
+    let geometry = geometry_for(&cfg.base, &survey)?;
+    let steps = steps::count_steps(&cfg.base.input, &cfg.base.read, cfg.step)?;
+    let band_cells = (cfg.codes_budget_bytes.unwrap_or(CODES_BUDGET_BYTES)
         / (BYTES_PER_CELL_STEP * steps.max(1)))
     .max(geometry.width as u64);
-    let bands = crate::grid::row_bands(&geometry, budget_cells);
-    check_memory(cfg, &geometry, steps, budget_cells)?;
-    let coupled = match cfg.method {
-        DynamicMethod::Hmm => None,
-        DynamicMethod::HmmMrf => Some("hmm-mrf couples every cell"),
-        DynamicMethod::HmmGrf => Some("hmm-grf couples cells across local maps"),
-    };
-    if let Some(what) = coupled
+    let bands = crate::grid::row_bands(&geometry, band_cells);
+    if let Some(what) = couples(cfg.method)
         && bands.len() > 1
     {
         return Err(Error::Param(format!(
@@ -54,80 +121,124 @@ pub fn run_dynamic(
             geometry.len()
         )));
     }
-    let mut layers: Option<LayerSet> = None;
-    let (mut em, mut sequences_s) = (EmReport::default(), t.elapsed().as_secs_f64());
-    let mut mrf_reports = Vec::new();
-    let mut grf_reports = Vec::new();
-    let mut last = None;
-    let mut chosen: Option<emission::EmissionReport> = None;
-    let mut priors = Vec::new();
-    for band in &bands {
-        let t = Instant::now();
-        let counts = crate::evidence::steps::step_counts(
-            &cfg.base.input,
-            &cfg.base.read,
-            &cfg.base.sensor,
-            cfg.base.max_tile_cells,
-            cfg.step,
-            backend,
-            progress,
-            &survey,
-            geometry,
-            *band,
-        )?;
-        // The emission is fitted on the first band's counts and kept for the others (one emission
-        // per map).
-        let em_choice = match &chosen {
-            Some(r) => r.clone(),
-            None => emission::choose(cfg.emission, &counts)?,
-        };
-        let seqs = Sequences::from_counts(&counts, &em_choice.emission);
-        drop(counts);
-        chosen.get_or_insert(em_choice);
-        sequences_s += t.elapsed().as_secs_f64();
-        progress.reset();
-        // Later bands keep the first band's prior share of dynamic cells, as they keep its
-        // emission.
-        let band_cfg = match priors.first() {
-            Some(&p) if cfg.hmm.prior_dynamic.is_none() => DynamicConfig {
-                hmm: HmmConfig {
-                    prior_dynamic: Some(p),
-                    ..cfg.hmm
-                },
-                ..cfg.clone()
-            },
-            _ => cfg.clone(),
-        };
-        let fit = fit(&seqs, &band_cfg, backend, &[], progress)?;
-        let (part, e) = (fit.layers, fit.em);
-        priors.push(fit.prior_dynamic);
-        mrf_reports.extend(fit.mrf);
-        grf_reports.extend(fit.grf);
-        let whole = layers.get_or_insert_with(|| {
-            let mut set = LayerSet::new(geometry);
-            for l in &part.layers {
-                set.push(&l.name, vec![f32::NAN; geometry.len()]);
-            }
-            set
-        });
-        let offset = band.row0 as usize * geometry.width as usize;
-        for (w, p) in whole.layers.iter_mut().zip(&part.layers) {
-            w.data[offset..offset + p.data.len()].copy_from_slice(&p.data);
-        }
-        em.merge(&e);
-        last = Some(seqs);
-    }
-    Ok(DynamicRun {
-        sequences: last.expect("at least one band"),
-        layers: layers.expect("at least one band"),
-        em,
-        sequences_s,
-        emission: chosen.expect("at least one band"),
-        prior_dynamic: priors,
-        bands: bands.len(),
-        mrf: mrf_reports,
-        grf: grf_reports,
+    Ok(DynamicBands {
+        survey,
+        geometry,
+        steps,
+        band_cells,
+        bands,
     })
+}
+
+/// Why `method` cannot run in bands of rows (`None`: it can, cell by cell).
+pub fn couples(method: DynamicMethod) -> Option<&'static str> {
+    match method {
+        DynamicMethod::Hmm => None,
+        DynamicMethod::HmmMrf => Some("hmm-mrf couples every cell"),
+        DynamicMethod::HmmGrf => Some("hmm-grf couples cells across local maps"),
+    }
+}
+
+/// What one band of rows gave.
+pub struct BandFit {
+    /// The band's layers.
+    pub layers: LayerSet,
+    /// EM's report.
+    pub em: EmReport,
+    /// The emission used (fitted on this band's counts unless fixed).
+    pub emission: emission::EmissionReport,
+    /// The prior share of dynamic cells used (fitted on this band's cells unless fixed or given).
+    pub prior_dynamic: f64,
+    /// `hmm-mrf`: MAP-EM's report.
+    pub mrf: Option<crate::methods::dynamic::hmm_mrf::HmmMrfReport>,
+    /// `hmm-grf`: the GRF step's report.
+    pub grf: Option<hmm_grf::HmmGrfReport>,
+    /// The band's sequences.
+    pub sequences: Sequences,
+    /// Seconds counting and coding them (the emission's fit included).
+    pub sequences_s: f64,
+}
+
+/// Count, code and fit one band of `plan` (`fixed`: the emission and prior share of dynamic cells
+/// the first band chose, for every later band: one emission and one prior per map). With
+/// `may_defer`, a band that would have to fit an emission (`fixed` is `None`, `--emission auto`)
+/// to counts too sparse for it gives `None`: the caller fits the next band first (the emission is
+/// fitted on the first band, from the south, with counts enough).
+pub fn fit_band(
+    cfg: &DynamicConfig,
+    backend: Backend,
+    plan: &DynamicBands,
+    band: RowBand,
+    fixed: Option<(&emission::EmissionReport, f64)>,
+    may_defer: bool,
+    progress: &indicatif::ProgressBar,
+) -> Result<Option<BandFit>> {
+    let t = Instant::now();
+    let counts = steps::step_counts(
+        &cfg.base.input,
+        &cfg.base.read,
+        &cfg.base.sensor,
+        cfg.base.max_tile_cells,
+        cfg.step,
+        backend,
+        progress,
+        &plan.survey,
+        plan.geometry,
+        band,
+    )?;
+    let em_choice = match fixed {
+        Some((e, _)) => e.clone(),
+        None if may_defer
+            && cfg.emission == emission::EmissionChoice::Auto
+            && emission::too_sparse(&counts) =>
+        {
+            progress.reset();
+            return Ok(None);
+        }
+        None => emission::choose(cfg.emission, &counts)?,
+    };
+    let seqs = Sequences::from_counts(&counts, &em_choice.emission);
+    drop(counts);
+    let sequences_s = t.elapsed().as_secs_f64();
+    progress.reset();
+    let band_cfg = match fixed {
+        Some((_, p)) => DynamicConfig {
+            hmm: HmmConfig {
+                prior_dynamic: Some(p),
+                ..cfg.hmm
+            },
+            ..cfg.clone()
+        },
+        None => cfg.clone(),
+    };
+    let f = fit(&seqs, &band_cfg, backend, &[], progress)?;
+    Ok(Some(BandFit {
+        layers: f.layers,
+        em: f.em,
+        emission: em_choice,
+        prior_dynamic: f.prior_dynamic,
+        mrf: f.mrf,
+        grf: f.grf,
+        sequences: seqs,
+        sequences_s,
+    }))
+}
+
+/// Whole-grid layers named as `part`'s, every cell NaN.
+pub fn empty_layers(geometry: GridGeometry, part: &LayerSet) -> LayerSet {
+    let mut set = LayerSet::new(geometry);
+    for l in &part.layers {
+        set.push(&l.name, vec![f32::NAN; geometry.len()]);
+    }
+    set
+}
+
+/// Copy the layers of `band` (`part`, in `whole`'s layer order) into `whole`.
+pub fn place_band(whole: &mut LayerSet, band: RowBand, part: &LayerSet) {
+    let offset = band.row0 as usize * whole.geometry.width as usize;
+    for (w, p) in whole.layers.iter_mut().zip(&part.layers) {
+        w.data[offset..offset + p.data.len()].copy_from_slice(&p.data);
+    }
 }
 
 /// Counts and codes held in memory at once by default: 2 GiB.
@@ -219,7 +330,7 @@ pub fn write_dynamic_outputs(
         output::png::write_layer_png(&dir.join(format!("{name}.png")), &g, layer(name)?, unit)?;
     }
     // Durations span from 1 step to "forever" (static cells): log scale clipped at 10·ζ (F.5).
-    let zeta = run.sequences.n_steps.max(2) as f32;
+    let zeta = run.steps.n_steps.max(2) as f32;
     let dur: Vec<f32> = layer("expected_duration")?
         .iter()
         .map(|&d| {
@@ -293,14 +404,14 @@ pub fn write_dynamic_outputs(
         "parameters": cfg,
         "geometry": g,
         "steps": {
-            "count": run.sequences.n_steps,
+            "count": run.steps.n_steps,
             "step": cfg.step,
-            "scans_per_step": run.sequences.scans_per_step,
-            "scans_out_of_order": run.sequences.scans_out_of_order,
+            "scans_per_step": run.steps.scans_per_step,
+            "scans_out_of_order": run.steps.scans_out_of_order,
         },
-        "beams_used": run.sequences.beams,
+        "beams_used": run.steps.beams,
         "bands": run.bands,
-        "duration_threshold_steps": cfg.hmm.duration_threshold(run.sequences.n_steps),
+        "duration_threshold_steps": cfg.hmm.duration_threshold(run.steps.n_steps),
         "classes": hmm::class::NAMES.iter().zip(counts).map(|(n, c)| (n.to_string(), c)).collect::<std::collections::BTreeMap<_, _>>(),
         "em": run.em,
         "emission": run.emission,

@@ -13,6 +13,9 @@
 //! whole grid (the calibrated filter's μ₀, from the first band's window) are fixed in the manifest
 //! by `plan`, so every tile uses the same value.
 //!
+//! A dynamic job (`plan --dynamic`, method `hmm`: [`dynamic`]) tiles the bands of rows `map
+//! dynamic` processes one after another; its cells are independent, so its tiles are exact too.
+//!
 //! Job folder: `manifest.json` (the `map static` arguments, the input's size and CRC-32, the grid,
 //! the tiles with their halos, the fitted parameters), `tiles/NNNNN.exr` (a tile's layers) and
 //! `tiles/NNNNN.json` (its record, written last: a tile is done when its record exists, so a
@@ -20,6 +23,7 @@
 //! counts), `slurm/` (with `plan --slurm`). Tiles check the input against the manifest's stamp
 //! before they start.
 
+pub mod dynamic;
 pub mod schwarz;
 
 use std::io::Read;
@@ -57,7 +61,7 @@ pub struct Manifest {
     pub map_args: Vec<String>,
     /// The input log, stamped.
     pub input: InputStamp,
-    /// The method.
+    /// The static method (`ogm` for a dynamic job, as its base configuration's: unused).
     pub method: StaticMethod,
     /// The whole grid.
     pub geometry: GridGeometry,
@@ -76,9 +80,14 @@ pub struct Manifest {
     /// The Schwarz iteration of a `mrf-predict` or `grf` job (`None`: one wave of tiles, no rounds).
     #[serde(default)]
     pub schwarz: Option<SchwarzOptions>,
+    /// A dynamic job's method and what its first band fixed (`None`: a static job; its
+    /// `map_args` are then `map static`'s, else `map dynamic`'s).
+    #[serde(default)]
+    pub dynamic: Option<dynamic::DynamicFitted>,
     /// Where `merge` writes the outputs (`--out` of `map_args`, absolute).
     pub out: PathBuf,
-    /// The tiles, north to south.
+    /// The tiles: a static job's north to south, a dynamic job's the single run's bands from row
+    /// 0 (south) up.
     pub tiles: Vec<TileSpec>,
 }
 
@@ -161,6 +170,9 @@ pub struct TileRecord {
     /// The coarse step of the last round (`mrf-predict` jobs).
     #[serde(default)]
     pub schwarz_last: Option<CoarseReport>,
+    /// A dynamic tile's EM and steps (`report`, `accumulate` are then empty).
+    #[serde(default)]
+    pub dynamic: Option<dynamic::DynamicTileReport>,
 }
 
 /// Size and CRC-32 of `path`, streamed.
@@ -312,6 +324,7 @@ pub fn plan(
         mrf,
         grf,
         schwarz: iterated.then_some(schwarz_opts),
+        dynamic: None,
         out,
         tiles: bands
             .iter()
@@ -323,16 +336,20 @@ pub fn plan(
             })
             .collect(),
     };
+    fresh_job_folder(job)?;
+    output::report::write_json(&job.join(MANIFEST), &manifest)?;
+    Ok(manifest)
+}
+
+/// Create `job/tiles`, empty: a new plan invalidates every tile (and round) of the old one.
+fn fresh_job_folder(job: &Path) -> Result<()> {
     let tiles = job.join("tiles");
     for old in [&tiles, &job.join("schwarz")] {
         if old.exists() {
-            // A new plan invalidates every tile (and round) of the old one.
             std::fs::remove_dir_all(old).map_err(|e| Error::io(old, e))?;
         }
     }
-    std::fs::create_dir_all(&tiles).map_err(|e| Error::io(&tiles, e))?;
-    output::report::write_json(&job.join(MANIFEST), &manifest)?;
-    Ok(manifest)
+    std::fs::create_dir_all(&tiles).map_err(|e| Error::io(&tiles, e))
 }
 
 /// The manifest of job folder `job`.
@@ -383,9 +400,11 @@ pub fn run_tile(
 ) -> Result<Option<TileRecord>> {
     let clock = Instant::now();
     let tile = m.tile(index)?;
-    if m.schwarz.is_some() {
+    if m.schwarz.is_some() || m.dynamic.is_some() {
         return Err(Error::Param(
-            "internal: a Schwarz job's tiles run through jobs::schwarz::step".into(),
+            "internal: a Schwarz job's tiles run through jobs::schwarz::step, a dynamic job's \
+             through jobs::dynamic::run_tile"
+                .into(),
         ));
     }
     if tile_done(job, index) {
@@ -424,6 +443,7 @@ pub fn run_tile(
         peak_rss_bytes: banded::peak_rss_bytes(),
         schwarz_rounds: None,
         schwarz_last: None,
+        dynamic: None,
     };
     // The record last: its presence marks the tile done.
     output::report::write_json(&json, &record)?;
@@ -466,21 +486,14 @@ pub fn merge(
     if !missing.is_empty() && m.schwarz.is_some() {
         let done = schwarz::complete_rounds(m, job);
         return Err(Error::Pending(format!(
-            "{} has finished {done} Schwarz round(s) (at most {} before the layers): run the              tiles again (`fieldmap tile {} --all`, or another array) and merge after them",
+            "{} has finished {done} Schwarz round(s) (at most {} before the layers): run the \
+             tiles again (`fieldmap tile {} --all`, or another array) and merge after them",
             job.display(),
             m.schwarz.map_or(0, |s| s.max_rounds),
             job.display()
         )));
     }
-    if !missing.is_empty() {
-        return Err(Error::Param(format!(
-            "{} of {} tiles not done yet (indices {}): run `fieldmap tile {} --index I` for them",
-            missing.len(),
-            m.tiles.len(),
-            missing.join(", "),
-            job.display()
-        )));
-    }
+    require_tiles(m, job)?;
     check_input(m, cfg)?;
     let (survey, survey_s) = survey_for(cfg)?;
     let mut rep = BandedReport {
@@ -562,6 +575,26 @@ pub fn merge(
         tiled,
     )?;
     Ok(rep)
+}
+
+/// Every tile of `m` done, or an error naming the missing ones.
+fn require_tiles(m: &Manifest, job: &Path) -> Result<()> {
+    let missing: Vec<String> = m
+        .tiles
+        .iter()
+        .filter(|t| !tile_done(job, t.index))
+        .map(|t| t.index.to_string())
+        .collect();
+    if missing.is_empty() {
+        return Ok(());
+    }
+    Err(Error::Param(format!(
+        "{} of {} tiles not done yet (indices {}): run `fieldmap tile {} --index I` for them",
+        missing.len(),
+        m.tiles.len(),
+        missing.join(", "),
+        job.display()
+    )))
 }
 
 /// The Slurm scripts of a job (`plan --slurm`): `slurm/tiles.sbatch` (a job array over the tiles,

@@ -475,6 +475,7 @@ fn finish(
         peak_rss_bytes: banded::peak_rss_bytes(),
         schwarz_rounds: Some(rounds),
         schwarz_last: coarse,
+        dynamic: None,
     };
     output::report::write_json(&json, &record)?;
     Ok(Step::Final {

@@ -37,7 +37,7 @@ use crate::error::{Error, Result};
 use crate::evidence::steps::{StepCounts, unpack};
 
 /// A count emission: the per-state mean hit rates and the shared concentration.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct CountEmission {
     /// Mean probability that a beam reaching a free cell ends there (the false-hit rate).
     pub q_free: f64,
@@ -142,13 +142,13 @@ pub enum EmissionChoice {
     Fixed(CountEmission),
 }
 
-/// The fit's record (`report.json` → `emission`).
-#[derive(Debug, Clone, serde::Serialize)]
+/// The fit's record (`report.json` → `emission`; a dynamic job's manifest keeps it for every tile).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct EmissionReport {
     /// The emission used.
     pub emission: CountEmission,
     /// `auto` or `fixed`.
-    pub chosen_by: &'static str,
+    pub chosen_by: String,
     /// Mixture weight of the occupied component at the optimum (share of occupied cell-steps).
     pub occupied_share: Option<f64>,
     /// Distinct `(hits, misses)` pairs and observed cell-steps the fit saw.
@@ -334,6 +334,12 @@ fn sample_cells(counts: &StepCounts, tables: &PairTables, max_cells: usize) -> V
         .collect()
 }
 
+/// Whether `counts` are too few to fit an emission to (fewer than two distinct hit/miss pairs:
+/// [`fit`] refuses them).
+pub fn too_sparse(counts: &StepCounts) -> bool {
+    histogram(counts).len() < 2
+}
+
 /// Fit the emission to `counts` (module doc): `κ` from the cells' own step-to-step variation
 /// (each cell at its best constant hit rate), then `q_free`, `q_occ` by the pooled mixture at
 /// that `κ`.
@@ -365,7 +371,13 @@ pub fn fit(counts: &StepCounts) -> Result<EmissionReport> {
         .iter()
         .map(|&k| {
             let tables = PairTables::new(&hist, wt, k);
-            let total: f64 = cells.par_iter().map(|idx| tables.static_ll(idx)).sum();
+            // Fixed chunks summed in order: the same bits whatever the threads did (a tile job's
+            // plan and the single run fit the same emission).
+            let parts: Vec<f64> = cells
+                .par_chunks(256)
+                .map(|c| c.iter().map(|idx| tables.static_ll(idx)).sum())
+                .collect();
+            let total: f64 = parts.iter().sum();
             let steps: usize = cells.iter().map(|c| c.len()).sum();
             (k, total / steps.max(1) as f64)
         })
@@ -431,7 +443,7 @@ pub fn fit(counts: &StepCounts) -> Result<EmissionReport> {
     };
     Ok(EmissionReport {
         emission,
-        chosen_by: "auto",
+        chosen_by: "auto".into(),
         occupied_share: Some(fine.1),
         distinct_pairs: hist.len(),
         observed_cell_steps: observed,
@@ -448,7 +460,7 @@ pub fn choose(choice: EmissionChoice, counts: &StepCounts) -> Result<EmissionRep
             e.validate()?;
             Ok(EmissionReport {
                 emission: e,
-                chosen_by: "fixed",
+                chosen_by: "fixed".into(),
                 occupied_share: None,
                 distinct_pairs: 0,
                 observed_cell_steps: 0,

@@ -134,8 +134,8 @@ impl HmmConfig {
     }
 }
 
-/// What EM did (`report.json` → `em`).
-#[derive(Debug, Clone, Default, serde::Serialize)]
+/// What EM did (`report.json` → `em`; a dynamic tile's record).
+#[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
 pub struct EmReport {
     /// Cells estimated (observed at least once).
     pub cells_estimated: u64,

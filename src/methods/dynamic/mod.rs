@@ -20,7 +20,9 @@ use hmm::{EmReport, HmmConfig};
 use sequence::{Sequences, Step};
 
 /// The dynamic methods the CLI offers (`--method`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, clap::ValueEnum)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum DynamicMethod {
     /// A 2-state HMM per cell fitted by Baum–Welch EM (§F, Algorithm 4).
@@ -61,8 +63,10 @@ pub struct DynamicConfig {
 /// What a dynamic run produced.
 pub struct DynamicRun {
     /// The sequences (kept for experiments and tests) — of the last band when the cells were
-    /// processed in bands; their per-step statistics are the log's either way.
-    pub sequences: Sequences,
+    /// processed in bands; `None` for a merged tile job.
+    pub sequences: Option<Sequences>,
+    /// The log's time steps (the same in every band).
+    pub steps: sequence::StepStats,
     /// Layers of the output.
     pub layers: LayerSet,
     /// EM's report.

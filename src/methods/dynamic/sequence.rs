@@ -48,7 +48,31 @@ pub struct Sequences {
     pub beams: u64,
 }
 
+/// The log's time steps as a run reports them (`report.json` → `steps`): what every band of rows
+/// of a run shares (a dynamic tile's record carries them to the merge).
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct StepStats {
+    /// Time steps.
+    pub n_steps: u32,
+    /// Per step: scans in it.
+    pub scans_per_step: Vec<u32>,
+    /// Scans whose timestamp went backwards.
+    pub scans_out_of_order: u64,
+    /// Beams traversed.
+    pub beams: u64,
+}
+
 impl Sequences {
+    /// Its step statistics.
+    pub fn stats(&self) -> StepStats {
+        StepStats {
+            n_steps: self.n_steps,
+            scans_per_step: self.scans_per_step.clone(),
+            scans_out_of_order: self.scans_out_of_order,
+            beams: self.beams,
+        }
+    }
+
     /// All-"none" sequences of `cells` cells × `n_steps` steps (tests, simulators).
     pub fn empty(geometry: GridGeometry, n_steps: u32) -> Self {
         let wps = (geometry.len() as u32).div_ceil(hmm_code::PER_WORD);
