@@ -117,6 +117,11 @@ fn a_tiled_ogm_job_merges_to_the_banded_run() {
         sbatch.contains("--index \"$SLURM_ARRAY_TASK_ID\""),
         "{sbatch}"
     );
+    // No --slurm-cpus: the cluster's default, and a thread per CPU the task sees.
+    assert!(
+        !sbatch.contains("--cpus-per-task") && !sbatch.contains("RAYON_NUM_THREADS"),
+        "{sbatch}"
+    );
     let submit = std::fs::read_to_string(d.join("job/slurm/submit.sh")).unwrap();
     assert!(submit.contains("--dependency=afterok:"), "{submit}");
 
@@ -428,6 +433,8 @@ fn a_tiled_hmm_job_merges_to_the_single_dynamic_run() {
         "job",
         "--dynamic",
         "--slurm",
+        "--slurm-cpus",
+        "1",
         "--quiet",
         "--",
     ];
@@ -439,7 +446,13 @@ fn a_tiled_hmm_job_merges_to_the_single_dynamic_run() {
         serde_json::from_slice(&std::fs::read(d.join("job/manifest.json")).unwrap()).unwrap();
     let tiles = manifest["tiles"].as_array().unwrap().len();
     assert!(tiles >= 3, "{tiles} tiles");
-    assert!(d.join("job/slurm/tiles.sbatch").exists());
+    // One CPU per task, and one thread: Slurm without CPU binding would not limit them.
+    let sbatch = std::fs::read_to_string(d.join("job/slurm/tiles.sbatch")).unwrap();
+    assert!(
+        sbatch.contains("#SBATCH --cpus-per-task=1\n")
+            && sbatch.contains("\nexport RAYON_NUM_THREADS=1\n"),
+        "{sbatch}"
+    );
     let k = manifest["dynamic"]["fitted_tile"].as_u64().unwrap();
     assert!(k >= 1, "the emission fitted north of the first band");
     // Plan's fitted tile, then the same tile rerun from the manifest.

@@ -46,6 +46,11 @@ pub struct PlanArgs {
     /// With --slurm: memory per task (`--mem`, e.g. 8G); default the cluster's.
     #[arg(long)]
     pub slurm_mem: Option<String>,
+    /// With --slurm: CPUs per tile (`--cpus-per-task`, and the tile's thread count,
+    /// RAYON_NUM_THREADS, so that a cluster without CPU binding does not run a thread per core
+    /// of the node in every task); default the cluster's, and a thread per CPU the task sees.
+    #[arg(long)]
+    pub slurm_cpus: Option<u32>,
     /// mrf-predict: overlap rows on each side of a tile's local solve (at least 23).
     #[arg(long, default_value_t = schwarz::DEFAULT_OVERLAP)]
     pub schwarz_overlap: u32,
@@ -158,8 +163,11 @@ pub(super) fn plan(p: PlanArgs) -> Result<()> {
             &p.job,
             &exe,
             p.slurm_throttle,
-            p.slurm_gpu,
-            p.slurm_mem.as_deref(),
+            jobs::SlurmResources {
+                gpu: p.slurm_gpu,
+                mem: p.slurm_mem.as_deref(),
+                cpus: p.slurm_cpus,
+            },
         )?)
     } else {
         None

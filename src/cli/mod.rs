@@ -99,8 +99,8 @@ pub enum Command {
     /// A map may also be a digest (`fieldmap digest`'s JSON): then the other map is digested in
     /// the same bands and the bits compared band by band.
     Compare(CompareArgs),
-    /// Write a map's fingerprint (a few kB of JSON: per band of rows and per layer a CRC-32 of
-    /// the bits and sums), for `compare` against a later run without keeping this map.
+    /// Write a map's fingerprint (~1 kB of JSON per band of rows: per layer a CRC-32 of the bits
+    /// and sums), for `compare` against a later run without keeping this map.
     Digest(DigestArgs),
     /// Rewrite a static map's ROS export (map.pgm + map.yaml) at other thresholds, from its
     /// map.exr, without recomputing the map.

@@ -1,5 +1,5 @@
 //! A map's fingerprint, band by band: per band of image rows and per layer, the CRC-32 of its f32
-//! bits and a few sums ([`digest_map`]). Kept (a few kB of JSON) instead of the map, it lets a
+//! bits and a few sums ([`digest_map`]). Kept (~1 kB of JSON per band) instead of the map, it lets a
 //! later run be checked against this one bit for bit without both multi-GB files on one disk at
 //! once: `fieldmap digest MAP --out F.json`, later `fieldmap compare OTHER F.json`.
 //!

@@ -606,9 +606,12 @@ pub fn write_slurm(
     job: &Path,
     exe: &Path,
     throttle: u32,
-    gpu: bool,
-    mem: Option<&str>,
+    ask: SlurmResources<'_>,
 ) -> Result<PathBuf> {
+    let SlurmResources { gpu, mem, cpus } = ask;
+    if cpus == Some(0) {
+        return Err(Error::Param("--slurm-cpus must be at least 1".into()));
+    }
     let job = std::path::absolute(job).map_err(|e| Error::io(job, e))?;
     let dir = job.join("slurm");
     std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
@@ -627,9 +630,15 @@ pub fn write_slurm(
     if let Some(mem) = mem {
         head += &format!("#SBATCH --mem={mem}\n");
     }
+    if let Some(n) = cpus {
+        head += &format!("#SBATCH --cpus-per-task={n}\n");
+    }
     head += "#SBATCH --requeue\n";
+    // Without CPU binding (TaskPlugin=task/none) a task sees every core of the node: its thread
+    // count must come from the request.
+    let threads = cpus.map_or(String::new(), |n| format!("export RAYON_NUM_THREADS={n}\n"));
     let tiles = format!(
-        "{head}set -euo pipefail\nexec {} tile {} --index \"$SLURM_ARRAY_TASK_ID\" --quiet\n",
+        "{head}set -euo pipefail\n{threads}exec {} tile {} --index \"$SLURM_ARRAY_TASK_ID\" --quiet\n",
         q(exe),
         q(&job)
     );
@@ -674,6 +683,17 @@ pub fn write_slurm(
         set_executable(&path)?;
     }
     Ok(dir.join("submit.sh"))
+}
+
+/// What each Slurm task asks for (`plan --slurm-gpu`, `--slurm-mem`, `--slurm-cpus`).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct SlurmResources<'a> {
+    /// One GPU per tile (`--gres=gpu:1`).
+    pub gpu: bool,
+    /// Memory per task (`--mem`), for the tiles and the merge.
+    pub mem: Option<&'a str>,
+    /// CPUs per tile (`--cpus-per-task`, and the tile's `RAYON_NUM_THREADS`).
+    pub cpus: Option<u32>,
 }
 
 fn set_executable(path: &Path) -> Result<()> {
