@@ -505,33 +505,29 @@ pub fn write_banded_report(
     rep: &BandedReport,
     extra: serde_json::Value,
 ) -> Result<()> {
-    let (ros_occupied, ros_free) = cfg.ros_thresholds();
-    let input_size = std::fs::metadata(&cfg.input).map(|m| m.len()).ok();
-    let mut report = serde_json::json!({
-        "fieldmap_version": env!("CARGO_PKG_VERSION"),
-        "command": std::env::args().collect::<Vec<_>>(),
-        "inputs": [{ "path": cfg.input, "bytes": input_size, "format": survey.stats.format }],
-        "method": cfg.method,
-        "parameters": cfg.report_parameters(),
-        "geometry": geometry,
-        "cells": { "total": geometry.len(), "observed": rep.observed_cells },
-        "ros": { "occupied_thresh": ros_occupied, "free_thresh": ros_free },
-        "sensor": { "no_return": survey.no_return, "config": cfg.sensor },
-        "read_stats": survey.stats,
-        "scans_read": survey.scans,
-        "scans_used": acc_rep.scans_used,
-        "scans_held_out": acc_rep.scans_held_out,
-        "beams_used": acc_rep.beams_used,
-        "readings_dropped": acc_rep.readings_dropped,
-        "cell_visits": rep.cell_visits,
-        "backend": { "used": backend.name(), "device": backend.device_name() },
-        "preview": { "file": "probability.png", "cells_per_pixel_side": preview_factor },
-        "banded": rep,
-    });
-    if !extra.is_null() {
-        report["tiled"] = extra;
-    }
-    output::report::write_json(&dir.join("report.json"), &report)
+    let body = crate::mapping::StaticReport::new(
+        cfg,
+        survey,
+        acc_rep,
+        geometry,
+        rep.observed_cells,
+        rep.cell_visits,
+        crate::mapping::StaticDetail::Banded {
+            preview: crate::mapping::Preview {
+                file: "probability.png",
+                cells_per_pixel_side: preview_factor,
+            },
+            banded: rep,
+            tiled: (!extra.is_null()).then_some(extra),
+        },
+    );
+    let backend = output::report::BackendRecord {
+        used: backend.name(),
+        device: backend.device_name(),
+        tiles: None,
+    };
+    body.into_run_report(cfg, survey, *geometry, backend)
+        .write(dir)
 }
 
 /// Run `cfg` band by band on `backend` and write `map.exr`, `map.pgm` + `map.yaml`,

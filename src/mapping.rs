@@ -664,34 +664,190 @@ pub fn write_static_outputs(
     let (ros_occupied, ros_free) = cfg.ros_thresholds();
     output::ros::write_ros_map(dir, "map", &g, prob, observed, ros_occupied, ros_free)?;
     run.timings.write_s = t.elapsed().as_secs_f64();
-    let observed_cells = observed.iter().filter(|&&o| o > 0.0).count();
-    let input_size = std::fs::metadata(&cfg.input).map(|m| m.len()).ok();
-    let report = serde_json::json!({
-        "fieldmap_version": env!("CARGO_PKG_VERSION"),
-        "command": std::env::args().collect::<Vec<_>>(),
-        "inputs": [{ "path": cfg.input, "bytes": input_size, "format": run.survey.stats.format }],
-        "method": cfg.method,
-        "parameters": cfg.report_parameters(),
-        "geometry": g,
-        "cells": { "total": g.len(), "observed": observed_cells },
-        "ros": { "occupied_thresh": ros_occupied, "free_thresh": ros_free },
-        "sensor": { "no_return": run.survey.no_return, "config": cfg.sensor },
-        "read_stats": run.survey.stats,
-        "scans_read": run.survey.scans,
-        "scans_used": run.accumulate.scans_used,
-        "scans_held_out": run.accumulate.scans_held_out,
-        "beams_used": run.accumulate.beams_used,
-        "readings_dropped": run.accumulate.readings_dropped,
-        "counts_weight": run.counts.weight,
-        "cell_visits": run.counts.hits.iter().map(|&v| v as u64).sum::<u64>() + run.counts.misses.iter().map(|&v| v as u64).sum::<u64>(),
-        "backend": { "used": run.backend, "device": run.device, "tiles": run.accumulate.tiles },
-        "timings_s": run.timings,
-        "solver": run.method_report.solve,
-        "grf": run.method_report.grf,
-        "calibrated": run.method_report.calibrated,
-        "extra": extra,
-    });
-    output::report::write_json(&dir.join("report.json"), &report)
+    let observed_cells = observed.iter().filter(|&&o| o > 0.0).count() as u64;
+    let cell_visits = run.counts.hits.iter().map(|&v| v as u64).sum::<u64>()
+        + run.counts.misses.iter().map(|&v| v as u64).sum::<u64>();
+    let body = StaticReport::new(
+        cfg,
+        &run.survey,
+        &run.accumulate,
+        &g,
+        observed_cells,
+        cell_visits,
+        StaticDetail::Whole {
+            counts_weight: run.counts.weight,
+            timings_s: &run.timings,
+            solver: run.method_report.solve.as_ref(),
+            grf: run.method_report.grf.as_ref(),
+            calibrated: run.method_report.calibrated.as_ref(),
+            extra,
+        },
+    );
+    let backend = output::report::BackendRecord {
+        used: run.backend,
+        device: run.device.clone(),
+        tiles: Some(run.accumulate.tiles),
+    };
+    body.into_run_report(cfg, &run.survey, g, backend)
+        .write(dir)
+}
+
+/// A static run's own fields in `report.json` ([`output::report::RunReport`]'s `run`).
+#[derive(Debug, serde::Serialize)]
+pub struct StaticReport<'a> {
+    /// The method.
+    pub method: StaticMethod,
+    /// Its parameters ([`StaticConfig::report_parameters`]).
+    pub parameters: serde_json::Value,
+    /// Cells: all, observed.
+    pub cells: CellCounts,
+    /// The ROS export's thresholds.
+    pub ros: RosThresholds,
+    /// The sensor rule: the no-return value and how it was found, and the configuration.
+    pub sensor: SensorRecord<'a>,
+    /// The reader's counts (messages skipped by type, malformed records).
+    pub read_stats: &'a crate::log::ReadStats,
+    /// Scans read.
+    pub scans_read: u64,
+    /// Scans integrated.
+    pub scans_used: u64,
+    /// Scans held out.
+    pub scans_held_out: u64,
+    /// Beams integrated.
+    pub beams_used: u64,
+    /// Readings dropped (NaN, negative, beyond range).
+    pub readings_dropped: u64,
+    /// Σ hits + misses.
+    pub cell_visits: u64,
+    /// What a whole-grid or a banded run adds.
+    #[serde(flatten)]
+    pub detail: StaticDetail<'a>,
+}
+
+/// Cells of a map.
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct CellCounts {
+    /// All.
+    pub total: u64,
+    /// With at least one hit or miss.
+    pub observed: u64,
+}
+
+/// The ROS export's `occupied_thresh` and `free_thresh`.
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct RosThresholds {
+    /// Above it: occupied.
+    pub occupied_thresh: f64,
+    /// Below it: free.
+    pub free_thresh: f64,
+}
+
+/// The sensor rule of a run.
+#[derive(Debug, serde::Serialize)]
+pub struct SensorRecord<'a> {
+    /// The no-return value and how it was found.
+    pub no_return: &'a crate::evidence::NoReturn,
+    /// The sensor configuration.
+    pub config: &'a crate::evidence::SensorConfig,
+}
+
+/// The fields only a whole-grid or only a banded (or merged tile) run has.
+#[derive(Debug, serde::Serialize)]
+#[serde(untagged)]
+pub enum StaticDetail<'a> {
+    /// A whole-grid run.
+    Whole {
+        /// The counts' weight (summed evidence: 1).
+        counts_weight: f64,
+        /// Seconds per stage.
+        timings_s: &'a Timings,
+        /// The MRF methods' solver.
+        solver: Option<&'a SolveReport>,
+        /// The GRF method's counts and timings.
+        grf: Option<&'a GrfReport>,
+        /// The calibrated methods' parameters, Newton iteration and variance.
+        calibrated: Option<&'a mrf::CalibratedReport>,
+        /// What the caller adds (demo truth, experiment rows; `null`: nothing).
+        extra: serde_json::Value,
+    },
+    /// A banded run, or a tile job's merge.
+    Banded {
+        /// The preview and its scale.
+        preview: Preview,
+        /// Bands, solver figures, timings.
+        banded: &'a crate::banded::BandedReport,
+        /// A tile job's figures (`None`: a banded run).
+        #[serde(skip_serializing_if = "Option::is_none")]
+        tiled: Option<serde_json::Value>,
+    },
+}
+
+/// A banded run's preview picture.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Preview {
+    /// Its file name.
+    pub file: &'static str,
+    /// Map cells per preview pixel side.
+    pub cells_per_pixel_side: u32,
+}
+
+impl<'a> StaticReport<'a> {
+    /// The fields of `cfg`'s run over `survey` and the beams `acc`.
+    pub fn new(
+        cfg: &'a StaticConfig,
+        survey: &'a Survey,
+        acc: &AccumulateReport,
+        geometry: &GridGeometry,
+        observed_cells: u64,
+        cell_visits: u64,
+        detail: StaticDetail<'a>,
+    ) -> Self {
+        let (occupied_thresh, free_thresh) = cfg.ros_thresholds();
+        StaticReport {
+            method: cfg.method,
+            parameters: cfg.report_parameters(),
+            cells: CellCounts {
+                total: geometry.len() as u64,
+                observed: observed_cells,
+            },
+            ros: RosThresholds {
+                occupied_thresh,
+                free_thresh,
+            },
+            sensor: SensorRecord {
+                no_return: &survey.no_return,
+                config: &cfg.sensor,
+            },
+            read_stats: &survey.stats,
+            scans_read: survey.scans,
+            scans_used: acc.scans_used,
+            scans_held_out: acc.scans_held_out,
+            beams_used: acc.beams_used,
+            readings_dropped: acc.readings_dropped,
+            cell_visits,
+            detail,
+        }
+    }
+
+    /// The whole report: this run's input (`cfg.input`, its format from `survey`), grid and
+    /// backend, then these fields.
+    pub fn into_run_report(
+        self,
+        cfg: &StaticConfig,
+        survey: &Survey,
+        geometry: GridGeometry,
+        backend: output::report::BackendRecord,
+    ) -> output::report::RunReport<Self> {
+        output::report::RunReport::new(
+            vec![output::report::InputRecord::read(
+                &cfg.input,
+                &survey.stats.format,
+            )],
+            geometry,
+            backend,
+            self,
+        )
+    }
 }
 
 #[cfg(test)]

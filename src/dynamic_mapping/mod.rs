@@ -396,33 +396,103 @@ pub fn write_dynamic_outputs(
         counts[(c as usize).min(3)] += 1;
     }
     let write_s = t.elapsed().as_secs_f64();
-    let report = serde_json::json!({
-        "fieldmap_version": env!("CARGO_PKG_VERSION"),
-        "command": std::env::args().collect::<Vec<_>>(),
-        "inputs": [{ "path": cfg.base.input }],
-        "method": cfg.method,
-        "parameters": cfg,
-        "geometry": g,
-        "steps": {
-            "count": run.steps.n_steps,
-            "step": cfg.step,
-            "scans_per_step": run.steps.scans_per_step,
-            "scans_out_of_order": run.steps.scans_out_of_order,
+    let body = DynamicReport {
+        method: cfg.method,
+        parameters: cfg,
+        steps: StepsRecord {
+            count: run.steps.n_steps,
+            step: cfg.step,
+            scans_per_step: &run.steps.scans_per_step,
+            scans_out_of_order: run.steps.scans_out_of_order,
         },
-        "beams_used": run.steps.beams,
-        "bands": run.bands,
-        "duration_threshold_steps": cfg.hmm.duration_threshold(run.steps.n_steps),
-        "classes": hmm::class::NAMES.iter().zip(counts).map(|(n, c)| (n.to_string(), c)).collect::<std::collections::BTreeMap<_, _>>(),
-        "em": run.em,
-        "emission": run.emission,
-        "prior_dynamic": run.prior_dynamic,
-        "hmm_mrf": run.mrf,
-        "hmm_grf": run.grf,
-        "backend": { "used": backend.name(), "device": backend.device_name() },
-        "timings_s": { "sequences": run.sequences_s, "em": run.em.em_s, "write": write_s },
-        "extra": extra,
-    });
-    output::report::write_json(&dir.join("report.json"), &report)
+        beams_used: run.steps.beams,
+        bands: run.bands,
+        duration_threshold_steps: cfg.hmm.duration_threshold(run.steps.n_steps),
+        classes: hmm::class::NAMES
+            .iter()
+            .zip(counts)
+            .map(|(n, c)| (*n, c))
+            .collect(),
+        em: &run.em,
+        emission: &run.emission,
+        prior_dynamic: &run.prior_dynamic,
+        hmm_mrf: &run.mrf,
+        hmm_grf: &run.grf,
+        timings_s: DynamicTimings {
+            sequences: run.sequences_s,
+            em: run.em.em_s,
+            write: write_s,
+        },
+        extra,
+    };
+    let input = output::report::InputRecord {
+        path: cfg.base.input.clone(),
+        bytes: None,
+        format: None,
+    };
+    let backend = output::report::BackendRecord {
+        used: backend.name(),
+        device: backend.device_name(),
+        tiles: None,
+    };
+    output::report::RunReport::new(vec![input], g, backend, body).write(dir)
+}
+
+/// A dynamic run's own fields in `report.json` ([`output::report::RunReport`]'s `run`).
+#[derive(Debug, serde::Serialize)]
+pub struct DynamicReport<'a> {
+    /// The method.
+    pub method: DynamicMethod,
+    /// Its configuration.
+    pub parameters: &'a DynamicConfig,
+    /// The time steps.
+    pub steps: StepsRecord<'a>,
+    /// Beams traversed.
+    pub beams_used: u64,
+    /// Bands of rows the cells were processed in.
+    pub bands: usize,
+    /// Expected duration (steps) below which a cell the priors predicted is classed dynamic.
+    pub duration_threshold_steps: f64,
+    /// Cells per class.
+    pub classes: std::collections::BTreeMap<&'static str, u64>,
+    /// EM's report.
+    pub em: &'a EmReport,
+    /// The emission and how it was chosen.
+    pub emission: &'a emission::EmissionReport,
+    /// The prior share of dynamic cells, per band.
+    pub prior_dynamic: &'a [f64],
+    /// `hmm-mrf`: MAP-EM's report per band.
+    pub hmm_mrf: &'a [crate::methods::dynamic::hmm_mrf::HmmMrfReport],
+    /// `hmm-grf`: the GRF step's report per band.
+    pub hmm_grf: &'a [hmm_grf::HmmGrfReport],
+    /// Seconds per stage.
+    pub timings_s: DynamicTimings,
+    /// What the caller adds (a tile job's `tiled`, experiment rows; `null`: nothing).
+    pub extra: serde_json::Value,
+}
+
+/// A dynamic run's time steps in its report.
+#[derive(Debug, serde::Serialize)]
+pub struct StepsRecord<'a> {
+    /// Steps.
+    pub count: u32,
+    /// Their length.
+    pub step: Step,
+    /// Scans per step.
+    pub scans_per_step: &'a [u32],
+    /// Scans whose timestamp went backwards.
+    pub scans_out_of_order: u64,
+}
+
+/// A dynamic run's seconds per stage.
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct DynamicTimings {
+    /// Counting and coding the sequences.
+    pub sequences: f64,
+    /// EM (and the priors').
+    pub em: f64,
+    /// Writing the outputs.
+    pub write: f64,
 }
 
 /// Count the beams of `cfg.input` per step and code them under `emission` (every row of the grid
