@@ -200,7 +200,7 @@ pub fn halo_rows(cfg: &StaticConfig) -> Result<u32> {
         StaticMethod::Ogm => Ok(0),
         StaticMethod::MrfFilter => {
             cfg.mrf.validate()?;
-            filter_halo(&cfg.mrf, cfg.resolution)
+            filter_halo(&cfg.mrf, cfg.source.resolution)
         }
         StaticMethod::MrfPredict => Err(Error::Param(
             "mrf-predict couples every cell of the grid through its unobserved regions, so it \
@@ -280,11 +280,11 @@ impl<'a> BandContext<'a> {
         // not carried through the bands (README, "The robot side").
         let sensor = evidence::SensorConfig {
             pose_uncertainty: false,
-            ..cfg.sensor.clone()
+            ..cfg.source.sensor.clone()
         };
         let source = evidence::LogSource {
-            path: &cfg.input,
-            read: &cfg.read,
+            path: &cfg.source.input,
+            read: &cfg.source.read,
             sensor: &sensor,
         };
         progress.set_length(survey.scans);
@@ -324,8 +324,12 @@ impl<'a> BandContext<'a> {
 
     /// The counts of `window`.
     pub fn window_counts(&self, window: RowBand) -> Result<Counts> {
-        let mut acc =
-            Accumulator::window(self.backend, self.geometry, window, self.cfg.max_tile_cells)?;
+        let mut acc = Accumulator::window(
+            self.backend,
+            self.geometry,
+            window,
+            self.cfg.source.max_tile_cells,
+        )?;
         acc.add(&self.beams)?;
         acc.finish()
     }
@@ -378,7 +382,7 @@ impl<'a> BandContext<'a> {
                     &fixed,
                     cfg.ogm.break_even(),
                     self.backend,
-                    cfg.max_tile_cells,
+                    cfg.source.max_tile_cells,
                 )?;
                 rep.solver_iterations_max = rep.solver_iterations_max.max(
                     crep.newton
@@ -406,8 +410,13 @@ impl<'a> BandContext<'a> {
             }
             _ => {
                 let sys = mrf::filter_system(&counts, &cfg.ogm, &cfg.mrf);
-                let (x, solve) =
-                    solver::solve_on(self.backend, &sys, None, &cfg.mrf.solve, cfg.max_tile_cells)?;
+                let (x, solve) = solver::solve_on(
+                    self.backend,
+                    &sys,
+                    None,
+                    &cfg.mrf.solve,
+                    cfg.source.max_tile_cells,
+                )?;
                 rep.solver_iterations_max = rep.solver_iterations_max.max(solve.iterations);
                 rep.solver_passes_total += solve.stencil_passes;
                 rep.solver_rel_residual_max = rep.solver_rel_residual_max.max(solve.rel_residual);

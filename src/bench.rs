@@ -25,7 +25,7 @@ pub fn default_log() -> PathBuf {
 /// All beams of a log prepared against its fitted grid (default sensor options), for benchmarking.
 pub fn load_beams(path: &Path, resolution: f64) -> crate::Result<(GridGeometry, Vec<Beam>, u64)> {
     let mut cfg = StaticConfig::new(path);
-    cfg.resolution = resolution;
+    cfg.source.resolution = resolution;
     let sensor = SensorConfig::default();
     let read = ReadOptions::default();
     let survey = evidence::survey(&evidence::LogSource {
@@ -528,7 +528,7 @@ pub fn run_grf(
 ) -> Result<()> {
     use crate::methods::static_map::grf::{GrfConfig, local_maps};
     let mut cfg = StaticConfig::new(path);
-    cfg.resolution = resolution;
+    cfg.source.resolution = resolution;
     let run = crate::mapping::run_static(&cfg, Backend::Cpu, &indicatif::ProgressBar::hidden())
         .with_context(|| format!("mapping {}", path.display()))?;
     let grf_cfg = GrfConfig {
@@ -711,7 +711,7 @@ pub fn run_end_to_end(path: &Path, resolution: f64, with_gpu: bool) -> Result<()
     let mut ogm_s = None;
     for (backend, method) in runs {
         let mut cfg = StaticConfig::new(path);
-        cfg.resolution = resolution;
+        cfg.source.resolution = resolution;
         cfg.method = method;
         cfg.holdout_every = Some(10);
         cfg.mrf = crate::methods::static_map::mrf::MrfConfig::for_method(method);
@@ -729,10 +729,10 @@ pub fn run_end_to_end(path: &Path, resolution: f64, with_gpu: bool) -> Result<()
         let m = crate::eval::eval_heldout(
             &run.layers,
             path,
-            &cfg.read,
+            &cfg.source.read,
             &crate::evidence::SensorConfig {
                 pose_uncertainty: false,
-                ..cfg.sensor.clone()
+                ..cfg.source.sensor.clone()
             },
             &run.survey.no_return,
             10,

@@ -19,13 +19,12 @@ use crate::methods::static_map::{StaticMethod, ogm};
 use crate::output;
 use crate::solver::{self, SolveReport};
 
-/// Everything a static mapping run needs (the validated form of the CLI flags).
+/// What every run reads and maps onto (static and dynamic alike): the log, how it is read and
+/// its sensor interpreted, and the grid.
 #[derive(Debug, Clone, serde::Serialize)]
-pub struct StaticConfig {
-    /// The log (CARMEN text, `.gz`, or `.fmlog`).
+pub struct SourceConfig {
+    /// The log (CARMEN text, `.gz`, `.fmlog` or a ROS bag).
     pub input: PathBuf,
-    /// Method.
-    pub method: StaticMethod,
     /// Cell side in metres.
     pub resolution: f64,
     /// `[min_x, min_y, max_x, max_y]` in metres, or `None` to fit the data.
@@ -36,10 +35,60 @@ pub struct StaticConfig {
     pub sensor: SensorConfig,
     /// Reader options (recorded: `eval --heldout` reads the log as the map did).
     pub read: ReadOptions,
-    /// Hold out every N-th scan (index % N == 0) for `eval --heldout`.
-    pub holdout_every: Option<u32>,
     /// Force GPU tiles of at most this many cells (testing the tiling); `None`: the device's binding size.
     pub max_tile_cells: Option<u64>,
+}
+
+impl SourceConfig {
+    /// For a simulated log: exactly the grid of its truth `g` (bounds shrunk by a hair so float
+    /// rounding cannot add a row or column), and no-return beams clear their ray (the simulator's
+    /// lidar-like sensor, docs/methods.md A.3).
+    pub fn on_grid(input: impl Into<PathBuf>, g: &GridGeometry) -> Self {
+        let (mx, my) = g.max_corner();
+        let eps = g.resolution * 1e-3;
+        let mut cfg = SourceConfig::new(input);
+        cfg.resolution = g.resolution;
+        cfg.bounds = Some([g.origin_x + eps, g.origin_y + eps, mx - eps, my - eps]);
+        cfg.sensor.max_range_is_free = true;
+        cfg
+    }
+
+    /// Defaults for `input`: 0.05 m, fitted bounds with a 1 m margin.
+    pub fn new(input: impl Into<PathBuf>) -> Self {
+        SourceConfig {
+            input: input.into(),
+            resolution: 0.05,
+            bounds: None,
+            margin: 1.0,
+            sensor: SensorConfig::default(),
+            read: ReadOptions::default(),
+            max_tile_cells: None,
+        }
+    }
+}
+
+impl AsRef<SourceConfig> for SourceConfig {
+    fn as_ref(&self) -> &SourceConfig {
+        self
+    }
+}
+
+impl AsRef<SourceConfig> for StaticConfig {
+    fn as_ref(&self) -> &SourceConfig {
+        &self.source
+    }
+}
+
+/// Everything a static mapping run needs (the validated form of the CLI flags).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct StaticConfig {
+    /// The log, its reading and sensor, the grid (flattened in `report.json`'s parameters).
+    #[serde(flatten)]
+    pub source: SourceConfig,
+    /// Method.
+    pub method: StaticMethod,
+    /// Hold out every N-th scan (index % N == 0) for `eval --heldout`.
+    pub holdout_every: Option<u32>,
     /// Inverse-sensor-model parameters (all methods: they define the log-odds observation).
     pub ogm: ogm::OgmParams,
     /// Parameters of `mrf-filter` and `mrf-predict`.
@@ -118,15 +167,9 @@ impl StaticConfig {
     /// Defaults for `input`: `ogm`, 0.05 m, fitted bounds with a 1 m margin.
     pub fn new(input: impl Into<PathBuf>) -> Self {
         StaticConfig {
-            input: input.into(),
+            source: SourceConfig::new(input),
             method: StaticMethod::Ogm,
-            resolution: 0.05,
-            bounds: None,
-            margin: 1.0,
-            sensor: SensorConfig::default(),
-            read: ReadOptions::default(),
             holdout_every: None,
-            max_tile_cells: None,
             ogm: ogm::OgmParams::default(),
             mrf: MrfConfig::default(),
             grf: GrfConfig::default(),
@@ -140,13 +183,10 @@ impl StaticConfig {
     /// rounding cannot add a row or column), and no-return beams clear their ray (the simulator's
     /// lidar-like sensor, docs/methods.md A.3).
     pub fn on_grid(input: impl Into<PathBuf>, g: &GridGeometry) -> Self {
-        let (mx, my) = g.max_corner();
-        let eps = g.resolution * 1e-3;
-        let mut cfg = StaticConfig::new(input);
-        cfg.resolution = g.resolution;
-        cfg.bounds = Some([g.origin_x + eps, g.origin_y + eps, mx - eps, my - eps]);
-        cfg.sensor.max_range_is_free = true;
-        cfg
+        StaticConfig {
+            source: SourceConfig::on_grid(input, g),
+            ..StaticConfig::new(PathBuf::new())
+        }
     }
 }
 
@@ -193,7 +233,8 @@ pub struct StaticRun {
 pub use crate::methods::static_map::fit::FitSplit;
 
 /// Fit a grid to survey bounds (plus margin) or use explicit bounds.
-pub fn geometry_for(cfg: &StaticConfig, survey: &Survey) -> Result<GridGeometry> {
+pub fn geometry_for(cfg: &impl AsRef<SourceConfig>, survey: &Survey) -> Result<GridGeometry> {
+    let cfg = cfg.as_ref();
     let [x0, y0, x1, y1] = match cfg.bounds {
         Some(b) => b,
         None => {
@@ -211,13 +252,18 @@ pub fn geometry_for(cfg: &StaticConfig, survey: &Survey) -> Result<GridGeometry>
 
 /// Validate the run-wide parameters and survey the log (pass 1); returns the survey and its seconds.
 pub fn survey_for(cfg: &StaticConfig) -> Result<(Survey, f64)> {
+    cfg.ogm.validate()?;
+    survey_source(&cfg.source)
+}
+
+/// [`survey_for`] of any run (the dynamic ones have no inverse sensor model to validate).
+pub fn survey_source(cfg: &SourceConfig) -> Result<(Survey, f64)> {
     if !(cfg.margin.is_finite() && cfg.margin >= 0.0) {
         return Err(Error::Param(format!(
             "--margin must be a non-negative number of metres, got {}",
             cfg.margin
         )));
     }
-    cfg.ogm.validate()?;
     let t = Instant::now();
     let source = evidence::LogSource {
         path: &cfg.input,
@@ -290,7 +336,7 @@ fn check_memory(cfg: &StaticConfig, geometry: &GridGeometry) -> Result<()> {
         } else {
             ""
         },
-        if cfg.bounds.is_none() {
+        if cfg.source.bounds.is_none() {
             " (the default bounds cover every pose and return of the log)"
         } else {
             ""
@@ -328,12 +374,12 @@ pub fn count_static(
     // Sigma points only where there is a pose covariance to integrate over (docs/methods.md I.6):
     // for a log without one they would only repeat every beam six times.
     let sensor = evidence::SensorConfig {
-        pose_uncertainty: cfg.sensor.pose_uncertainty && survey.scans_with_pose_cov > 0,
-        ..cfg.sensor.clone()
+        pose_uncertainty: cfg.source.sensor.pose_uncertainty && survey.scans_with_pose_cov > 0,
+        ..cfg.source.sensor.clone()
     };
     let source = evidence::LogSource {
-        path: &cfg.input,
-        read: &cfg.read,
+        path: &cfg.source.input,
+        read: &cfg.source.read,
         sensor: &sensor,
     };
     let geometry = geometry_for(cfg, survey)?;
@@ -356,7 +402,7 @@ pub fn count_static(
     let mut accumulate: Option<AccumulateReport> = None;
     for &part in parts {
         let t = Instant::now();
-        let mut acc = Accumulator::new(backend, geometry, cfg.max_tile_cells)?;
+        let mut acc = Accumulator::new(backend, geometry, cfg.source.max_tile_cells)?;
         timings.setup_s += t.elapsed().as_secs_f64();
         let rep = evidence::accumulate_part(
             &source,
@@ -493,7 +539,7 @@ pub fn calibrated_config(
     }
     let fit = match (mcfg.fit, split) {
         (FitMode::Auto, Some(split)) => {
-            let (fitted, rep) = fit::fit_mrf(split, &mcfg, backend, cfg.max_tile_cells)?;
+            let (fitted, rep) = fit::fit_mrf(split, &mcfg, backend, cfg.source.max_tile_cells)?;
             mcfg = fitted;
             Some(rep)
         }
@@ -577,7 +623,7 @@ pub fn apply_method(
                 &mcfg,
                 cfg.ogm.break_even(),
                 backend,
-                cfg.max_tile_cells,
+                cfg.source.max_tile_cells,
             )?;
             rep.fit = fit;
             (
@@ -596,8 +642,13 @@ pub fn apply_method(
             } else {
                 mrf::predict_system(counts, &cfg.ogm, &cfg.mrf)
             };
-            let (x, report) =
-                solver::solve_on(backend, &sys, None, &cfg.mrf.solve, cfg.max_tile_cells)?;
+            let (x, report) = solver::solve_on(
+                backend,
+                &sys,
+                None,
+                &cfg.mrf.solve,
+                cfg.source.max_tile_cells,
+            )?;
             // The marginal posterior variance diag(H⁻¹) (D.2): exact through a sparse Cholesky and
             // selected inversion on small grids, the windowed approximation (a lower bound with a
             // measured error, see solver::variance) on large ones. The filter's is a constant (C.5).
@@ -816,7 +867,7 @@ impl<'a> StaticReport<'a> {
             },
             sensor: SensorRecord {
                 no_return: &survey.no_return,
-                config: &cfg.sensor,
+                config: &cfg.source.sensor,
             },
             read_stats: &survey.stats,
             scans_read: survey.scans,
@@ -840,7 +891,7 @@ impl<'a> StaticReport<'a> {
     ) -> output::report::RunReport<Self> {
         output::report::RunReport::new(
             vec![output::report::InputRecord::read(
-                &cfg.input,
+                &cfg.source.input,
                 &survey.stats.format,
             )],
             geometry,

@@ -37,7 +37,7 @@ fn scans(path: &Path, read: &ReadOptions) -> Vec<Scan> {
 
 fn counts(path: &Path, read: ReadOptions) -> (Vec<u32>, Vec<u32>) {
     let mut cfg = StaticConfig::new(path);
-    cfg.read = read;
+    cfg.source.read = read;
     let run = run_static(&cfg, Backend::Cpu, &indicatif::ProgressBar::hidden())
         .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     assert_eq!(run.accumulate.scans_used, 237, "{}", path.display());

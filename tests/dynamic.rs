@@ -3,7 +3,7 @@
 
 use fieldmap::dynamic_mapping::run_dynamic;
 use fieldmap::evidence::Backend;
-use fieldmap::mapping::StaticConfig;
+use fieldmap::mapping::SourceConfig;
 use fieldmap::methods::dynamic::hmm::{HmmConfig, class};
 use fieldmap::methods::dynamic::sequence::Step;
 use fieldmap::methods::dynamic::{DynamicConfig, DynamicMethod};
@@ -67,9 +67,8 @@ fn dynamic_run_cfg(
     let log = dir.path().join("sim.log");
     sim::write_carmen_robotlaser(&log, &scans, cfg.sim.seed).unwrap();
     let g = scene.base.geometry;
-    let base = StaticConfig::on_grid(&log, &g);
     let dcfg = DynamicConfig {
-        base,
+        source: SourceConfig::on_grid(&log, &g),
         method,
         step: Step::Scans(sim::scans_per_lap(&cfg)),
         hmm: HmmConfig {

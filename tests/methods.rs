@@ -171,7 +171,7 @@ fn mrf_solvers_match_the_exact_solution_on_a_real_map() {
     let mut cfg = StaticConfig::new(crate::common::data(
         "intel-lab-gfs-corrected/intel-corrected.log.gz",
     ));
-    cfg.resolution = 0.1;
+    cfg.source.resolution = 0.1;
     let run = run_static(&cfg, Backend::Cpu, &indicatif::ProgressBar::hidden()).unwrap();
     for (name, sys) in [
         (
@@ -237,7 +237,7 @@ fn mrf_gpu_solver_matches_the_exact_solution_on_a_real_map_across_tiles() {
     let mut cfg = StaticConfig::new(crate::common::data(
         "intel-lab-gfs-corrected/intel-corrected.log.gz",
     ));
-    cfg.resolution = 0.1;
+    cfg.source.resolution = 0.1;
     let run = run_static(&cfg, Backend::Cpu, &indicatif::ProgressBar::hidden()).unwrap();
     let sys = filter_system(
         &run.counts,
@@ -285,7 +285,7 @@ fn whole_and_banded(
     let mut cfg = StaticConfig::new(crate::common::data(
         "intel-lab-gfs-corrected/intel-corrected.log.gz",
     ));
-    cfg.resolution = 0.1;
+    cfg.source.resolution = 0.1;
     cfg.method = method;
     cfg.mrf = mrf;
     // Tight solves, so what differs is the banding, not where each solve stopped.
@@ -512,10 +512,10 @@ fn fitted_hyperparameters_land_near_the_best_swept_values() {
         let labels = eval::heldout_labels(
             &scene.geometry,
             &log,
-            &cfg.read,
+            &cfg.source.read,
             &fieldmap::evidence::SensorConfig {
                 pose_uncertainty: false,
-                ..cfg.sensor.clone()
+                ..cfg.source.sensor.clone()
             },
             &run.survey.no_return,
             10,

@@ -8,11 +8,11 @@ use crate::common::{data, gpu};
 
 fn parity_on(rel: &str, resolution: f64) {
     let mut cfg = StaticConfig::new(data(rel));
-    cfg.resolution = resolution;
+    cfg.source.resolution = resolution;
     let hidden = indicatif::ProgressBar::hidden();
     let cpu = run_static(&cfg, Backend::Cpu, &hidden).expect("cpu run");
     // Force several tiles on the GPU, so the tiled path is the one compared.
-    cfg.max_tile_cells = Some(cpu.layers.geometry.len() as u64 / 3);
+    cfg.source.max_tile_cells = Some(cpu.layers.geometry.len() as u64 / 3);
     let gpu = run_static(&cfg, Backend::Gpu(gpu()), &hidden).expect("gpu run");
     assert!(
         gpu.accumulate.tiles >= 3,

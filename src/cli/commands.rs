@@ -109,7 +109,7 @@ fn map_dynamic(a: MapDynamicArgs) -> Result<()> {
     let cfg = map_dynamic_config(&a, input)?;
     let backend = resolve_backend(a.evidence.backend, a.evidence.quiet)?;
     let pb = progress(a.evidence.quiet, "dynamic map: scans");
-    let input = cfg.base.input.clone();
+    let input = cfg.source.input.clone();
     let context = |e| in_input(e, &input);
     let run = crate::dynamic_mapping::run_dynamic(&cfg, backend, &pb).map_err(context)?;
     pb.finish_and_clear();
@@ -130,7 +130,7 @@ fn map_dynamic(a: MapDynamicArgs) -> Result<()> {
         eprintln!(
             "{}: {} steps × {}×{} cells at {} m, {} observations; EM: {} cells, {} converged, \
              {:.1} iterations on average (max {}), {:.1} s; sequences {:.1} s → {}",
-            cfg.base.input.display(),
+            cfg.source.input.display(),
             run.steps.n_steps,
             g.width,
             g.height,
@@ -153,7 +153,7 @@ fn map_static(a: MapStaticArgs) -> Result<()> {
     let cfg = map_static_config(&a, input)?;
     let backend = resolve_backend(a.evidence.backend, a.evidence.quiet)?;
     let pb = progress(a.evidence.quiet, "mapping: scans");
-    let input = cfg.input.clone();
+    let input = cfg.source.input.clone();
     let context = |e| in_input(e, &input);
     let (survey, survey_s) = survey_for(&cfg).map_err(context)?;
     let geometry = geometry_for(&cfg, &survey).map_err(context)?;
@@ -172,7 +172,7 @@ fn map_static(a: MapStaticArgs) -> Result<()> {
             let t = rep.timings_s;
             eprintln!(
                 "{}: {} beams → {}×{} cells at {} m in {} bands of {} rows (halo {}); peak memory {}",
-                cfg.input.display(),
+                cfg.source.input.display(),
                 rep.beams,
                 geometry.width,
                 geometry.height,
@@ -209,7 +209,7 @@ fn map_static(a: MapStaticArgs) -> Result<()> {
         let t = &run.timings;
         eprintln!(
             "{}: {} scans ({} held out), {} beams → {}×{} cells at {} m ({} tile(s)); no return: {}",
-            cfg.input.display(),
+            cfg.source.input.display(),
             run.accumulate.scans_used,
             run.accumulate.scans_held_out,
             run.accumulate.beams_used,

@@ -10,7 +10,7 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use super::{EvidenceArgs, MapDynamicArgs, MapStaticArgs};
 use crate::evidence::{Backend, BackendChoice, SensorConfig};
 use crate::log::ReadOptions;
-use crate::mapping::StaticConfig;
+use crate::mapping::{SourceConfig, StaticConfig};
 use crate::methods::static_map::beam_model::EvidenceModel;
 use crate::methods::static_map::grf::{self, GrfConfig};
 use crate::methods::static_map::mrf::FitMode;
@@ -116,25 +116,27 @@ pub(super) fn static_config(
         .into());
     }
     Ok(StaticConfig {
-        input,
+        source: SourceConfig {
+            input,
+            resolution: e.resolution,
+            bounds,
+            margin: e.margin,
+            sensor: SensorConfig {
+                max_range: e.max_range,
+                max_range_is_free: e.max_range_free,
+                free_range: e.free_range,
+                usable_range: e.usable_range,
+                alpha: e.alpha,
+                pose_uncertainty: !e.mean_poses,
+            },
+            read: ReadOptions {
+                lenient: e.lenient,
+                bag: e.bag.options(),
+            },
+            max_tile_cells: e.max_tile_cells,
+        },
         method,
-        resolution: e.resolution,
-        bounds,
-        margin: e.margin,
-        sensor: SensorConfig {
-            max_range: e.max_range,
-            max_range_is_free: e.max_range_free,
-            free_range: e.free_range,
-            usable_range: e.usable_range,
-            alpha: e.alpha,
-            pose_uncertainty: !e.mean_poses,
-        },
-        read: ReadOptions {
-            lenient: e.lenient,
-            bag: e.bag.options(),
-        },
         holdout_every: e.holdout,
-        max_tile_cells: e.max_tile_cells,
         mrf: e.mrf.config(method),
         count_fit_parts: false,
         ros_occupied: None,
@@ -202,13 +204,17 @@ pub(super) fn map_dynamic_config(
     input: PathBuf,
 ) -> Result<crate::methods::dynamic::DynamicConfig> {
     use crate::methods::dynamic::{DynamicConfig, DynamicMethod, hmm::HmmConfig, hmm_grf, hmm_mrf};
-    let base = static_config(input, StaticMethod::Ogm, &a.evidence)?;
+    // The evidence flags' source and GRF parts (the static methods' other flags do not apply).
+    let flags = static_config(input, StaticMethod::Ogm, &a.evidence)?;
+    if a.method == DynamicMethod::HmmGrf && flags.grf.refine != 1 {
+        bail!("hmm-grf predicts at the evidence resolution: --query-resolution does not apply");
+    }
     let grf = hmm_grf::HmmGrfConfig {
         prior_mean: a.prior_mean,
-        ..hmm_grf::HmmGrfConfig::from_grf(&base.grf)
+        ..hmm_grf::HmmGrfConfig::from_grf(&flags.grf)
     };
-    let cfg = DynamicConfig {
-        base,
+    Ok(DynamicConfig {
+        source: flags.source,
         method: a.method,
         step: a.step,
         hmm: HmmConfig {
@@ -226,9 +232,5 @@ pub(super) fn map_dynamic_config(
             ..Default::default()
         },
         grf,
-    };
-    if cfg.method == DynamicMethod::HmmGrf && cfg.base.grf.refine != 1 {
-        bail!("hmm-grf predicts at the evidence resolution: --query-resolution does not apply");
-    }
-    Ok(cfg)
+    })
 }

@@ -11,7 +11,7 @@ use indicatif::ProgressBar;
 use super::DemoArgs;
 use super::config::{progress, resolve_backend};
 use crate::evidence::Backend;
-use crate::mapping::{StaticConfig, run_static, write_static_outputs};
+use crate::mapping::{SourceConfig, StaticConfig, run_static, write_static_outputs};
 use crate::methods::static_map::StaticMethod;
 use crate::methods::static_map::grf::GrfConfig;
 use crate::{eval, output, sim};
@@ -359,9 +359,8 @@ fn demo_dynamic(dir: &Path, backend: Backend, quiet: bool, table_5_5: bool) -> R
     sim::write_carmen_robotlaser(&log, &scans, cfg.sim.seed)?;
     sim::write_dynamic_truth(dir, &scene, &cfg)?;
     let g = scene.base.geometry;
-    let base = StaticConfig::on_grid(&log, &g);
     let dcfg = DynamicConfig {
-        base,
+        source: SourceConfig::on_grid(&log, &g),
         method: DynamicMethod::Hmm,
         step: Step::Scans(sim::scans_per_lap(&cfg)),
         hmm: hmm::HmmConfig::default(),

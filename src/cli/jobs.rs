@@ -205,7 +205,7 @@ fn plan_dynamic(p: &PlanArgs) -> Result<Manifest> {
     let cwd = std::env::current_dir().context("the current folder")?;
     let cfg = map_dynamic_config(&a, a.input.clone())?;
     let backend = resolve_backend(a.evidence.backend, a.evidence.quiet)?;
-    let input = cfg.base.input.clone();
+    let input = cfg.source.input.clone();
     let pb = progress(a.evidence.quiet, "plan: the fitted band's scans");
     let out = cwd.join(&a.out);
     let m = jobs::dynamic::plan(&cfg, backend, &p.job, p.map_args.clone(), cwd, out, &pb)
@@ -223,7 +223,7 @@ fn plan_static(p: &PlanArgs) -> Result<Manifest> {
     let cwd = std::env::current_dir().context("the current folder")?;
     let cfg = map_static_config(&a, a.input.clone())?;
     let backend = resolve_backend(a.evidence.backend, a.evidence.quiet)?;
-    let input = cfg.input.clone();
+    let input = cfg.source.input.clone();
     let context = |e| in_input(e, &input);
     let pb = progress(a.evidence.quiet, "plan: scans");
     let out = cwd.join(&a.out);
@@ -284,7 +284,7 @@ pub(super) fn tile(t: TileArgs) -> Result<()> {
     }
     let (_, cfg, backend) = job_config(&m, t.quiet)?;
     let pb = progress(t.quiet, &format!("tile {index}: scans"));
-    let input = cfg.input.clone();
+    let input = cfg.source.input.clone();
     if m.schwarz.is_some() {
         let step = jobs::schwarz::step(&m, &dir, &cfg, backend, index, &pb)
             .map_err(|e| in_input(e, &input))
@@ -320,7 +320,7 @@ pub(super) fn tile(t: TileArgs) -> Result<()> {
 fn tile_dynamic(dir: &Path, m: &Manifest, index: usize, quiet: bool) -> Result<()> {
     let (cfg, backend) = dynamic_job_config(m, quiet)?;
     let pb = progress(quiet, &format!("tile {index}: scans"));
-    let input = cfg.base.input.clone();
+    let input = cfg.source.input.clone();
     let done = jobs::dynamic::run_tile(m, dir, &cfg, backend, index, &pb)
         .map_err(|e| in_input(e, &input))
         .with_context(|| format!("tile {index} of {}", dir.display()))?;
@@ -455,7 +455,7 @@ pub(super) fn merge(g: MergeArgs) -> Result<()> {
         return merge_dynamic(&dir, &m, g.quiet);
     }
     let (_, cfg, backend) = job_config(&m, g.quiet)?;
-    let input = cfg.input.clone();
+    let input = cfg.source.input.clone();
     let set = crate::output::set::OutputSet::begin(&m.out)?;
     let rep = jobs::merge(&m, &dir, &cfg, backend, set.dir()).map_err(|e| in_input(e, &input))?;
     set.commit()
@@ -474,7 +474,7 @@ pub(super) fn merge(g: MergeArgs) -> Result<()> {
 
 fn merge_dynamic(dir: &Path, m: &Manifest, quiet: bool) -> Result<()> {
     let (cfg, backend) = dynamic_job_config(m, quiet)?;
-    let input = cfg.base.input.clone();
+    let input = cfg.source.input.clone();
     let (run, seconds_max, rss_max) =
         jobs::dynamic::merge(m, dir).map_err(|e| in_input(e, &input))?;
     let set = crate::output::set::OutputSet::begin(&m.out)?;

@@ -13,7 +13,7 @@ use std::time::Instant;
 use crate::error::Result;
 use crate::eval::{DetectionMetrics, eval_detection};
 use crate::evidence::Backend;
-use crate::mapping::StaticConfig;
+use crate::mapping::SourceConfig;
 use crate::sim;
 
 use super::run_dynamic;
@@ -73,7 +73,7 @@ pub fn detection_case(
     sim::write_dynamic_truth(dir, &scene, &cfg)?;
     let g = scene.base.geometry;
     let dcfg = DynamicConfig {
-        base: StaticConfig::on_grid(&log, &g),
+        source: SourceConfig::on_grid(&log, &g),
         method: DynamicMethod::Hmm,
         step: Step::Scans(sim::scans_per_step(&cfg)),
         hmm: Default::default(),

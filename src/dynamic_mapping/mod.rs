@@ -13,7 +13,7 @@ use crate::error::{Error, Result};
 use crate::evidence::Backend;
 use crate::evidence::steps::{self, StepCounts};
 use crate::grid::{GridGeometry, LayerSet, RowBand};
-use crate::mapping::{StaticConfig, geometry_for, survey_for};
+use crate::mapping::{StaticConfig, geometry_for, survey_for, survey_source};
 use crate::methods::dynamic::emission::CountEmission;
 use crate::methods::dynamic::hmm::{self, EmReport, HmmConfig};
 use crate::methods::dynamic::sequence::{Sequences, Step};
@@ -105,9 +105,9 @@ pub struct DynamicBands {
 /// layers, ~28 B per cell, are kept whole). Refuses to band the methods that couple cells.
 pub fn dynamic_bands(cfg: &DynamicConfig) -> Result<DynamicBands> {
     cfg.hmm.validate()?;
-    let (survey, _) = survey_for(&cfg.base)?;
-    let geometry = geometry_for(&cfg.base, &survey)?;
-    let steps = steps::count_steps(&cfg.base.input, &cfg.base.read, cfg.step)?;
+    let (survey, _) = survey_source(&cfg.source)?;
+    let geometry = geometry_for(&cfg.source, &survey)?;
+    let steps = steps::count_steps(&cfg.source.input, &cfg.source.read, cfg.step)?;
     let band_cells = (cfg.codes_budget_bytes.unwrap_or(CODES_BUDGET_BYTES)
         / (BYTES_PER_CELL_STEP * steps.max(1)))
     .max(geometry.width as u64);
@@ -175,10 +175,10 @@ pub fn fit_band(
 ) -> Result<Option<BandFit>> {
     let t = Instant::now();
     let counts = steps::step_counts(
-        &cfg.base.input,
-        &cfg.base.read,
-        &cfg.base.sensor,
-        cfg.base.max_tile_cells,
+        &cfg.source.input,
+        &cfg.source.read,
+        &cfg.source.sensor,
+        cfg.source.max_tile_cells,
         cfg.step,
         backend,
         progress,
@@ -275,14 +275,14 @@ fn check_memory(
     Err(Error::Grid(format!(
         "{}: a {} × {} grid at {} m ({} cells, {steps} steps) needs about {:.1} GiB, {:.1} GiB \
          are available: choose --bounds, a coarser --resolution or a longer --step{}",
-        cfg.base.input.display(),
+        cfg.source.input.display(),
         geometry.width,
         geometry.height,
         geometry.resolution,
         cells,
         gib(need),
         gib(avail),
-        if cfg.base.bounds.is_none() {
+        if cfg.source.bounds.is_none() {
             " (the default bounds cover every pose and return of the log)"
         } else {
             ""
@@ -426,7 +426,7 @@ pub fn write_dynamic_outputs(
         extra,
     };
     let input = output::report::InputRecord {
-        path: cfg.base.input.clone(),
+        path: cfg.source.input.clone(),
         bytes: None,
         format: None,
     };
@@ -523,10 +523,10 @@ pub fn build_counts(
         rows: geometry.height,
     });
     steps::step_counts(
-        &cfg.input,
-        &cfg.read,
-        &cfg.sensor,
-        cfg.max_tile_cells,
+        &cfg.source.input,
+        &cfg.source.read,
+        &cfg.source.sensor,
+        cfg.source.max_tile_cells,
         step,
         backend,
         progress,

@@ -71,7 +71,7 @@ pub fn plan(
              build; run map dynamic in one process (dynamic jobs run --method hmm)"
         )));
     }
-    let input = stamp(&cfg.base.input)?;
+    let input = stamp(&cfg.source.input)?;
     let bands = dynamic_bands(cfg)?;
     let mut clock = Instant::now();
     let mut fitted = None;
@@ -145,7 +145,7 @@ pub fn run_tile(
     if super::tile_done(job, index) {
         return Ok(None);
     }
-    check_input(m, &cfg.base)?;
+    check_input(m, &cfg.source)?;
     let bands = same_bands(m, cfg)?;
     // The fitted band's emission and prior for every tile (that tile included, when it is rerun:
     // the values it fitted give it the same codes and classes).

@@ -35,7 +35,8 @@ use crate::error::{Error, Location, Result};
 use crate::evidence::{AccumulateReport, Backend};
 use crate::grid::{GridGeometry, RowBand};
 use crate::mapping::{
-    StaticConfig, calibrated_config, calibrated_grf_config, count_static, geometry_for, survey_for,
+    SourceConfig, StaticConfig, calibrated_config, calibrated_grf_config, count_static,
+    geometry_for, survey_for,
 };
 use crate::methods::static_map::StaticMethod;
 use crate::methods::static_map::beam_model::EvidenceModel;
@@ -246,7 +247,7 @@ pub fn plan(
     if iterated {
         schwarz_opts.validate()?;
     }
-    let input = stamp(&cfg.input)?;
+    let input = stamp(&cfg.source.input)?;
     let (survey, survey_s) = survey_for(cfg)?;
     let geometry = geometry_for(cfg, &survey)?;
     // The iterated methods: μ₀ and the fit from the whole grid's counts, once, for every tile;
@@ -451,7 +452,8 @@ pub fn run_tile(
 }
 
 /// The input must be the one planned on (size and CRC-32).
-fn check_input(m: &Manifest, cfg: &StaticConfig) -> Result<()> {
+fn check_input(m: &Manifest, cfg: &impl AsRef<SourceConfig>) -> Result<()> {
+    let cfg = cfg.as_ref();
     let now = stamp(&cfg.input)?;
     if now != m.input {
         return Err(Error::Param(format!(

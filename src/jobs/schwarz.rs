@@ -390,7 +390,7 @@ pub fn step(
         &model,
         &opts.local_newton(&newton),
         backend,
-        cfg.max_tile_cells,
+        cfg.source.max_tile_cells,
     )?;
     write_round(
         job,

@@ -27,7 +27,7 @@ fn calibrated_mrf_predict_gpu_matches_cpu_on_a_real_log() {
     let mut cfg = StaticConfig::new(crate::common::data(
         "intel-lab-gfs-corrected/intel-corrected.log.gz",
     ));
-    cfg.resolution = 0.1;
+    cfg.source.resolution = 0.1;
     cfg.method = StaticMethod::MrfPredict;
     cfg.mrf = MrfConfig {
         fit: FitMode::Off,
@@ -77,8 +77,8 @@ fn calibrated_grf_gpu_matches_cpu_on_a_real_log() {
         "intel-lab-gfs-corrected/intel-corrected.log.gz",
     ));
     // A 12 m × 12 m window at 0.2 m, as the summed GRF's parity test (lavapipe runs f64 slowly).
-    cfg.resolution = 0.2;
-    cfg.bounds = Some([-6.0, -6.0, 6.0, 6.0]);
+    cfg.source.resolution = 0.2;
+    cfg.source.bounds = Some([-6.0, -6.0, 6.0, 6.0]);
     let run = run_static(&cfg, Backend::Cpu, &indicatif::ProgressBar::hidden()).unwrap();
     let gcfg = GrfConfig {
         tile: Some(8),

@@ -129,8 +129,8 @@ fn grf_method_gpu_matches_cpu_on_a_real_map() {
     ));
     // A 12 m × 12 m window of the lab at 0.2 m (60 × 60 cells, 64 local maps of 8 × 8): every
     // tile shape (interior, edge, corner), kept small because lavapipe runs f64 slowly.
-    cfg.resolution = 0.2;
-    cfg.bounds = Some([-6.0, -6.0, 6.0, 6.0]);
+    cfg.source.resolution = 0.2;
+    cfg.source.bounds = Some([-6.0, -6.0, 6.0, 6.0]);
     let run = run_static(&cfg, Backend::Cpu, &indicatif::ProgressBar::hidden()).unwrap();
     // The summed evidence: one GP regression, the recursion on both backends.
     let gcfg = GrfConfig {

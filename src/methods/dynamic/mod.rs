@@ -14,7 +14,7 @@ pub mod trace;
 use crate::error::Result;
 use crate::evidence::Backend;
 use crate::grid::LayerSet;
-use crate::mapping::StaticConfig;
+use crate::mapping::SourceConfig;
 
 use hmm::{EmReport, HmmConfig};
 use sequence::{Sequences, Step};
@@ -42,8 +42,8 @@ pub enum DynamicMethod {
 /// and the HMM's parameters.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct DynamicConfig {
-    /// Log, grid, sensor and inverse-sensor parameters (its `method` is unused).
-    pub base: StaticConfig,
+    /// The log, its reading and sensor, the grid.
+    pub source: SourceConfig,
     /// Method.
     pub method: DynamicMethod,
     /// Time step.
