@@ -206,37 +206,25 @@ pub fn merge(m: &Manifest, job: &Path) -> Result<(DynamicRun, f64, Option<u64>)>
     let mut steps = StepStats::default();
     let (mut seconds_max, mut rss_max) = (0.0f64, None::<u64>);
     for t in &m.tiles {
-        let (exr, json) = tile_files(job, t.index);
-        let record: TileRecord = output::report::read_json(&json, "a tile record")?;
-        let Some(r) = record.dynamic.filter(|_| record.tile == *t) else {
+        let (record, part) = super::read_tile(m, job, t)?;
+        let Some(r) = record.dynamic else {
             return Err(Error::parse(
-                &json,
+                &tile_files(job, t.index).1,
                 Location::File,
-                format!(
-                    "not the dynamic record of tile {t:?} (it is of {:?})",
-                    record.tile
-                ),
+                "a static tile's record in a dynamic job: plan the job again",
             ));
         };
-        let part = output::read_exr(&exr)?;
-        let want = m.geometry.rows(t.band());
-        if part.geometry.width != want.width || part.geometry.height != want.height {
-            return Err(Error::parse(
-                &exr,
-                Location::File,
-                format!(
-                    "{}×{} cells, tile {} is {}×{}",
-                    part.geometry.width, part.geometry.height, t.index, want.width, want.height
-                ),
-            ));
-        }
         let whole = layers.get_or_insert_with(|| empty_layers(m.geometry, &part));
         let names = |s: &LayerSet| s.layers.iter().map(|l| l.name.clone()).collect::<Vec<_>>();
         if names(whole) != names(&part) {
             return Err(Error::parse(
-                &exr,
+                &tile_files(job, t.index).0,
                 Location::File,
-                format!("layers {:?}, tile 0 has {:?}", names(&part), names(whole)),
+                format!(
+                    "layers {:?}, the first tile has {:?}",
+                    names(&part),
+                    names(whole)
+                ),
             ));
         }
         place_band(whole, t.band(), &part);

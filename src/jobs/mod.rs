@@ -511,30 +511,7 @@ pub fn merge(
     let (mut seconds_max, mut rss_max) = (0.0f64, None::<u64>);
     let mut finals = Vec::new();
     for t in &m.tiles {
-        let (exr, json) = tile_files(job, t.index);
-        let record: TileRecord = output::report::read_json(&json, "a tile record")?;
-        if record.tile != *t {
-            return Err(Error::parse(
-                &json,
-                Location::File,
-                format!(
-                    "the record is of tile {:?}, the manifest's {t:?}",
-                    record.tile
-                ),
-            ));
-        }
-        let layers = output::read_exr(&exr)?;
-        let want = m.geometry.rows(t.band());
-        if layers.geometry.width != want.width || layers.geometry.height != want.height {
-            return Err(Error::parse(
-                &exr,
-                Location::File,
-                format!(
-                    "{}×{} cells, tile {} is {}×{}",
-                    layers.geometry.width, layers.geometry.height, t.index, want.width, want.height
-                ),
-            ));
-        }
+        let (record, layers) = read_tile(m, job, t)?;
         sink.push(t.band(), &layers, &mut rep)?;
         let r = &record.report;
         rep.solver_iterations_max = rep.solver_iterations_max.max(r.solver_iterations_max);
@@ -577,6 +554,40 @@ pub fn merge(
         tiled,
     )?;
     Ok(rep)
+}
+
+/// Tile `t`'s record and layers, checked against the manifest (the record's tile, the layers'
+/// size); errors name the file.
+fn read_tile(
+    m: &Manifest,
+    job: &Path,
+    t: &TileSpec,
+) -> Result<(TileRecord, crate::grid::LayerSet)> {
+    let (exr, json) = tile_files(job, t.index);
+    let record: TileRecord = output::report::read_json(&json, "a tile record")?;
+    if record.tile != *t {
+        return Err(Error::parse(
+            &json,
+            Location::File,
+            format!(
+                "the record is of tile {:?}, the manifest's {t:?}",
+                record.tile
+            ),
+        ));
+    }
+    let layers = output::read_exr(&exr)?;
+    let want = m.geometry.rows(t.band());
+    if layers.geometry.width != want.width || layers.geometry.height != want.height {
+        return Err(Error::parse(
+            &exr,
+            Location::File,
+            format!(
+                "{}×{} cells, tile {} is {}×{}",
+                layers.geometry.width, layers.geometry.height, t.index, want.width, want.height
+            ),
+        ));
+    }
+    Ok((record, layers))
 }
 
 /// Every tile of `m` done, or an error naming the missing ones.
