@@ -4,6 +4,7 @@
 //! they still work (the numbers from a smoke run mean nothing).
 
 mod beam_evidence;
+mod dot;
 mod grf_update;
 mod hmm_em;
 mod hmm_mrf;
@@ -11,6 +12,7 @@ mod mrf;
 
 criterion::criterion_main!(
     beam_evidence::benches,
+    dot::benches,
     grf_update::benches,
     hmm_em::benches,
     hmm_mrf::benches,

@@ -440,6 +440,13 @@ pub struct BandSink {
     preview: Preview,
 }
 
+/// Add a band's beam-cell visits and observed cells (from its `hits`, `misses` and `observed`
+/// layers) to the run's totals in `rep`.
+pub fn count_band(hits: &[f32], misses: &[f32], observed: &[f32], rep: &mut BandedReport) {
+    rep.cell_visits += hits.iter().chain(misses).map(|&v| v as u64).sum::<u64>();
+    rep.observed_cells += observed.iter().filter(|&&o| o > 0.0).count() as u64;
+}
+
 impl BandSink {
     pub fn create(dir: &Path, cfg: &StaticConfig, geometry: &GridGeometry) -> Result<Self> {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
@@ -463,8 +470,7 @@ impl BandSink {
         let observed = layers.get("observed").ok_or_else(|| missing("observed"))?;
         let hits = layers.get("hits").ok_or_else(|| missing("hits"))?;
         let misses = layers.get("misses").ok_or_else(|| missing("misses"))?;
-        rep.cell_visits += hits.iter().chain(misses).map(|&v| v as u64).sum::<u64>();
-        rep.observed_cells += observed.iter().filter(|&&o| o > 0.0).count() as u64;
+        count_band(hits, misses, observed, rep);
         let w = self.geometry.width as usize;
         for k in (0..band.rows as usize).rev() {
             self.ros

@@ -11,16 +11,15 @@ static GLOBAL: fieldmap::alloc::HugePages = fieldmap::alloc::HugePages;
 
 fn main() -> ExitCode {
     let matches = fieldmap_cli::Cli::command().get_matches();
-    if let Some(msg) = fieldmap_cli::ignored_flags(&matches) {
-        // The error with `map dynamic`'s own usage line.
+    if let Some((verb, msg)) = fieldmap_cli::ignored_flags(&matches) {
+        // The error with the verb's own usage line.
         let mut cmd = fieldmap_cli::Cli::command();
         cmd.build();
-        let dynamic = cmd
+        let sub = cmd
             .find_subcommand_mut("map")
-            .and_then(|m| m.find_subcommand_mut("dynamic"))
-            .expect("map dynamic exists");
-        dynamic
-            .error(clap::error::ErrorKind::ArgumentConflict, msg)
+            .and_then(|m| m.find_subcommand_mut(verb))
+            .expect("map's verbs exist");
+        sub.error(clap::error::ErrorKind::ArgumentConflict, msg)
             .exit();
     }
     let cli = fieldmap_cli::Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());

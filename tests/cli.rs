@@ -349,7 +349,7 @@ fn cli_impossible_grid_is_an_error() {
         text(&o)
     );
     assert!(!out.exists(), "nothing written");
-    let o = map_static(&log, &out, &["--resolution", "-1"], &[]);
+    let o = map_static(&log, &out, &["--resolution=-1"], &[]);
     assert_eq!(
         o.status.code(),
         Some(2),
@@ -999,6 +999,9 @@ fn map_dynamic_rejects_flags_it_does_not_use() {
         &["--order", "1"],
         &["--lambda", "0.1"],
         &["--holdout", "10", "--tol", "1e-4"],
+        &["--kernel", "se"],
+        &["--prior-beta", "2"],
+        &["--prior-mean", "0.1"],
     ] {
         let mut a = base.to_vec();
         a.extend_from_slice(extra);
@@ -1006,9 +1009,82 @@ fn map_dynamic_rejects_flags_it_does_not_use() {
         let t = text(&o);
         assert_eq!(o.status.code(), Some(2), "{extra:?}: {t}");
         assert!(
-            t.contains("map dynamic does not use") && t.contains(extra[0]),
+            t.contains("map dynamic --method hmm does not use") && t.contains(extra[0]),
             "{extra:?}: {t}"
         );
         assert!(!out.exists(), "a refused run writes nothing");
+    }
+}
+
+/// `map static` refuses what its method would ignore (issue 17: `--method ogm --omega 1.5` ran and
+/// said nothing), on the command line and in a job's arguments (`plan`, before any tile runs);
+/// what the method uses passes the check.
+#[test]
+fn map_static_rejects_flags_its_method_does_not_use() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("m");
+    let log = data("intel-lab-gfs-corrected/intel-corrected.log.gz");
+    let (log, out_s) = (log.to_str().unwrap(), out.to_str().unwrap());
+    for (method, extra) in [
+        ("ogm", &["--omega", "1.5"][..]),
+        ("ogm", &["--solver", "cg"]),
+        ("ogm", &["--evidence", "summed"]),
+        ("ogm", &["--ell", "0.2"]),
+        ("mrf-filter", &["--omega", "1.5"]),
+        ("mrf-filter", &["--solver", "cg", "--omega", "1.5"]),
+        ("mrf-predict", &["--kernel", "se"]),
+        ("grf", &["--j", "0.5"]),
+        ("grf", &["--tol", "1e-3"]),
+    ] {
+        let mut a = vec!["map", "static", "--method", method, "--input", log];
+        a.extend(["--out", out_s, "--backend", "cpu", "-q"]);
+        a.extend_from_slice(extra);
+        let o = fieldmap(&a, &[]);
+        let t = text(&o);
+        assert_eq!(o.status.code(), Some(2), "{method} {extra:?}: {t}");
+        let said = format!("map static --method {method} does not use");
+        let flag = extra.iter().rev().find(|f| f.starts_with("--")).unwrap();
+        assert!(
+            t.contains(&said) && t.contains(flag),
+            "{method} {extra:?}: {t}"
+        );
+        assert!(!out.exists(), "a refused run writes nothing");
+        // The same arguments in a job: refused by plan, with the job's name for them.
+        let job = dir.path().join("job");
+        let mut p = vec!["plan", "--job", job.to_str().unwrap(), "--quiet", "--"];
+        p.extend_from_slice(&a[2..]);
+        let o = fieldmap(&p, &[]);
+        let t = text(&o);
+        assert_ne!(o.status.code(), Some(0), "plan {method} {extra:?}: {t}");
+        assert!(
+            t.contains("the job's map static arguments") && t.contains(flag),
+            "plan {method} {extra:?}: {t}"
+        );
+        assert!(
+            !job.join("manifest.json").exists(),
+            "a refused plan writes no manifest"
+        );
+    }
+    // Used flags pass the check (the run itself then goes on; stopped here by a bad value, which
+    // comes after the check).
+    for (method, extra) in [
+        (
+            "mrf-filter",
+            &["--solver", "sor", "--omega", "1.5", "--resolution=-1"][..],
+        ),
+        (
+            "grf",
+            &["--ell", "0.2", "--evidence", "summed", "--resolution=-1"],
+        ),
+        ("ogm", &["--p-occ", "0.8", "--resolution=-1"]),
+    ] {
+        let mut a = vec!["map", "static", "--method", method, "--input", log];
+        a.extend(["--out", out_s, "--backend", "cpu", "-q"]);
+        a.extend_from_slice(extra);
+        let t = text(&fieldmap(&a, &[]));
+        assert!(
+            !t.contains("does not use") && t.contains("--resolution must be"),
+            "{method} {extra:?}: {t}"
+        );
     }
 }

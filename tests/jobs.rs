@@ -386,10 +386,69 @@ fn a_tiled_grf_job_matches_the_whole_grid_run_on_fr079() {
     check_iterated(FR079, "48", "grf");
 }
 
+/// A banded `map dynamic` fits its emission to the whole grid's counts, band by band (issue 17:
+/// it was the first band's with data, q_free 0.22 and κ 1 on this scene): the same emission, bit
+/// for bit, as the run that holds every cell at once; with the prior share of dynamic cells given,
+/// the same map too.
+#[test]
+fn a_banded_dynamic_run_fits_the_whole_grids_emission() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    ok(
+        &fieldmap(d, &["simulate", "dynamic", "--out", "sim", "-q"]),
+        "simulate dynamic",
+    );
+    let run = |out: &'static str, extra: &[&'static str]| {
+        let mut a = vec![
+            "map",
+            "dynamic",
+            "--input",
+            "sim/sim.log",
+            "--step",
+            "38.4s",
+        ];
+        a.extend([
+            "--prior-dynamic",
+            "0.05",
+            "--backend",
+            "cpu",
+            "-q",
+            "--out",
+            out,
+        ]);
+        a.extend_from_slice(extra);
+        ok(&fieldmap(d, &a), out);
+        let r: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(d.join(out).join("report.json")).unwrap())
+                .unwrap();
+        r
+    };
+    let (whole, banded) = (
+        run("whole", &[]),
+        run("banded", &["--codes-budget-mib", "1"]),
+    );
+    assert_eq!(whole["bands"].as_u64(), Some(1));
+    assert!(
+        banded["bands"].as_u64().unwrap() >= 3,
+        "{}",
+        banded["bands"]
+    );
+    let (mut ew, mut eb) = (whole["emission"].clone(), banded["emission"].clone());
+    // The fit's time is the run's own.
+    ew["seconds"] = 0.into();
+    eb["seconds"] = 0.into();
+    assert_eq!(ew, eb, "the banded run's emission");
+    assert_same_bits(
+        &read_exr(&d.join("whole/map.exr")).unwrap(),
+        &read_exr(&d.join("banded/map.exr")).unwrap(),
+        "the banded map",
+    );
+}
+
 /// `map dynamic` (method hmm, the emission and the prior share of dynamic cells fitted) on the
 /// simulated dynamic scene in bands of rows (a 1 MiB codes budget: 100 steps × 327 cells a row
 /// give 30 bands of 10 rows), and the same arguments as a dynamic job. The southernmost bands see
-/// too little to fit an emission to, so both fit it on a band north of them: plan writes that
+/// too little to fit the prior share of dynamic cells to, so both fit it on a band north of them: plan writes that
 /// band as its tile; that tile, deleted, is rerun from the manifest's fixed values to the same layers;
 /// the merged outputs equal the single run's bit for bit.
 #[test]
@@ -454,7 +513,7 @@ fn a_tiled_hmm_job_merges_to_the_single_dynamic_run() {
         "{sbatch}"
     );
     let k = manifest["dynamic"]["fitted_tile"].as_u64().unwrap();
-    assert!(k >= 1, "the emission fitted north of the first band");
+    assert!(k >= 1, "the prior fitted north of the first band");
     // Plan's fitted tile, then the same tile rerun from the manifest.
     let (exr, json) = (
         d.join(format!("job/tiles/{k:05}.exr")),

@@ -7,6 +7,7 @@
 use rayon::prelude::*;
 
 use crate::hmm_mrf_grad::{HALF_STENCIL, direction, log_sigmoids, neighbour, prior_value};
+use crate::ordered::{ROWS, ordered_fold};
 use crate::types::HmmMrfParams;
 
 /// One invocation: `[data_i, prior_i, loglik_i, max(|g_u|, |g_v|)]` of cell `i` at `θ + α d`, the
@@ -84,47 +85,44 @@ pub fn hmm_mrf_objective(
         }
     };
     let sq = |x: [f64; 2], y: [f64; 2]| (x[0] - y[0]).powi(2) + (x[1] - y[1]).powi(2);
-    (0..p.height as usize)
-        .into_par_iter()
-        .map(|k| {
-            let mut acc = [0.0; 4];
-            for c in 0..w {
-                let i = k * w + c;
-                let x = moved[i];
-                let (lu, lu1) = log_sigmoids(x[0]);
-                let (lv, lv1) = log_sigmoids(x[1]);
-                let [n00, n01, n10, n11] = n[i];
-                acc[0] += n01 * lu + n00 * lu1 + n10 * lv + n11 * lv1;
-                // The half stencil: right, up, up-right, up-left.
-                let fx = fv(i);
-                let mut pairs = 0.0;
-                if c + 1 < w {
-                    pairs += sq(fx, fv(i + 1));
-                }
-                if k + 1 < p.height as usize {
-                    pairs += sq(fx, fv(i + w));
-                    if p.w_diag != 0.0 {
-                        let mut diag = 0.0;
-                        if c + 1 < w {
-                            diag += sq(fx, fv(i + w + 1));
-                        }
-                        if c > 0 {
-                            diag += sq(fx, fv(i + w - 1));
-                        }
-                        pairs += p.w_diag * diag;
-                    }
-                }
-                acc[1] += -0.5 * p.lambda * ((fx[0] - p.mu_u).powi(2) + (fx[1] - p.mu_v).powi(2))
-                    - p.beta * pairs;
-                acc[2] += loglik[i];
-                acc[3] = acc[3].max(grad[i][0].abs().max(grad[i][1].abs()));
+    let rows = (0..p.height as usize).into_par_iter().map(|k| {
+        let mut acc = [0.0; 4];
+        for c in 0..w {
+            let i = k * w + c;
+            let x = moved[i];
+            let (lu, lu1) = log_sigmoids(x[0]);
+            let (lv, lv1) = log_sigmoids(x[1]);
+            let [n00, n01, n10, n11] = n[i];
+            acc[0] += n01 * lu + n00 * lu1 + n10 * lv + n11 * lv1;
+            // The half stencil: right, up, up-right, up-left.
+            let fx = fv(i);
+            let mut pairs = 0.0;
+            if c + 1 < w {
+                pairs += sq(fx, fv(i + 1));
             }
-            acc
-        })
-        .reduce(
-            || [0.0; 4],
-            |a, b| [a[0] + b[0], a[1] + b[1], a[2] + b[2], a[3].max(b[3])],
-        )
+            if k + 1 < p.height as usize {
+                pairs += sq(fx, fv(i + w));
+                if p.w_diag != 0.0 {
+                    let mut diag = 0.0;
+                    if c + 1 < w {
+                        diag += sq(fx, fv(i + w + 1));
+                    }
+                    if c > 0 {
+                        diag += sq(fx, fv(i + w - 1));
+                    }
+                    pairs += p.w_diag * diag;
+                }
+            }
+            acc[1] += -0.5 * p.lambda * ((fx[0] - p.mu_u).powi(2) + (fx[1] - p.mu_v).powi(2))
+                - p.beta * pairs;
+            acc[2] += loglik[i];
+            acc[3] = acc[3].max(grad[i][0].abs().max(grad[i][1].abs()));
+        }
+        acc
+    });
+    ordered_fold(rows, ROWS, [0.0; 4], |a, b| {
+        [a[0] + b[0], a[1] + b[1], a[2] + b[2], a[3].max(b[3])]
+    })
 }
 
 /// `Q_MAP(θ)` itself (`α = 0`): the finite-difference tests' oracle.

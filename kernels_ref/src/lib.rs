@@ -28,6 +28,7 @@ pub mod mrf_cg_step;
 pub mod mrf_common;
 pub mod mrf_residual;
 pub mod mrf_sweep;
+pub mod ordered;
 pub mod reduce_sum;
 pub mod rng;
 pub mod types;

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command};
 
 use anyhow::{Context, Result, bail};
-use clap::{Args, Parser};
+use clap::{Args, CommandFactory, FromArgMatches, Parser};
 
 use super::config::{in_input, map_dynamic_config, map_static_config, progress, resolve_backend};
 use super::{MapDynamicArgs, MapStaticArgs};
@@ -111,7 +111,13 @@ struct MapArgsOnly {
 }
 
 fn parse_map_args(args: &[String]) -> Result<MapStaticArgs> {
-    MapArgsOnly::try_parse_from(args)
+    let m = MapArgsOnly::command()
+        .try_get_matches_from(args)
+        .map_err(|e| anyhow::anyhow!("the job's map static arguments: {e}"))?;
+    if let Some(msg) = super::unused::unused_flags("static", &m) {
+        anyhow::bail!("the job's map static arguments: {msg}");
+    }
+    MapArgsOnly::from_arg_matches(&m)
         .map(|m| m.a)
         .map_err(|e| anyhow::anyhow!("the job's map static arguments: {e}"))
 }
@@ -125,7 +131,13 @@ struct MapDynamicArgsOnly {
 }
 
 fn parse_dynamic_args(args: &[String]) -> Result<MapDynamicArgs> {
-    MapDynamicArgsOnly::try_parse_from(args)
+    let m = MapDynamicArgsOnly::command()
+        .try_get_matches_from(args)
+        .map_err(|e| anyhow::anyhow!("the job's map dynamic arguments: {e}"))?;
+    if let Some(msg) = super::unused::unused_flags("dynamic", &m) {
+        anyhow::bail!("the job's map dynamic arguments: {msg}");
+    }
+    MapDynamicArgsOnly::from_arg_matches(&m)
         .map(|m| m.a)
         .map_err(|e| anyhow::anyhow!("the job's map dynamic arguments: {e}"))
 }

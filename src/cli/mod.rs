@@ -7,6 +7,7 @@ mod config;
 mod demo;
 mod jobs;
 mod robot;
+mod unused;
 
 pub use self::jobs::{MergeArgs, PlanArgs, TileArgs};
 
@@ -25,48 +26,17 @@ use crate::solver::{SolveOptions, SolverKind};
 
 pub use commands::run;
 
-/// Flags `map dynamic` accepts through the shared evidence flags but does not use (the MRF
-/// solver and prior of the static methods, the held-out scans): given on its command line, they
-/// are an error rather than silently ignored. Ids as clap derives them (field names).
-const MAP_DYNAMIC_IGNORES: &[&str] = &[
-    "evidence",
-    "fit",
-    "j",
-    "reg_sigma",
-    "false_hit",
-    "missed_hit",
-    "sigma2",
-    "order",
-    "noise",
-    "lambda",
-    "mu0",
-    "solver",
-    "omega",
-    "tol",
-    "max_iters",
-    "holdout",
-];
-
-/// The flags on the command line `m` that its verb does not use, as a message (`None`: all used).
-pub fn ignored_flags(m: &clap::ArgMatches) -> Option<String> {
+/// The flags on the command line `m` that its verb does not use: the verb (`static` or
+/// `dynamic`, for its usage line) and a message naming them; `None` when all are used.
+pub fn ignored_flags(m: &clap::ArgMatches) -> Option<(&'static str, String)> {
     let Some(("map", m)) = m.subcommand() else {
         return None;
     };
-    let Some(("dynamic", m)) = m.subcommand() else {
-        return None;
-    };
-    let given: Vec<String> = MAP_DYNAMIC_IGNORES
-        .iter()
-        .filter(|id| m.value_source(id) == Some(clap::parser::ValueSource::CommandLine))
-        .map(|id| format!("--{}", id.replace('_', "-")))
-        .collect();
-    (!given.is_empty()).then(|| {
-        format!(
-            "map dynamic does not use {} (they set the static methods' MRF solver and prior, \
-             or held-out scans): leave them out",
-            given.join(", ")
-        )
-    })
+    match m.subcommand() {
+        Some(("static", m)) => unused::unused_flags("static", m).map(|e| ("static", e)),
+        Some(("dynamic", m)) => unused::unused_flags("dynamic", m).map(|e| ("dynamic", e)),
+        _ => None,
+    }
 }
 
 /// fieldmap: occupancy maps of static and dynamic environments from logged robot range data.

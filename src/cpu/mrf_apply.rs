@@ -1,6 +1,7 @@
 //! Production twin of `kernels_ref::mrf_apply` (and `shaders/mrf_apply.wgsl`): `q = H p` on a band
 //! and `Σ p·q` (in f64), in f32 or f64. Per-cell values equal the reference's bit for bit in f64.
 
+use kernels_ref::ordered::{ROWS, ordered_sum};
 use kernels_ref::types::MrfParams;
 use rayon::prelude::*;
 
@@ -15,7 +16,7 @@ pub fn mrf_apply<T: Real>(params: &MrfParams, d: &[T], p: &[T], q: &mut [T]) -> 
         d.len() >= n && q.len() >= n && p.len() >= n + 2 * w,
         "mrf_apply: buffers"
     );
-    q[..n]
+    let rows = q[..n]
         .par_chunks_mut(w)
         .with_min_len(4)
         .enumerate()
@@ -23,8 +24,9 @@ pub fn mrf_apply<T: Real>(params: &MrfParams, d: &[T], p: &[T], q: &mut [T]) -> 
             let nb = neighbours(params, p, k);
             let mid = &p[(k + 1) * w..(k + 2) * w];
             row_fast(params, mid, nb, &d[k * w..(k + 1) * w], qq)
-        })
-        .sum()
+        });
+    // Rows in fixed runs, summed in order: the same bits on any number of threads.
+    ordered_sum(rows, ROWS)
 }
 
 /// [`row`], compiled for AVX2 where the CPU has it (no FMA: the reference's operations stay).

@@ -1,8 +1,9 @@
 //! Production twin of `kernels_ref::mrf_residual` (and `shaders/mrf_residual.wgsl`): `r = b − H x`
 //! on a band and `(Σ r², Σ b²)`, in f32 or f64 (the sums in f64). Per-cell values equal the
-//! reference's bit for bit in f64; the sums may differ in the last bits (the order of the parallel
-//! reduction).
+//! reference's bit for bit in f64; the sums may differ from its in the last bits (a row's sum runs in
+//! another order), but not with the thread count (rows in fixed runs, `kernels_ref::ordered`).
 
+use kernels_ref::ordered::{ROWS, ordered_fold};
 use kernels_ref::types::MrfParams;
 use rayon::prelude::*;
 
@@ -18,7 +19,7 @@ pub fn mrf_residual<T: Real>(p: &MrfParams, d: &[T], b: &[T], x: &[T], r: &mut [
         d.len() >= n && b.len() >= n && r.len() >= n && x.len() >= n + 2 * w,
         "mrf_residual: buffers"
     );
-    r[..n]
+    let rows = r[..n]
         .par_chunks_mut(w)
         .with_min_len(4)
         .enumerate()
@@ -27,8 +28,9 @@ pub fn mrf_residual<T: Real>(p: &MrfParams, d: &[T], b: &[T], x: &[T], r: &mut [
             let mid = &x[(k + 1) * w..(k + 2) * w];
             let (d, b) = (&d[k * w..(k + 1) * w], &b[k * w..(k + 1) * w]);
             row_fast(p, mid, nb, d, b, rr)
-        })
-        .reduce(|| (0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1))
+        });
+    // Rows in fixed runs, summed in order: the same bits on any number of threads.
+    ordered_fold(rows, ROWS, (0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1))
 }
 
 /// [`row`], compiled for AVX2 where the CPU has it (no FMA: the reference's operations stay).

@@ -35,13 +35,17 @@ pub fn run_dynamic(
     let mut mrf_reports = Vec::new();
     let mut grf_reports = Vec::new();
     let mut last = None;
+    let whole = whole_grid_emission(cfg, backend, &plan, progress)?;
     let mut first: Option<(emission::EmissionReport, f64)> = None;
     let mut priors = vec![f64::NAN; plan.bands.len()];
     // Bands before the one that fits the emission (too sparse to fit it), done after it.
     let mut deferred = Vec::new();
     let mut order: Vec<usize> = (0..plan.bands.len()).rev().collect();
     while let Some(k) = order.pop() {
-        let fixed = first.as_ref().map(|(e, p)| (e, *p));
+        let fixed = Shared {
+            emission: whole.as_ref().or(first.as_ref().map(|f| &f.0)),
+            prior_dynamic: first.as_ref().map(|f| f.1),
+        };
         let may_defer = k + 1 < plan.bands.len();
         let Some(f) = fit_band(
             cfg,
@@ -159,17 +163,28 @@ pub struct BandFit {
     pub sequences_s: f64,
 }
 
-/// Count, code and fit one band of `plan` (`fixed`: the emission and prior share of dynamic cells
-/// the first band chose, for every later band: one emission and one prior per map). With
-/// `may_defer`, a band that would have to fit an emission (`fixed` is `None`, `--emission auto`)
-/// to counts too sparse for it gives `None`: the caller fits the next band first (the emission is
-/// fitted on the first band, from the south, with counts enough).
+/// What every band of a map shares: one emission and one prior share of dynamic cells per map.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Shared<'a> {
+    /// The emission ([`whole_grid_emission`] of a banded run, or the first band's); `None`: the
+    /// band chooses it (`--emission`).
+    pub emission: Option<&'a emission::EmissionReport>,
+    /// The prior share of dynamic cells the first band with counts enough fitted; `None`: this
+    /// band fits it.
+    pub prior_dynamic: Option<f64>,
+}
+
+/// Count, code and fit one band of `plan`, with what the bands share as far as it is fixed. With
+/// `may_defer`, a band that would fit what is not fixed yet (the emission, or the prior share of
+/// dynamic cells) to counts too sparse for it (fewer than two distinct hit/miss pairs) gives
+/// `None`: the caller fits the next band first (the first band from the south with counts enough
+/// fixes them).
 pub fn fit_band(
     cfg: &DynamicConfig,
     backend: Backend,
     plan: &DynamicBands,
     band: RowBand,
-    fixed: Option<(&emission::EmissionReport, f64)>,
+    fixed: Shared<'_>,
     may_defer: bool,
     progress: &indicatif::ProgressBar,
 ) -> Result<Option<BandFit>> {
@@ -186,23 +201,22 @@ pub fn fit_band(
         plan.geometry,
         band,
     )?;
-    let em_choice = match fixed {
-        Some((e, _)) => e.clone(),
-        None if may_defer
-            && cfg.emission == emission::EmissionChoice::Auto
-            && emission::too_sparse(&counts) =>
-        {
-            progress.reset();
-            return Ok(None);
-        }
+    let fits_emission = fixed.emission.is_none() && cfg.emission == emission::EmissionChoice::Auto;
+    let fits_prior = fixed.prior_dynamic.is_none() && cfg.hmm.prior_dynamic.is_none();
+    if may_defer && (fits_emission || fits_prior) && emission::too_sparse(&counts) {
+        progress.reset();
+        return Ok(None);
+    }
+    let em_choice = match fixed.emission {
+        Some(e) => e.clone(),
         None => emission::choose(cfg.emission, &counts)?,
     };
     let seqs = Sequences::from_counts(&counts, &em_choice.emission);
     drop(counts);
     let sequences_s = t.elapsed().as_secs_f64();
     progress.reset();
-    let band_cfg = match fixed {
-        Some((_, p)) => DynamicConfig {
+    let band_cfg = match fixed.prior_dynamic {
+        Some(p) => DynamicConfig {
             hmm: HmmConfig {
                 prior_dynamic: Some(p),
                 ..cfg.hmm
@@ -222,6 +236,63 @@ pub fn fit_band(
         sequences: seqs,
         sequences_s,
     }))
+}
+
+/// The emission of a banded run with `--emission auto`, fitted to the whole grid's counts band by
+/// band: the histogram of hit/miss pairs summed over the bands (one pass over the log each), then
+/// the cells [`emission::fit`] samples, from each band in turn (a second pass). The same emission,
+/// bit for bit, as [`emission::fit`] of the whole grid's counts at once (tested), where fitting it
+/// on one band would fit that band's part of the map (a sparse southern band fitted
+/// q_free 0.22, κ 1 on the simulated scene). `None` for one band (the band's own fit is the whole
+/// grid's) or a given emission. Costs two more passes over the log per band.
+pub fn whole_grid_emission(
+    cfg: &DynamicConfig,
+    backend: Backend,
+    plan: &DynamicBands,
+    progress: &indicatif::ProgressBar,
+) -> Result<Option<emission::EmissionReport>> {
+    if plan.bands.len() < 2 || cfg.emission != emission::EmissionChoice::Auto {
+        return Ok(None);
+    }
+    let t = Instant::now();
+    let counts_of = |band: RowBand| {
+        let c = steps::step_counts(
+            &cfg.source.input,
+            &cfg.source.read,
+            &cfg.source.sensor,
+            cfg.source.max_tile_cells,
+            cfg.step,
+            backend,
+            progress,
+            &plan.survey,
+            plan.geometry,
+            band,
+        );
+        progress.reset();
+        c
+    };
+    let mut hist = Vec::new();
+    let mut weight = 1.0;
+    for &band in &plan.bands {
+        let counts = counts_of(band)?;
+        weight = counts.weight;
+        emission::merge_histograms(&mut hist, &emission::histogram(&counts));
+    }
+    emission::check_fittable(&hist)?;
+    let probe = emission::PairTables::new(&hist, weight, None);
+    let stride = emission::sample_stride(&hist, plan.geometry.len());
+    let w = plan.geometry.width as usize;
+    let mut cells = Vec::new();
+    for &band in &plan.bands {
+        let counts = counts_of(band)?;
+        cells.extend(emission::sample_cells(
+            &counts,
+            &probe,
+            stride,
+            band.row0 as usize * w,
+        ));
+    }
+    Ok(Some(emission::fit_sampled(&hist, weight, &cells, t)))
 }
 
 /// Whole-grid layers named as `part`'s, every cell NaN.

@@ -1,10 +1,10 @@
 //! A dynamic map (`map dynamic`, method `hmm`) as tile jobs. The tiles are the bands of rows the
 //! single run processes one after another (its `--codes-budget-mib`): each band's HMMs are fitted
 //! cell by cell, so a tile is exact, and the merged outputs equal the single run's bit for bit
-//! (`tests/jobs.rs`). The single run fits the count emission and the prior share of dynamic cells
-//! on its first band with counts enough (from the south) and keeps them for the others; `plan`
-//! does the same (it fits that band, which it therefore writes as its tile, done) and fixes both
-//! in the manifest for the other tiles.
+//! (`tests/jobs.rs`). The single run fits the count emission to the whole grid, band by band
+//! ([`whole_grid_emission`]), and the prior share of dynamic cells on its first band with counts
+//! enough (from the south), and keeps both for the others; `plan` does the same (it fits that band,
+//! which it therefore writes as its tile, done) and fixes both in the manifest for the other tiles.
 //!
 //! `hmm-mrf` and `hmm-grf` couple every cell through their priors: `plan` refuses them (they need
 //! an iteration across tiles, as `mrf-predict`'s Schwarz rounds, which is not built).
@@ -18,7 +18,8 @@ use std::time::Instant;
 use super::{FORMAT, MANIFEST, Manifest, TileRecord, TileSpec, check_input, stamp, tile_files};
 use crate::banded::{self, BandedReport};
 use crate::dynamic_mapping::{
-    BandFit, DynamicBands, couples, dynamic_bands, empty_layers, fit_band, place_band,
+    BandFit, DynamicBands, Shared, couples, dynamic_bands, empty_layers, fit_band, place_band,
+    whole_grid_emission,
 };
 use crate::error::{Error, Location, Result};
 use crate::evidence::{AccumulateReport, Backend};
@@ -37,7 +38,7 @@ pub struct DynamicFitted {
     pub method: DynamicMethod,
     /// The tile whose band fitted the emission and the prior (plan wrote it).
     pub fitted_tile: usize,
-    /// The count emission of that band (fitted on its counts unless given).
+    /// The count emission (fitted to the whole grid's counts unless given).
     pub emission: EmissionReport,
     /// The prior share of dynamic cells of that band (its cells' fit unless given).
     pub prior_dynamic: f64,
@@ -73,11 +74,16 @@ pub fn plan(
     }
     let input = stamp(&cfg.source.input)?;
     let bands = dynamic_bands(cfg)?;
+    let whole = whole_grid_emission(cfg, backend, &bands, progress)?;
     let mut clock = Instant::now();
     let mut fitted = None;
     for (k, band) in bands.bands.iter().enumerate() {
         let last = k + 1 == bands.bands.len();
-        if let Some(f) = fit_band(cfg, backend, &bands, *band, None, !last, progress)? {
+        let shared = Shared {
+            emission: whole.as_ref(),
+            prior_dynamic: None,
+        };
+        if let Some(f) = fit_band(cfg, backend, &bands, *band, shared, !last, progress)? {
             fitted = Some((k, f));
             break;
         }
@@ -149,7 +155,10 @@ pub fn run_tile(
     let bands = same_bands(m, cfg)?;
     // The fitted band's emission and prior for every tile (that tile included, when it is rerun:
     // the values it fitted give it the same codes and classes).
-    let fixed = Some((&d.emission, d.prior_dynamic));
+    let fixed = Shared {
+        emission: Some(&d.emission),
+        prior_dynamic: Some(d.prior_dynamic),
+    };
     let f = fit_band(cfg, backend, &bands, tile.band(), fixed, false, progress)?
         .expect("a fixed emission never defers");
     write_tile(job, tile, &f, clock).map(Some)

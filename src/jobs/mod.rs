@@ -433,6 +433,14 @@ pub fn run_tile(
         ..BandedReport::default()
     };
     let layers = ctx.band_layers(tile.band(), &mut rep)?;
+    // The tile's own totals in its record, as a banded run's sink counts them per band.
+    if let (Some(h), Some(m), Some(o)) = (
+        layers.get("hits"),
+        layers.get("misses"),
+        layers.get("observed"),
+    ) {
+        banded::count_band(h, m, o, &mut rep);
+    }
     let (exr, json) = tile_files(job, index);
     output::write_exr(&exr, &layers)?;
     let record = TileRecord {

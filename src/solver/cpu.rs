@@ -5,6 +5,7 @@
 use std::time::Instant;
 
 use crate::cpu::{Order, mrf_apply, mrf_residual, mrf_sweep};
+use kernels_ref::ordered::{dot, norm_sq};
 use rayon::prelude::*;
 
 use super::system::{GridSystem, SolveOptions, SolveReport, SolverKind};
@@ -80,7 +81,7 @@ fn cg(sys: &GridSystem, x0: Option<&[f64]>, opts: &SolveOptions) -> (Vec<f64>, S
     let w = sys.width as usize;
     let mut x = with_halo(sys, x0);
     let mut r = vec![0.0; n];
-    let bnorm = sys.b.par_iter().map(|v| v * v).sum::<f64>().sqrt();
+    let bnorm = norm_sq(&sys.b).sqrt();
     let scale = if bnorm > 0.0 { bnorm } else { 1.0 };
     let mut rel = residual(sys, &x, &mut r);
     // Jacobi preconditioner: the diagonal of H, d_i + c·Σ_j w_ij (fewer neighbours at the border).
@@ -92,7 +93,7 @@ fn cg(sys: &GridSystem, x0: Option<&[f64]>, opts: &SolveOptions) -> (Vec<f64>, S
     let mut p = vec![0.0; n + 2 * w];
     p[w..w + n].copy_from_slice(&z);
     let mut q = vec![0.0; n];
-    let mut rz: f64 = r.par_iter().zip(&z).map(|(a, b)| a * b).sum();
+    let mut rz = dot(&r, &z);
     let mut history = vec![(0, rel)];
     let mut it = 0;
     let params = sys.params(0, 1.0);
@@ -107,7 +108,7 @@ fn cg(sys: &GridSystem, x0: Option<&[f64]>, opts: &SolveOptions) -> (Vec<f64>, S
             .zip(&p[w..w + n])
             .for_each(|(x, p)| *x += alpha * p);
         r.par_iter_mut().zip(&q).for_each(|(r, q)| *r -= alpha * q);
-        let rr: f64 = r.par_iter().map(|v| v * v).sum();
+        let rr = norm_sq(&r);
         rel = rr.sqrt() / scale;
         it += 1;
         history.push((it, rel));
@@ -118,7 +119,7 @@ fn cg(sys: &GridSystem, x0: Option<&[f64]>, opts: &SolveOptions) -> (Vec<f64>, S
             .zip(&r)
             .zip(&inv_diag)
             .for_each(|((z, r), m)| *z = r * m);
-        let rz_new: f64 = r.par_iter().zip(&z).map(|(a, b)| a * b).sum();
+        let rz_new = dot(&r, &z);
         let beta = rz_new / rz;
         rz = rz_new;
         p[w..w + n]
@@ -187,6 +188,48 @@ mod tests {
             }
         }
         y
+    }
+
+    /// A tile job runs on however many threads its scheduler gave it (`--slurm-cpus 1`), the
+    /// single-process run on all the machine's: their maps are compared bit for bit, so a solve's
+    /// bits must not depend on the thread count (`kernels_ref::ordered`).
+    #[test]
+    fn every_solver_gives_the_same_bits_on_any_thread_count() {
+        // More cells than one run of `ordered::CHUNK`, more rows than `ordered::ROWS`; neither a
+        // multiple.
+        let sys = random_system(301, 211, 17, 1.0);
+        for kind in [SolverKind::Cg, SolverKind::Mg, SolverKind::Sor] {
+            let opts = SolveOptions {
+                kind,
+                tol: 1e-10,
+                max_iters: 400,
+                check_every: 7,
+                ..SolveOptions::default()
+            };
+            let runs: Vec<(Vec<u64>, usize)> = [1, 2, 3]
+                .into_iter()
+                .map(|threads| {
+                    let pool = rayon::ThreadPoolBuilder::new()
+                        .num_threads(threads)
+                        .build()
+                        .unwrap();
+                    let (x, rep) = pool.install(|| solve(&sys, None, &opts)).unwrap();
+                    (x.iter().map(|v| v.to_bits()).collect(), rep.iterations)
+                })
+                .collect();
+            assert!(runs[0].1 > 2, "{kind:?}: {} iterations", runs[0].1);
+            for (threads, run) in [2, 3].into_iter().zip(&runs[1..]) {
+                assert_eq!(
+                    run.1, runs[0].1,
+                    "{kind:?}: iterations on {threads} threads vs 1"
+                );
+                let differ = run.0.iter().zip(&runs[0].0).filter(|(a, b)| a != b).count();
+                assert_eq!(
+                    differ, 0,
+                    "{kind:?}: {differ} cells' bits differ, {threads} threads vs 1"
+                );
+            }
+        }
     }
 
     #[test]

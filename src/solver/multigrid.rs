@@ -34,6 +34,7 @@ use crate::cpu::{Order, mrf_apply, mrf_residual, mrf_sweep};
 use faer::linalg::solvers::Solve;
 use faer::sparse::linalg::solvers::Llt;
 use faer::{MatMut, Side};
+use kernels_ref::ordered::{dot, norm_sq};
 use rayon::prelude::*;
 
 use super::exact;
@@ -227,7 +228,7 @@ pub fn solve(
     let mut it = 0;
     while rel >= opts.tol && it < opts.max_iters {
         mg.apply(&r, &mut z);
-        let rz_new: f64 = r.par_iter().zip(&z).map(|(a, b)| a * b).sum();
+        let rz_new = dot(&r, &z);
         let beta = if it == 0 { 0.0 } else { rz_new / rz };
         rz = rz_new;
         p[w..w + n]
@@ -245,7 +246,7 @@ pub fn solve(
             .zip(&p[w..w + n])
             .for_each(|(x, p)| *x += alpha * p);
         r.par_iter_mut().zip(&q).for_each(|(r, q)| *r -= alpha * q);
-        rel = r.par_iter().map(|v| v * v).sum::<f64>().sqrt() / scale;
+        rel = norm_sq(&r).sqrt() / scale;
         it += 1;
         history.push((it, rel));
     }

@@ -31,6 +31,7 @@
 
 use std::collections::HashMap;
 
+use kernels_ref::ordered::ordered_fold;
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
@@ -313,11 +314,27 @@ impl PairTables {
     }
 }
 
-/// The observed steps of up to `max_cells` cells (evenly strided over the grid) as pair indices.
-fn sample_cells(counts: &StepCounts, tables: &PairTables, max_cells: usize) -> Vec<Vec<u32>> {
+/// The stride of [`fit`]'s sample of cells on a grid of `cells` cells whose pairs are `hist`:
+/// up to ~2 M observed cell-steps, between 1 000 and 200 000 cells.
+pub fn sample_stride(hist: &[(u16, u64)], cells: usize) -> usize {
+    let observed: u64 = hist.iter().map(|h| h.1).sum();
+    let per_cell = (observed as f64 / cells.max(1) as f64).max(1.0);
+    let max_cells = ((2e6 / per_cell) as usize).clamp(1000, 200_000);
+    cells.div_ceil(max_cells).max(1)
+}
+
+/// The observed steps, as pair indices of `tables`, of the cells of `counts` whose index on the
+/// whole grid is a multiple of `stride` (`first`: the whole-grid index of `counts`' first cell;
+/// 0 for a whole grid), those with at least 3 observed steps, in cell order.
+pub fn sample_cells(
+    counts: &StepCounts,
+    tables: &PairTables,
+    stride: usize,
+    first: usize,
+) -> Vec<Vec<u32>> {
     let n = counts.geometry.len();
-    let stride = n.div_ceil(max_cells).max(1);
-    (0..n)
+    let start = (stride - first % stride) % stride;
+    (start..n.max(start))
         .into_par_iter()
         .step_by(stride)
         .filter_map(|i| {
@@ -334,6 +351,35 @@ fn sample_cells(counts: &StepCounts, tables: &PairTables, max_cells: usize) -> V
         .collect()
 }
 
+/// Add histogram `b` (sorted, from [`histogram`]) into `a` (sorted): the histogram of both
+/// parts' cell-steps.
+pub fn merge_histograms(a: &mut Vec<(u16, u64)>, b: &[(u16, u64)]) {
+    let mut out = Vec::with_capacity(a.len() + b.len());
+    let (mut i, mut j) = (0, 0);
+    while i < a.len() || j < b.len() {
+        match (a.get(i), b.get(j)) {
+            (Some(x), Some(y)) if x.0 == y.0 => {
+                out.push((x.0, x.1 + y.1));
+                (i, j) = (i + 1, j + 1);
+            }
+            (Some(x), Some(y)) if x.0 < y.0 => {
+                out.push(*x);
+                i += 1;
+            }
+            (Some(x), None) => {
+                out.push(*x);
+                i += 1;
+            }
+            (_, Some(y)) => {
+                out.push(*y);
+                j += 1;
+            }
+            (None, None) => unreachable!("the loop's condition"),
+        }
+    }
+    *a = out;
+}
+
 /// Whether `counts` are too few to fit an emission to (fewer than two distinct hit/miss pairs:
 /// [`fit`] refuses them).
 pub fn too_sparse(counts: &StepCounts) -> bool {
@@ -346,7 +392,15 @@ pub fn too_sparse(counts: &StepCounts) -> bool {
 pub fn fit(counts: &StepCounts) -> Result<EmissionReport> {
     let t = std::time::Instant::now();
     let hist = histogram(counts);
-    let observed: u64 = hist.iter().map(|h| h.1).sum();
+    check_fittable(&hist)?;
+    let probe = PairTables::new(&hist, counts.weight, None);
+    let stride = sample_stride(&hist, counts.geometry.len());
+    let cells = sample_cells(counts, &probe, stride, 0);
+    Ok(fit_sampled(&hist, counts.weight, &cells, t))
+}
+
+/// [`fit`]'s refusal of counts with fewer than two distinct pairs.
+pub fn check_fittable(hist: &[(u16, u64)]) -> Result<()> {
     if hist.len() < 2 {
         return Err(Error::Param(format!(
             "the log's cell-steps show {} distinct hit/miss count(s): too little to fit the \
@@ -354,23 +408,32 @@ pub fn fit(counts: &StepCounts) -> Result<EmissionReport> {
             hist.len()
         )));
     }
-    let wt = counts.weight;
+    Ok(())
+}
+
+/// [`fit`] from its parts: the whole grid's histogram of pairs (`hist`, two or more), the counts'
+/// weight `wt`, and the sampled cells' pair indices ([`sample_cells`] at [`sample_stride`], in
+/// cell order). A banded run gathers them band by band and fits the emission [`fit`] would fit
+/// to the whole grid's counts, bit for bit.
+pub fn fit_sampled(
+    hist: &[(u16, u64)],
+    wt: f64,
+    cells: &[Vec<u32>],
+    t: std::time::Instant,
+) -> EmissionReport {
+    let observed: u64 = hist.iter().map(|h| h.1).sum();
     let geo = |lo: f64, hi: f64, n: usize| -> Vec<f64> {
         (0..n)
             .map(|i| lo * (hi / lo).powf(i as f64 / (n - 1) as f64))
             .collect()
     };
-    // κ: the within-cell fit. Cells sampled up to ~2 M observed cell-steps.
+    // κ: the within-cell fit on the sampled cells.
     let mut kappas: Vec<Option<f64>> = geo(1.0, 256.0, 9).into_iter().map(Some).collect();
     kappas.push(None);
-    let per_cell = (observed as f64 / counts.geometry.len().max(1) as f64).max(1.0);
-    let max_cells = ((2e6 / per_cell) as usize).clamp(1000, 200_000);
-    let probe = PairTables::new(&hist, wt, None);
-    let cells = sample_cells(counts, &probe, max_cells);
     let curve: Vec<(Option<f64>, f64)> = kappas
         .iter()
         .map(|&k| {
-            let tables = PairTables::new(&hist, wt, k);
+            let tables = PairTables::new(hist, wt, k);
             // Fixed chunks summed in order: the same bits whatever the threads did (a tile job's
             // plan and the single run fit the same emission).
             let parts: Vec<f64> = cells
@@ -411,16 +474,14 @@ pub fn fit(counts: &StepCounts) -> Result<EmissionReport> {
             .flat_map(|i| (0..q1s.len()).map(move |j| (i, j)))
             .filter(|&(i, j)| q1s[j] > q0s[i])
             .collect();
-        pairs
-            .par_iter()
-            .map(|&(i, j)| {
-                let (ll, pi) = mixture(&c0[i], &c1[j], &w);
-                (ll, pi, q0s[i], q1s[j])
-            })
-            .reduce(
-                || (f64::NEG_INFINITY, 0.5, 0.05, 0.6),
-                |a, b| if b.0 > a.0 { b } else { a },
-            )
+        let scored = pairs.par_iter().map(|&(i, j)| {
+            let (ll, pi) = mixture(&c0[i], &c1[j], &w);
+            (ll, pi, q0s[i], q1s[j])
+        });
+        // The first best in grid order whatever the threads did (ties are exact ties).
+        ordered_fold(scored, 1, (f64::NEG_INFINITY, 0.5, 0.05, 0.6), |a, b| {
+            if b.0 > a.0 { b } else { a }
+        })
     };
     let q0s = geo(0.002, 0.5, 12);
     let q1s: Vec<f64> = (0..12).map(|i| 0.05 + 0.93 * i as f64 / 11.0).collect();
@@ -441,7 +502,7 @@ pub fn fit(counts: &StepCounts) -> Result<EmissionReport> {
         q_occ: fine.3,
         kappa,
     };
-    Ok(EmissionReport {
+    EmissionReport {
         emission,
         chosen_by: "auto".into(),
         occupied_share: Some(fine.1),
@@ -449,7 +510,7 @@ pub fn fit(counts: &StepCounts) -> Result<EmissionReport> {
         observed_cell_steps: observed,
         curve,
         seconds: t.elapsed().as_secs_f64(),
-    })
+    }
 }
 
 /// The emission `choice` asks for on `counts`.

@@ -20,6 +20,7 @@
 //! * [`heldout_log_lik`]: the log likelihood of held-out counts under a probability map: the
 //!   objective of the hyperparameter fit ([`crate::methods::static_map::fit`]).
 
+use kernels_ref::ordered::{CHUNK, ordered_fold};
 use rayon::prelude::*;
 
 use crate::evidence::Counts;
@@ -362,17 +363,21 @@ pub fn normal_cdf(z: f64) -> f64 {
 /// the same grid): `Σ_i h_i log p_i + m_i log(1 − p_i)`, probabilities clamped to
 /// `[1e-6, 1 − 1e-6]` as in `eval`. Returns `(log likelihood, beam incidences)`.
 pub fn heldout_log_lik(valid: &BeamCounts, p: &[f64]) -> (f64, f64) {
-    valid
+    let cells = valid
         .hits
         .par_iter()
         .zip(&valid.misses)
         .zip(p)
-        .filter(|((h, m), _)| **h + **m > 0.0)
         .map(|((&h, &m), &p)| {
-            let p = p.clamp(1e-6, 1.0 - 1e-6);
-            (h * p.ln() + m * (1.0 - p).ln(), h + m)
-        })
-        .reduce(|| (0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1))
+            if h + m > 0.0 {
+                let p = p.clamp(1e-6, 1.0 - 1e-6);
+                (h * p.ln() + m * (1.0 - p).ln(), h + m)
+            } else {
+                (0.0, 0.0) // unobserved: an exact 0, keeping the indices that fix the order
+            }
+        });
+    // Fixed runs summed in order: a fitted default cannot depend on the thread count.
+    ordered_fold(cells, CHUNK, (0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1))
 }
 
 #[cfg(test)]

@@ -26,6 +26,7 @@
 
 use std::time::Instant;
 
+use kernels_ref::ordered::{CHUNK, ordered_sum};
 use kernels_ref::types::GrfParams;
 use rayon::prelude::*;
 
@@ -168,13 +169,20 @@ fn objective(
     cells: std::ops::Range<usize>,
 ) -> f64 {
     let r = cells;
-    beams.hits[r.clone()]
+    let terms = beams.hits[r.clone()]
         .par_iter()
         .zip(&beams.misses[r.clone()])
         .zip(x[r.clone()].par_iter().zip(&a[r]))
-        .filter(|((h, m), _)| **h + **m >= N_MIN)
-        .map(|((&h, &m), (&x, &a))| rates.neg_log_lik(h, m, x) + 0.5 * a * (x - mu0))
-        .sum()
+        .map(|((&h, &m), (&x, &a))| {
+            // Cells outside the training set add an exact 0 (a filter would lose the indices
+            // that fix the order of the sum).
+            if h + m >= N_MIN {
+                rates.neg_log_lik(h, m, x) + 0.5 * a * (x - mu0)
+            } else {
+                0.0
+            }
+        });
+    ordered_sum(terms, CHUNK)
 }
 
 /// How far Newton goes, and which cells it moves.

@@ -26,6 +26,7 @@
 
 use std::time::Instant;
 
+use kernels_ref::ordered::{CHUNK, ROWS, dot, norm_sq, ordered_sum};
 use rayon::prelude::*;
 
 use super::beam_model::{BeamCounts, SensorRates};
@@ -177,31 +178,29 @@ impl FixedRows {
 pub fn prior_quadratic(width: u32, height: u32, prior: &MrfPrior, x: &[f64]) -> f64 {
     let (w, h) = (width as usize, height as usize);
     let half_c = 0.5 * prior.coupling;
-    (0..h)
-        .into_par_iter()
-        .map(|k| {
-            let row = &x[k * w..(k + 1) * w];
-            let mut s = 0.0;
-            for c in 0..w.saturating_sub(1) {
-                s += (row[c] - row[c + 1]).powi(2);
-            }
-            if k + 1 < h {
-                let up = &x[(k + 1) * w..(k + 2) * w];
-                for c in 0..w {
-                    s += (row[c] - up[c]).powi(2);
-                    if prior.w_diag != 0.0 {
-                        if c + 1 < w {
-                            s += prior.w_diag * (row[c] - up[c + 1]).powi(2);
-                        }
-                        if c > 0 {
-                            s += prior.w_diag * (row[c] - up[c - 1]).powi(2);
-                        }
+    let rows = (0..h).into_par_iter().map(|k| {
+        let row = &x[k * w..(k + 1) * w];
+        let mut s = 0.0;
+        for c in 0..w.saturating_sub(1) {
+            s += (row[c] - row[c + 1]).powi(2);
+        }
+        if k + 1 < h {
+            let up = &x[(k + 1) * w..(k + 2) * w];
+            for c in 0..w {
+                s += (row[c] - up[c]).powi(2);
+                if prior.w_diag != 0.0 {
+                    if c + 1 < w {
+                        s += prior.w_diag * (row[c] - up[c + 1]).powi(2);
+                    }
+                    if c > 0 {
+                        s += prior.w_diag * (row[c] - up[c - 1]).powi(2);
                     }
                 }
             }
-            half_c * s
-        })
-        .sum()
+        }
+        half_c * s
+    });
+    ordered_sum(rows, ROWS)
 }
 
 /// The posterior energy `E(x)` (module docs).
@@ -213,7 +212,7 @@ pub fn energy(counts: &BeamCounts, model: &MrfModel, x: &[f64]) -> f64 {
 pub fn energy_fixed(counts: &BeamCounts, model: &MrfModel, x: &[f64], fixed: &FixedRows) -> f64 {
     let g = &counts.geometry;
     let (prior, rates) = (&model.prior, &model.rates);
-    let data: f64 = counts
+    let cells = counts
         .hits
         .par_iter()
         .zip(&counts.misses)
@@ -225,8 +224,8 @@ pub fn energy_fixed(counts: &BeamCounts, model: &MrfModel, x: &[f64], fixed: &Fi
                 0.0
             };
             d + 0.5 * prior.lambda * (x - prior.mu0).powi(2)
-        })
-        .sum();
+        });
+    let data = ordered_sum(cells, CHUNK);
     let edge = if fixed.is_empty() {
         0.0
     } else {
@@ -360,7 +359,7 @@ pub fn newton_mrf_fixed(
     let mut g0 = None;
     for _ in 0..opts.max_steps {
         let sys = newton_system_fixed(counts, model, &x, fixed);
-        let gnorm = sys.b.par_iter().map(|v| v * v).sum::<f64>().sqrt();
+        let gnorm = norm_sq(&sys.b).sqrt();
         let g0v = *g0.get_or_insert(gnorm);
         if gnorm == 0.0 {
             rep.converged = true;
@@ -378,7 +377,7 @@ pub fn newton_mrf_fixed(
             .push((srep.rel_residual, step_opts.tol));
         rep.stencil_passes += srep.stencil_passes + 1;
         // Directional derivative ∇E·Δ = −b·Δ (< 0 for any CG iterate of an SPD system from 0).
-        let slope: f64 = -sys.b.par_iter().zip(&dx).map(|(b, d)| b * d).sum::<f64>();
+        let slope = -dot(&sys.b, &dx);
         let mut alpha = 1.0;
         let mut accepted = None;
         for _ in 0..40 {
