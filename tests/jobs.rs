@@ -386,12 +386,12 @@ fn a_tiled_grf_job_matches_the_whole_grid_run_on_fr079() {
     check_iterated(FR079, "48", "grf");
 }
 
-/// A banded `map dynamic` fits its emission to the whole grid's counts, band by band (issue 17:
-/// it was the first band's with data, q_free 0.22 and κ 1 on this scene): the same emission, bit
-/// for bit, as the run that holds every cell at once; with the prior share of dynamic cells given,
-/// the same map too.
+/// A banded `map dynamic` fits its emission and its prior share of dynamic cells to the whole grid
+/// (issue 17: both were the first band's with data: q_free 0.22 and κ 1, π 1e-4 on this scene):
+/// the same emission, prior, classes and map, bit for bit, as the run that holds every cell at
+/// once.
 #[test]
-fn a_banded_dynamic_run_fits_the_whole_grids_emission() {
+fn a_banded_dynamic_run_fits_the_whole_grids_emission_and_prior() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     ok(
@@ -407,15 +407,7 @@ fn a_banded_dynamic_run_fits_the_whole_grids_emission() {
             "--step",
             "38.4s",
         ];
-        a.extend([
-            "--prior-dynamic",
-            "0.05",
-            "--backend",
-            "cpu",
-            "-q",
-            "--out",
-            out,
-        ]);
+        a.extend(["--backend", "cpu", "-q", "--out", out]);
         a.extend_from_slice(extra);
         ok(&fieldmap(d, &a), out);
         let r: serde_json::Value =
@@ -438,6 +430,14 @@ fn a_banded_dynamic_run_fits_the_whole_grids_emission() {
     ew["seconds"] = 0.into();
     eb["seconds"] = 0.into();
     assert_eq!(ew, eb, "the banded run's emission");
+    let bands = banded["bands"].as_u64().unwrap() as usize;
+    let pw = whole["prior_dynamic"][0].as_f64().unwrap();
+    assert_eq!(
+        banded["prior_dynamic"],
+        serde_json::json!(vec![pw; bands]),
+        "the prior"
+    );
+    assert_eq!(whole["classes"], banded["classes"], "the classes");
     assert_same_bits(
         &read_exr(&d.join("whole/map.exr")).unwrap(),
         &read_exr(&d.join("banded/map.exr")).unwrap(),
@@ -512,21 +512,35 @@ fn a_tiled_hmm_job_merges_to_the_single_dynamic_run() {
             && sbatch.contains("\nexport RAYON_NUM_THREADS=1\n"),
         "{sbatch}"
     );
-    let k = manifest["dynamic"]["fitted_tile"].as_u64().unwrap();
-    assert!(k >= 1, "the prior fitted north of the first band");
-    // Plan's fitted tile, then the same tile rerun from the manifest.
-    let (exr, json) = (
-        d.join(format!("job/tiles/{k:05}.exr")),
-        d.join(format!("job/tiles/{k:05}.json")),
+    // The emission is the whole grid's (plan fitted it band by band): plan wrote no tile.
+    assert!(
+        manifest["dynamic"]["fitted_tile"].is_null(),
+        "{}",
+        manifest["dynamic"]
     );
-    let planned = read_exr(&exr).unwrap();
-    std::fs::remove_file(&json).unwrap();
     ok(
         &fieldmap(d, &["tile", "job", "--all", "--jobs", "2", "--quiet"]),
         "tile --all",
     );
-    let rerun = read_exr(&exr).unwrap();
-    assert_same_bits(&planned, &rerun, "the fitted tile rerun");
+    // A tile rerun from the manifest (its record deleted): the same layers and selection record.
+    let k = tiles / 2;
+    let (exr, json) = (
+        d.join(format!("job/tiles/{k:05}.exr")),
+        d.join(format!("job/tiles/{k:05}.json")),
+    );
+    let sel = d.join(format!("job/tiles/{k:05}.sel"));
+    let (first, first_sel) = (read_exr(&exr).unwrap(), std::fs::read(&sel).unwrap());
+    std::fs::remove_file(&json).unwrap();
+    ok(
+        &fieldmap(d, &["tile", "job", "--index", &k.to_string(), "--quiet"]),
+        "tile --index",
+    );
+    assert_same_bits(&first, &read_exr(&exr).unwrap(), "the tile rerun");
+    assert_eq!(
+        first_sel,
+        std::fs::read(&sel).unwrap(),
+        "the rerun's selection record"
+    );
     ok(&fieldmap(d, &["merge", "job", "--quiet"]), "merge");
     assert_same_bits(
         &read_exr(&d.join("single/map.exr")).unwrap(),

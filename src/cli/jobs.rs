@@ -488,7 +488,7 @@ fn merge_dynamic(dir: &Path, m: &Manifest, quiet: bool) -> Result<()> {
     let (cfg, backend) = dynamic_job_config(m, quiet)?;
     let input = cfg.source.input.clone();
     let (run, seconds_max, rss_max) =
-        jobs::dynamic::merge(m, dir).map_err(|e| in_input(e, &input))?;
+        jobs::dynamic::merge(m, dir, &cfg).map_err(|e| in_input(e, &input))?;
     let set = crate::output::set::OutputSet::begin(&m.out)?;
     let tiled = serde_json::json!({ "tiled": {
         "job": dir,

@@ -210,6 +210,7 @@ pub fn run(
             em,
             mrf,
             grf,
+            ..
         } = fit(&edited, &cfg, backend, &watch, progress)?;
         let seconds = t.elapsed().as_secs_f64();
         if let Some(r) = &mrf

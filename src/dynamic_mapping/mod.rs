@@ -15,7 +15,7 @@ use crate::evidence::steps::{self, StepCounts};
 use crate::grid::{GridGeometry, LayerSet, RowBand};
 use crate::mapping::{StaticConfig, geometry_for, survey_for, survey_source};
 use crate::methods::dynamic::emission::CountEmission;
-use crate::methods::dynamic::hmm::{self, EmReport, HmmConfig};
+use crate::methods::dynamic::hmm::{self, EmReport};
 use crate::methods::dynamic::sequence::{Sequences, Step};
 use crate::methods::dynamic::{DynamicConfig, DynamicMethod, DynamicRun, emission, fit, hmm_grf};
 use crate::output;
@@ -30,62 +30,66 @@ pub fn run_dynamic(
     let t = Instant::now();
     let plan = dynamic_bands(cfg)?;
     check_memory(cfg, &plan.geometry, plan.steps, plan.band_cells)?;
+    let whole_emission = whole_grid_emission(cfg, backend, &plan, progress)?;
+    let banded = plan.bands.len() > 1;
     let mut layers: Option<LayerSet> = None;
     let (mut em, mut sequences_s) = (EmReport::default(), t.elapsed().as_secs_f64());
     let mut mrf_reports = Vec::new();
     let mut grf_reports = Vec::new();
     let mut last = None;
-    let whole = whole_grid_emission(cfg, backend, &plan, progress)?;
-    let mut first: Option<(emission::EmissionReport, f64)> = None;
-    let mut priors = vec![f64::NAN; plan.bands.len()];
-    // Bands before the one that fits the emission (too sparse to fit it), done after it.
-    let mut deferred = Vec::new();
-    let mut order: Vec<usize> = (0..plan.bands.len()).rev().collect();
-    while let Some(k) = order.pop() {
-        let fixed = Shared {
-            emission: whole.as_ref().or(first.as_ref().map(|f| &f.0)),
-            prior_dynamic: first.as_ref().map(|f| f.1),
-        };
-        let may_defer = k + 1 < plan.bands.len();
-        let Some(f) = fit_band(
-            cfg,
-            backend,
-            &plan,
-            plan.bands[k],
-            fixed,
-            may_defer,
-            progress,
-        )?
-        else {
-            deferred.push(k);
-            continue;
-        };
+    let mut emission_used = None;
+    let mut priors = Vec::new();
+    let mut selection = hmm::Selection::default();
+    // From the south (row 0) up: the bands' cells in the whole grid's order.
+    for &band in &plan.bands {
+        let f = fit_band(cfg, backend, &plan, band, whole_emission.as_ref(), progress)?;
         sequences_s += f.sequences_s;
-        priors[k] = f.prior_dynamic;
+        priors.push(f.prior_dynamic);
         mrf_reports.extend(f.mrf);
         grf_reports.extend(f.grf);
         let whole = layers.get_or_insert_with(|| empty_layers(plan.geometry, &f.layers));
-        place_band(whole, plan.bands[k], &f.layers);
+        place_band(whole, band, &f.layers);
         em.merge(&f.em);
-        if first.is_none() {
-            first = Some((f.emission, f.prior_dynamic));
-            order.append(&mut deferred);
+        if banded {
+            selection.extend(&f.selection);
         }
+        emission_used.get_or_insert(f.emission);
         last = Some(f.sequences);
+    }
+    let mut layers = layers.expect("at least one band");
+    if banded && cfg.hmm.prior_dynamic.is_none() {
+        // The prior share of dynamic cells of the whole grid, as one band of every cell fits it.
+        let prior = selection.fit_prior();
+        reselect(&mut layers, &selection, prior, cfg.hmm.p_dynamic_threshold);
+        priors = vec![prior; plan.bands.len()];
     }
     let sequences = last.expect("at least one band");
     Ok(DynamicRun {
         steps: sequences.stats(),
         sequences: Some(sequences),
-        layers: layers.expect("at least one band"),
+        layers,
         em,
         sequences_s,
-        emission: first.expect("at least one band").0,
+        emission: emission_used.expect("at least one band"),
         prior_dynamic: priors,
         bands: plan.bands.len(),
         mrf: mrf_reports,
         grf: grf_reports,
     })
+}
+
+/// Replace the `p_dynamic` and `class` layers of `layers` (a whole grid's) by those of
+/// `selection` (the whole grid's cells) at prior share `prior`: a banded run's model selection at
+/// the prior fitted to every band.
+pub fn reselect(layers: &mut LayerSet, selection: &hmm::Selection, prior: f64, threshold: f64) {
+    let (pd, class) = selection.classes(prior, threshold);
+    for l in &mut layers.layers {
+        match l.name.as_str() {
+            "p_dynamic" => l.data.copy_from_slice(&pd),
+            "class" => l.data.copy_from_slice(&class),
+            _ => {}
+        }
+    }
 }
 
 /// The banding of a dynamic run: the log's survey, the grid and the bands of rows its codes
@@ -99,8 +103,7 @@ pub struct DynamicBands {
     pub steps: u64,
     /// Cells per band.
     pub band_cells: u64,
-    /// The bands, from row 0 (south) up: the first with counts enough fixes the emission and the
-    /// prior share of dynamic cells for the others.
+    /// The bands, from row 0 (south) up.
     pub bands: Vec<RowBand>,
 }
 
@@ -151,8 +154,10 @@ pub struct BandFit {
     pub em: EmReport,
     /// The emission used (fitted on this band's counts unless fixed).
     pub emission: emission::EmissionReport,
-    /// The prior share of dynamic cells used (fitted on this band's cells unless fixed or given).
+    /// The prior share of dynamic cells used (fitted on this band's cells unless given).
     pub prior_dynamic: f64,
+    /// What the model selection needs per cell of the band.
+    pub selection: hmm::Selection,
     /// `hmm-mrf`: MAP-EM's report.
     pub mrf: Option<crate::methods::dynamic::hmm_mrf::HmmMrfReport>,
     /// `hmm-grf`: the GRF step's report.
@@ -163,31 +168,18 @@ pub struct BandFit {
     pub sequences_s: f64,
 }
 
-/// What every band of a map shares: one emission and one prior share of dynamic cells per map.
-#[derive(Debug, Clone, Copy, Default)]
-pub struct Shared<'a> {
-    /// The emission ([`whole_grid_emission`] of a banded run, or the first band's); `None`: the
-    /// band chooses it (`--emission`).
-    pub emission: Option<&'a emission::EmissionReport>,
-    /// The prior share of dynamic cells the first band with counts enough fitted; `None`: this
-    /// band fits it.
-    pub prior_dynamic: Option<f64>,
-}
-
-/// Count, code and fit one band of `plan`, with what the bands share as far as it is fixed. With
-/// `may_defer`, a band that would fit what is not fixed yet (the emission, or the prior share of
-/// dynamic cells) to counts too sparse for it (fewer than two distinct hit/miss pairs) gives
-/// `None`: the caller fits the next band first (the first band from the south with counts enough
-/// fixes them).
+/// Count, code and fit one band of `plan` with `emission` (a banded run's
+/// [`whole_grid_emission`], or `None`: the band chooses it by `--emission`, as a run of one band
+/// does). Its `p_dynamic` and `class` are at the band's own prior share of dynamic cells until
+/// [`reselect`] puts them at the whole grid's.
 pub fn fit_band(
     cfg: &DynamicConfig,
     backend: Backend,
     plan: &DynamicBands,
     band: RowBand,
-    fixed: Shared<'_>,
-    may_defer: bool,
+    emission: Option<&emission::EmissionReport>,
     progress: &indicatif::ProgressBar,
-) -> Result<Option<BandFit>> {
+) -> Result<BandFit> {
     let t = Instant::now();
     let counts = steps::step_counts(
         &cfg.source.input,
@@ -201,13 +193,7 @@ pub fn fit_band(
         plan.geometry,
         band,
     )?;
-    let fits_emission = fixed.emission.is_none() && cfg.emission == emission::EmissionChoice::Auto;
-    let fits_prior = fixed.prior_dynamic.is_none() && cfg.hmm.prior_dynamic.is_none();
-    if may_defer && (fits_emission || fits_prior) && emission::too_sparse(&counts) {
-        progress.reset();
-        return Ok(None);
-    }
-    let em_choice = match fixed.emission {
+    let em_choice = match emission {
         Some(e) => e.clone(),
         None => emission::choose(cfg.emission, &counts)?,
     };
@@ -215,27 +201,18 @@ pub fn fit_band(
     drop(counts);
     let sequences_s = t.elapsed().as_secs_f64();
     progress.reset();
-    let band_cfg = match fixed.prior_dynamic {
-        Some(p) => DynamicConfig {
-            hmm: HmmConfig {
-                prior_dynamic: Some(p),
-                ..cfg.hmm
-            },
-            ..cfg.clone()
-        },
-        None => cfg.clone(),
-    };
-    let f = fit(&seqs, &band_cfg, backend, &[], progress)?;
-    Ok(Some(BandFit {
+    let f = fit(&seqs, cfg, backend, &[], progress)?;
+    Ok(BandFit {
         layers: f.layers,
         em: f.em,
         emission: em_choice,
         prior_dynamic: f.prior_dynamic,
+        selection: f.selection,
         mrf: f.mrf,
         grf: f.grf,
         sequences: seqs,
         sequences_s,
-    }))
+    })
 }
 
 /// The emission of a banded run with `--emission auto`, fitted to the whole grid's counts band by
@@ -316,9 +293,10 @@ pub fn place_band(whole: &mut LayerSet, band: RowBand, part: &LayerSet) {
 pub const CODES_BUDGET_BYTES: u64 = 2 << 30;
 
 /// Bytes per cell a run holds whatever the banding: the output layers (9 × f32), the EM state
-/// (32 B), the model-selection log-likelihoods and observation counts (12 B), and the layers' copy
-/// while they are written (a margin: 36 B).
-pub const BYTES_PER_CELL: u64 = 116;
+/// (32 B), the model-selection log-likelihoods and observation counts (12 B), the layers' copy
+/// while they are written (a margin: 36 B), and a banded run's model-selection record of every
+/// cell (18 B, [`hmm::Selection`]).
+pub const BYTES_PER_CELL: u64 = 134;
 
 /// Refuse, before allocating, a run that needs more memory than the machine has available
 /// (`/proc/meminfo`'s `MemAvailable`; no check where it cannot be read): the whole-grid layers

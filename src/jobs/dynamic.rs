@@ -1,10 +1,12 @@
 //! A dynamic map (`map dynamic`, method `hmm`) as tile jobs. The tiles are the bands of rows the
 //! single run processes one after another (its `--codes-budget-mib`): each band's HMMs are fitted
 //! cell by cell, so a tile is exact, and the merged outputs equal the single run's bit for bit
-//! (`tests/jobs.rs`). The single run fits the count emission to the whole grid, band by band
-//! ([`whole_grid_emission`]), and the prior share of dynamic cells on its first band with counts
-//! enough (from the south), and keeps both for the others; `plan` does the same (it fits that band,
-//! which it therefore writes as its tile, done) and fixes both in the manifest for the other tiles.
+//! (`tests/jobs.rs`). What the single run fits to the whole grid, the jobs fit the same way:
+//! `plan` fits the count emission to every band's counts ([`whole_grid_emission`]; with one band,
+//! or a given emission, it fits that band and writes it as its tile) and fixes it in the manifest;
+//! each tile writes, beside its layers, its cells' model-selection record (`NNNNN.sel`,
+//! [`Selection`]), from which `merge` fits the prior share of dynamic cells to the whole grid and
+//! rewrites `p_dynamic` and `class` ([`reselect`]), as the single run does after its last band.
 //!
 //! `hmm-mrf` and `hmm-grf` couple every cell through their priors: `plan` refuses them (they need
 //! an iteration across tiles, as `mrf-predict`'s Schwarz rounds, which is not built).
@@ -18,14 +20,14 @@ use std::time::Instant;
 use super::{FORMAT, MANIFEST, Manifest, TileRecord, TileSpec, check_input, stamp, tile_files};
 use crate::banded::{self, BandedReport};
 use crate::dynamic_mapping::{
-    BandFit, DynamicBands, Shared, couples, dynamic_bands, empty_layers, fit_band, place_band,
+    BandFit, DynamicBands, couples, dynamic_bands, empty_layers, fit_band, place_band, reselect,
     whole_grid_emission,
 };
 use crate::error::{Error, Location, Result};
 use crate::evidence::{AccumulateReport, Backend};
 use crate::grid::LayerSet;
 use crate::methods::dynamic::emission::EmissionReport;
-use crate::methods::dynamic::hmm::EmReport;
+use crate::methods::dynamic::hmm::{EmReport, Selection};
 use crate::methods::dynamic::sequence::StepStats;
 use crate::methods::dynamic::{DynamicConfig, DynamicMethod, DynamicRun};
 use crate::methods::static_map::StaticMethod;
@@ -36,12 +38,11 @@ use crate::output;
 pub struct DynamicFitted {
     /// The method (`hmm`).
     pub method: DynamicMethod,
-    /// The tile whose band fitted the emission and the prior (plan wrote it).
-    pub fitted_tile: usize,
+    /// The tile whose band fitted the emission, which plan wrote (one band, or a given
+    /// emission); `None`: the emission is the whole grid's, fitted by plan band by band.
+    pub fitted_tile: Option<usize>,
     /// The count emission (fitted to the whole grid's counts unless given).
     pub emission: EmissionReport,
-    /// The prior share of dynamic cells of that band (its cells' fit unless given).
-    pub prior_dynamic: f64,
 }
 
 /// A dynamic tile's own figures (its record's `dynamic`).
@@ -53,6 +54,9 @@ pub struct DynamicTileReport {
     pub steps: StepStats,
     /// Seconds counting and coding the tile's sequences.
     pub sequences_s: f64,
+    /// The prior share of dynamic cells of its layers (the band's own fit unless given; the
+    /// merge refits it to the whole grid).
+    pub prior_dynamic: f64,
 }
 
 /// Plan `cfg` (a `map dynamic` configuration) into the job folder `job`: the tiles are the single
@@ -74,22 +78,15 @@ pub fn plan(
     }
     let input = stamp(&cfg.source.input)?;
     let bands = dynamic_bands(cfg)?;
-    let whole = whole_grid_emission(cfg, backend, &bands, progress)?;
-    let mut clock = Instant::now();
-    let mut fitted = None;
-    for (k, band) in bands.bands.iter().enumerate() {
-        let last = k + 1 == bands.bands.len();
-        let shared = Shared {
-            emission: whole.as_ref(),
-            prior_dynamic: None,
-        };
-        if let Some(f) = fit_band(cfg, backend, &bands, *band, shared, !last, progress)? {
-            fitted = Some((k, f));
-            break;
+    let clock = Instant::now();
+    let (emission, fitted) = match whole_grid_emission(cfg, backend, &bands, progress)? {
+        Some(e) => (e, None),
+        None => {
+            // One band, or an emission given: the first band's own (it is then written here).
+            let f = fit_band(cfg, backend, &bands, bands.bands[0], None, progress)?;
+            (f.emission.clone(), Some(f))
         }
-        clock = Instant::now();
-    }
-    let (k, first) = fitted.expect("the last band fits or fails");
+    };
     let manifest = Manifest {
         format: FORMAT.into(),
         fieldmap_version: env!("CARGO_PKG_VERSION").into(),
@@ -106,9 +103,8 @@ pub fn plan(
         schwarz: None,
         dynamic: Some(DynamicFitted {
             method: cfg.method,
-            fitted_tile: k,
-            emission: first.emission.clone(),
-            prior_dynamic: first.prior_dynamic,
+            fitted_tile: fitted.as_ref().map(|_| 0),
+            emission,
         }),
         out,
         tiles: bands
@@ -124,7 +120,9 @@ pub fn plan(
     };
     super::fresh_job_folder(job)?;
     output::report::write_json(&job.join(MANIFEST), &manifest)?;
-    write_tile(job, manifest.tiles[k], &first, clock)?;
+    if let Some(f) = &fitted {
+        write_tile(job, manifest.tiles[0], f, clock)?;
+    }
     Ok(manifest)
 }
 
@@ -153,14 +151,16 @@ pub fn run_tile(
     }
     check_input(m, &cfg.source)?;
     let bands = same_bands(m, cfg)?;
-    // The fitted band's emission and prior for every tile (that tile included, when it is rerun:
-    // the values it fitted give it the same codes and classes).
-    let fixed = Shared {
-        emission: Some(&d.emission),
-        prior_dynamic: Some(d.prior_dynamic),
-    };
-    let f = fit_band(cfg, backend, &bands, tile.band(), fixed, false, progress)?
-        .expect("a fixed emission never defers");
+    // The manifest's emission for every tile (the fitted one included, when it is rerun: the
+    // emission it fitted gives it the same codes).
+    let f = fit_band(
+        cfg,
+        backend,
+        &bands,
+        tile.band(),
+        Some(&d.emission),
+        progress,
+    )?;
     write_tile(job, tile, &f, clock).map(Some)
 }
 
@@ -180,10 +180,16 @@ fn same_bands(m: &Manifest, cfg: &DynamicConfig) -> Result<DynamicBands> {
     Ok(bands)
 }
 
-/// The tile's layers, then its record (which marks it done).
+/// A dynamic tile's model-selection record ([`Selection::to_bytes`]), beside its layers.
+pub fn selection_file(job: &Path, index: usize) -> PathBuf {
+    job.join("tiles").join(format!("{index:05}.sel"))
+}
+
+/// The tile's layers and model-selection record, then its record (which marks it done).
 fn write_tile(job: &Path, tile: TileSpec, f: &BandFit, clock: Instant) -> Result<TileRecord> {
     let (exr, json) = tile_files(job, tile.index);
     output::write_exr(&exr, &f.layers)?;
+    output::atomic::write_atomic_bytes(&selection_file(job, tile.index), &f.selection.to_bytes())?;
     let steps = f.sequences.stats();
     let record = TileRecord {
         tile,
@@ -198,6 +204,7 @@ fn write_tile(job: &Path, tile: TileSpec, f: &BandFit, clock: Instant) -> Result
             em: f.em.clone(),
             steps,
             sequences_s: f.sequences_s,
+            prior_dynamic: f.prior_dynamic,
         }),
     };
     output::report::write_json(&json, &record)?;
@@ -207,9 +214,18 @@ fn write_tile(job: &Path, tile: TileSpec, f: &BandFit, clock: Instant) -> Result
 /// Every tile of the dynamic job `m` (folder `job`) assembled into the run `map dynamic` would
 /// have made (its sequences aside); the caller writes its outputs. Refuses, naming them, while
 /// tiles are missing. Also returns the largest tile wall time and peak memory.
-pub fn merge(m: &Manifest, job: &Path) -> Result<(DynamicRun, f64, Option<u64>)> {
+pub fn merge(
+    m: &Manifest,
+    job: &Path,
+    cfg: &DynamicConfig,
+) -> Result<(DynamicRun, f64, Option<u64>)> {
     let d = fitted(m)?;
     super::require_tiles(m, job)?;
+    // The prior share of dynamic cells is the whole grid's, as the single run fits it after its
+    // last band (one tile: its own already).
+    let refit = m.tiles.len() > 1 && cfg.hmm.prior_dynamic.is_none();
+    let mut selection = Selection::default();
+    let mut priors = Vec::new();
     let mut layers: Option<LayerSet> = None;
     let (mut em, mut sequences_s) = (EmReport::default(), 0.0);
     let mut steps = StepStats::default();
@@ -237,20 +253,44 @@ pub fn merge(m: &Manifest, job: &Path) -> Result<(DynamicRun, f64, Option<u64>)>
             ));
         }
         place_band(whole, t.band(), &part);
+        if refit {
+            let path = selection_file(job, t.index);
+            let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+            let cells = t.rows as usize * m.geometry.width as usize;
+            let part = Selection::from_bytes(&bytes, cells).ok_or_else(|| {
+                Error::parse(
+                    &path,
+                    Location::File,
+                    format!(
+                        "{} bytes, {cells} cells of {} B expected: rerun the tile",
+                        bytes.len(),
+                        Selection::CELL_BYTES
+                    ),
+                )
+            })?;
+            selection.extend(&part);
+        }
+        priors.push(r.prior_dynamic);
         em.merge(&r.em);
         sequences_s += r.sequences_s;
         steps = r.steps;
         seconds_max = seconds_max.max(record.seconds);
         rss_max = rss_max.max(record.peak_rss_bytes);
     }
+    let mut layers = layers.expect("a job has tiles");
+    if refit {
+        let prior = selection.fit_prior();
+        reselect(&mut layers, &selection, prior, cfg.hmm.p_dynamic_threshold);
+        priors = vec![prior; m.tiles.len()];
+    }
     let run = DynamicRun {
         sequences: None,
         steps,
-        layers: layers.expect("a job has tiles"),
+        layers,
         em,
         sequences_s,
         emission: d.emission.clone(),
-        prior_dynamic: vec![d.prior_dynamic; m.tiles.len()],
+        prior_dynamic: priors,
         bands: m.tiles.len(),
         mrf: Vec::new(),
         grf: Vec::new(),

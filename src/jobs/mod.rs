@@ -47,7 +47,7 @@ use crate::output;
 pub const MANIFEST: &str = "manifest.json";
 
 /// The manifest's format tag (checked when a job is loaded).
-pub const FORMAT: &str = "fieldmap-job/1";
+pub const FORMAT: &str = "fieldmap-job/2";
 
 /// What `plan` fixed for every tile and for `merge`.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]

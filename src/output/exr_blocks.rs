@@ -1,15 +1,20 @@
 //! An OpenEXR map read block by block (16 image rows at a time for the ZIP16 files
 //! [`super::exr`] writes), for maps too large to hold: `compare` streams two 65 536² maps through
 //! this in a few MB. Single-part flat scan-line images only (what fieldmap writes).
+//!
+//! The file is read in order; each run of a few blocks is decompressed (zip inflate: most of the
+//! time of a digest or a merge) on all threads, and handed out in the file's order.
 
+use std::collections::VecDeque;
 use std::fs::File;
 use std::io::BufReader;
 use std::path::{Path, PathBuf};
 
-use ::exr::block::reader::{ChunksReader, SequentialBlockDecompressor};
+use ::exr::block::reader::{AllChunksReader, ChunksReader};
 use ::exr::block::{BlockIndex, UncompressedBlock};
 use ::exr::meta::attribute::SampleType;
 use ::exr::prelude::{AttributeValue, Text};
+use rayon::prelude::*;
 
 use super::exr::{ATTR_ORIGIN_X, ATTR_ORIGIN_Y, ATTR_RESOLUTION};
 use crate::error::{Error, Location, Result};
@@ -29,12 +34,27 @@ pub struct ExrBlock {
 
 /// The blocks of one EXR file, in the order the file stores them.
 pub struct ExrBlocks {
+    decode: Decode,
+    chunks: AllChunksReader<BufReader<File>>,
+    /// Blocks in the file.
+    total: usize,
+    /// Decompressed, not yet handed out, in file order.
+    ready: VecDeque<Result<ExrBlock>>,
+    /// Blocks decompressed at once.
+    batch: usize,
+}
+
+/// What decompressing and converting a block needs (shared by the threads).
+struct Decode {
     path: PathBuf,
     geometry: GridGeometry,
     names: Vec<String>,
     header: ::exr::meta::header::Header,
-    blocks: SequentialBlockDecompressor<::exr::block::reader::AllChunksReader<BufReader<File>>>,
+    meta: ::exr::meta::MetaData,
 }
+
+/// Decompressed bytes held at once by a batch (besides the one being handed out).
+const BATCH_BYTES: usize = 256 << 20;
 
 fn parse_error(path: &Path, e: ::exr::error::Error) -> Error {
     match e {
@@ -99,37 +119,53 @@ impl ExrBlocks {
             .iter()
             .map(|c| c.name.to_string())
             .collect();
-        let blocks = reader
-            .all_chunks(false)
-            .map_err(|e| parse_error(path, e))?
-            .sequential_decompressor(false);
+        let meta = reader.meta_data().clone();
+        let chunks = reader.all_chunks(false).map_err(|e| parse_error(path, e))?;
+        let total = chunks.expected_chunk_count();
+        let block_bytes = 4 * header.channels.list.len().max(1) * width.max(1) as usize * 16;
+        let batch = (2 * rayon::current_num_threads()).clamp(1, (BATCH_BYTES / block_bytes).max(1));
         Ok(ExrBlocks {
-            path: path.to_path_buf(),
-            geometry,
-            names,
-            header,
-            blocks,
+            decode: Decode {
+                path: path.to_path_buf(),
+                geometry,
+                names,
+                header,
+                meta,
+            },
+            chunks,
+            total,
+            ready: VecDeque::new(),
+            batch,
         })
     }
 
     /// The grid the header describes.
     pub fn geometry(&self) -> GridGeometry {
-        self.geometry
+        self.decode.geometry
     }
 
     /// Channel names, in the file's (sorted) order.
     pub fn names(&self) -> &[String] {
-        &self.names
+        &self.decode.names
     }
 
     /// Blocks in the file.
     pub fn len(&self) -> usize {
-        self.blocks.len()
+        self.total
     }
 
     /// Whether the file has no blocks (never for a valid image).
     pub fn is_empty(&self) -> bool {
         self.len() == 0
+    }
+}
+
+impl Decode {
+    fn block(&self, chunk: ::exr::error::Result<::exr::block::chunk::Chunk>) -> Result<ExrBlock> {
+        let chunk = chunk.map_err(|e| parse_error(&self.path, e))?;
+        let block = UncompressedBlock::decompress_chunk(chunk, &self.meta, false)
+            .map_err(|e| parse_error(&self.path, e))?;
+        self.convert(block)
     }
 
     fn convert(&self, block: UncompressedBlock) -> Result<ExrBlock> {
@@ -188,11 +224,70 @@ impl Iterator for ExrBlocks {
     type Item = Result<ExrBlock>;
 
     fn next(&mut self) -> Option<Self::Item> {
-        let block = self.blocks.next()?;
-        Some(
-            block
-                .map_err(|e| parse_error(&self.path, e))
-                .and_then(|b| self.convert(b)),
-        )
+        if self.ready.is_empty() {
+            let chunks: Vec<_> = (&mut self.chunks).take(self.batch).collect();
+            let decode = &self.decode;
+            let blocks: Vec<Result<ExrBlock>> =
+                chunks.into_par_iter().map(|c| decode.block(c)).collect();
+            self.ready.extend(blocks);
+        }
+        self.ready.pop_front()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::grid::LayerSet;
+    use crate::output::{read_exr, write_exr};
+
+    /// Blocks come back in the file's order, each equal to the rows the whole-file reader gives,
+    /// however many blocks a batch decompresses at once (1, 2 and 3 threads: batches of 2, 4, 6
+    /// over 9 blocks, the last one short).
+    #[test]
+    fn blocks_come_in_file_order_on_any_thread_count() {
+        let dir = tempfile::tempdir().unwrap();
+        let (w, h) = (37u32, 139u32);
+        let g = GridGeometry::new(0.0, 0.0, 0.1, w, h).unwrap();
+        let mut rng = kernels_ref::rng::SplitMix64::new(9);
+        let mut set = LayerSet::new(g);
+        for name in ["a", "b", "c"] {
+            set.push(
+                name,
+                (0..g.len()).map(|_| rng.range(-1.0, 1.0) as f32).collect(),
+            );
+        }
+        let path = dir.path().join("m.exr");
+        write_exr(&path, &set).unwrap();
+        let whole = read_exr(&path).unwrap();
+        for threads in [1, 2, 3] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let blocks: Vec<ExrBlock> = pool.install(|| {
+                let r = ExrBlocks::open(&path).unwrap();
+                assert_eq!(r.len(), (h as usize).div_ceil(16));
+                r.map(|b| b.unwrap()).collect()
+            });
+            let mut top = 0;
+            for b in &blocks {
+                assert_eq!(b.top, top, "{threads} threads: blocks out of order");
+                for (c, layer) in whole.layers.iter().enumerate() {
+                    for line in 0..b.rows {
+                        // Image row top + line is grid row h − 1 − (top + line).
+                        let k = (h as usize - 1 - (b.top + line)) * w as usize;
+                        assert_eq!(
+                            &b.data[c][line * w as usize..(line + 1) * w as usize],
+                            &layer.data[k..k + w as usize],
+                            "{threads} threads: block at {} layer {c}",
+                            b.top
+                        );
+                    }
+                }
+                top += b.rows;
+            }
+            assert_eq!(top, h as usize);
+        }
     }
 }

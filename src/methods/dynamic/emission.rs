@@ -380,12 +380,6 @@ pub fn merge_histograms(a: &mut Vec<(u16, u64)>, b: &[(u16, u64)]) {
     *a = out;
 }
 
-/// Whether `counts` are too few to fit an emission to (fewer than two distinct hit/miss pairs:
-/// [`fit`] refuses them).
-pub fn too_sparse(counts: &StepCounts) -> bool {
-    histogram(counts).len() < 2
-}
-
 /// Fit the emission to `counts` (module doc): `κ` from the cells' own step-to-step variation
 /// (each cell at its best constant hit rate), then `q_free`, `q_occ` by the pooled mixture at
 /// that `κ`.

@@ -309,17 +309,124 @@ pub fn classify(p_dyn: f64, occ: f64, threshold: f64) -> u8 {
     }
 }
 
+/// What model selection needs of each cell before the prior share of dynamic cells is known: a
+/// banded run gathers it band by band and fits that share to the whole grid at the end
+/// ([`Selection::fit_prior`], [`Selection::classes`]), as [`layers`] does on a whole grid.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Selection {
+    /// `ln BF` of a cell with observations (NaN otherwise: no `p_dynamic`).
+    pub log_bf: Vec<f64>,
+    /// The state probability by which a static cell is classed occupied (≥ ½).
+    pub occ: Vec<f64>,
+    /// Whether the cell has estimates (else its class is "unobserved").
+    pub est: Vec<bool>,
+    /// The class of an estimated cell without a Bayes factor (F.7's rule on its rates).
+    pub fallback: Vec<u8>,
+}
+
+impl Selection {
+    /// The empirical-Bayes prior share of dynamic cells ([`fit_prior_dynamic`]) over the cells'
+    /// finite Bayes factors, in cell order.
+    pub fn fit_prior(&self) -> f64 {
+        let v: Vec<f64> = self
+            .log_bf
+            .iter()
+            .copied()
+            .filter(|x| x.is_finite())
+            .collect();
+        fit_prior_dynamic(&v)
+    }
+
+    /// The `p_dynamic` and `class` layers at prior share `prior`.
+    pub fn classes(&self, prior: f64, threshold: f64) -> (Vec<f32>, Vec<f32>) {
+        let pd: Vec<f32> = self
+            .log_bf
+            .iter()
+            .map(|&l| {
+                if l.is_nan() {
+                    // No data to select a model by: no p_dynamic (the class falls back on F.7's
+                    // duration rule with the predicted rates).
+                    f32::NAN
+                } else {
+                    p_dynamic(l, prior) as f32
+                }
+            })
+            .collect();
+        let class = (0..pd.len())
+            .map(|i| {
+                if !self.est[i] {
+                    class::UNOBSERVED as f32
+                } else if pd[i].is_nan() {
+                    self.fallback[i] as f32
+                } else {
+                    classify(pd[i] as f64, self.occ[i], threshold) as f32
+                }
+            })
+            .collect();
+        (pd, class)
+    }
+
+    /// Append `other`'s cells (the next band north).
+    pub fn extend(&mut self, other: &Selection) {
+        self.log_bf.extend_from_slice(&other.log_bf);
+        self.occ.extend_from_slice(&other.occ);
+        self.est.extend_from_slice(&other.est);
+        self.fallback.extend_from_slice(&other.fallback);
+    }
+
+    /// The cells `range` (of a whole grid's selection).
+    pub fn slice(&self, range: std::ops::Range<usize>) -> Selection {
+        Selection {
+            log_bf: self.log_bf[range.clone()].to_vec(),
+            occ: self.occ[range.clone()].to_vec(),
+            est: self.est[range.clone()].to_vec(),
+            fallback: self.fallback[range].to_vec(),
+        }
+    }
+
+    /// Bytes per cell of [`Self::to_bytes`].
+    pub const CELL_BYTES: usize = 18;
+
+    /// Little-endian bytes, per cell `ln BF` (f64), `occ` (f64), `est` (u8), `fallback` (u8).
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut out = Vec::with_capacity(self.log_bf.len() * Self::CELL_BYTES);
+        for i in 0..self.log_bf.len() {
+            out.extend_from_slice(&self.log_bf[i].to_le_bytes());
+            out.extend_from_slice(&self.occ[i].to_le_bytes());
+            out.push(self.est[i] as u8);
+            out.push(self.fallback[i]);
+        }
+        out
+    }
+
+    /// [`Self::to_bytes`]' inverse for `cells` cells; `None` when the length is not theirs.
+    pub fn from_bytes(bytes: &[u8], cells: usize) -> Option<Selection> {
+        if bytes.len() != cells * Self::CELL_BYTES {
+            return None;
+        }
+        let mut s = Selection::default();
+        for c in bytes.chunks_exact(Self::CELL_BYTES) {
+            s.log_bf.push(f64::from_le_bytes(c[0..8].try_into().ok()?));
+            s.occ.push(f64::from_le_bytes(c[8..16].try_into().ok()?));
+            s.est.push(c[16] != 0);
+            s.fallback.push(c[17]);
+        }
+        Some(s)
+    }
+}
+
 /// The output layers (DESIGN.md names): `p01`, `p10`, `occupancy`, `expected_duration`, `class`,
 /// `observations`. Without `predicted`, parameters are NaN and the class "unobserved" where a cell
 /// was never observed; with it (the spatial priors predict every cell) every cell has values and a
 /// `predicted` layer marks (1) the cells that were never observed.
-/// Also returns the prior probability of a dynamic cell used (fitted unless given).
+/// Also returns the prior probability of a dynamic cell used (fitted unless given) and the cells'
+/// [`Selection`] (to fit that prior to a whole grid of bands).
 pub fn layers(
     seqs: &Sequences,
     cells: &[HmmCell],
     cfg: &HmmConfig,
     predicted: bool,
-) -> (LayerSet, f64) {
+) -> (LayerSet, f64, Selection) {
     let d_th = cfg.duration_threshold(seqs.n_steps);
     let est = |c: &HmmCell| predicted || c.flags & hmm_flag::UNOBSERVED == 0;
     let map = |f: &dyn Fn(f64, f64) -> f64| -> Vec<f32> {
@@ -354,50 +461,41 @@ pub fn layers(
             }
         })
         .collect();
-    let prior = cfg.prior_dynamic.unwrap_or_else(|| {
-        let v: Vec<f64> = log_bf.iter().copied().filter(|x| x.is_finite()).collect();
-        fit_prior_dynamic(&v)
-    });
-    let pd: Vec<f32> = cells
+    let est_of: Vec<bool> = cells.iter().map(est).collect();
+    let occ: Vec<f64> = cells
         .iter()
-        .zip(&log_bf)
-        .map(|(c, &l)| {
-            if seen(c) {
-                p_dynamic(l, prior) as f32
+        .zip(&stat)
+        .map(|(c, st)| {
+            if c.flags & hmm_flag::UNOBSERVED == 0 {
+                // The static model's P(occupied | O), equal state priors.
+                1.0 / (1.0 + (st[0] - st[1]).exp())
             } else {
-                // No data to select a model by: no p_dynamic (the class below falls back on
-                // F.7's duration rule with the predicted rates).
-                f32::NAN
+                occupancy(c.a as f64, c.b as f64)
             }
         })
         .collect();
-    set.push(
-        "class",
-        cells
+    let fallback: Vec<u8> = cells
+        .iter()
+        .zip(&occ)
+        .map(|(c, &o)| {
+            // A cell the spatial prior predicted: F.7's rule on its predicted rates.
+            let dynamic = expected_duration(c.a as f64, c.b as f64) < d_th;
+            classify(if dynamic { 1.0 } else { 0.0 }, o, 0.5)
+        })
+        .collect();
+    let selection = Selection {
+        log_bf: cells
             .iter()
-            .zip(&stat)
-            .zip(&pd)
-            .map(|((c, st), &p)| {
-                if est(c) {
-                    let occ = if c.flags & hmm_flag::UNOBSERVED == 0 {
-                        // The static model's P(occupied | O), equal state priors.
-                        1.0 / (1.0 + (st[0] - st[1]).exp())
-                    } else {
-                        occupancy(c.a as f64, c.b as f64)
-                    };
-                    if p.is_nan() {
-                        // A cell the spatial prior predicted: F.7's rule on its predicted rates.
-                        let dynamic = expected_duration(c.a as f64, c.b as f64) < d_th;
-                        classify(if dynamic { 1.0 } else { 0.0 }, occ, 0.5) as f32
-                    } else {
-                        classify(p as f64, occ, cfg.p_dynamic_threshold) as f32
-                    }
-                } else {
-                    class::UNOBSERVED as f32
-                }
-            })
+            .zip(log_bf)
+            .map(|(c, l)| if seen(c) { l } else { f64::NAN })
             .collect(),
-    );
+        occ,
+        est: est_of,
+        fallback,
+    };
+    let prior = cfg.prior_dynamic.unwrap_or_else(|| selection.fit_prior());
+    let (pd, class) = selection.classes(prior, cfg.p_dynamic_threshold);
+    set.push("class", class);
     set.push("p_dynamic", pd);
     // How often the sensor saw each state: steps whose evidence favours occupied / free (what
     // makes a cell's dynamics identifiable: both, in at least two steps each).
@@ -417,5 +515,5 @@ pub fn layers(
                 .collect(),
         );
     }
-    (set, prior)
+    (set, prior, selection)
 }

@@ -92,6 +92,8 @@ pub struct Fit {
     pub layers: LayerSet,
     /// The prior probability of a dynamic cell the model selection used (fitted unless given).
     pub prior_dynamic: f64,
+    /// What the model selection needs per cell (a banded run refits the prior to all bands).
+    pub selection: hmm::Selection,
     /// EM's report (for `hmm-mrf` and `hmm-grf`: filled from theirs, time = the whole method's).
     pub em: EmReport,
     /// `hmm-mrf`: MAP-EM's report.
@@ -112,10 +114,11 @@ pub fn fit(
     Ok(match cfg.method {
         DynamicMethod::Hmm => {
             let (cells, em) = hmm::run_em(seqs, &cfg.hmm, backend, progress)?;
-            let (layers, prior_dynamic) = hmm::layers(seqs, &cells, &cfg.hmm, false);
+            let (layers, prior_dynamic, selection) = hmm::layers(seqs, &cells, &cfg.hmm, false);
             Fit {
                 layers,
                 prior_dynamic,
+                selection,
                 em,
                 mrf: None,
                 grf: None,
@@ -134,10 +137,11 @@ pub fn fit(
                 em_s: r.seconds,
                 ..EmReport::default()
             };
-            let (layers, prior_dynamic) = hmm::layers(seqs, &cells, &cfg.hmm, true);
+            let (layers, prior_dynamic, selection) = hmm::layers(seqs, &cells, &cfg.hmm, true);
             Fit {
                 layers,
                 prior_dynamic,
+                selection,
                 em,
                 mrf: Some(r),
                 grf: None,
@@ -146,7 +150,7 @@ pub fn fit(
         DynamicMethod::HmmGrf => {
             let (cells, var, r) =
                 hmm_grf::run_hmm_grf(seqs, &cfg.hmm, &cfg.grf, backend, progress)?;
-            let (mut layers, prior_dynamic) = hmm::layers(seqs, &cells, &cfg.hmm, true);
+            let (mut layers, prior_dynamic, selection) = hmm::layers(seqs, &cells, &cfg.hmm, true);
             layers.push(hmm_grf::U_VAR, var.u);
             layers.push(hmm_grf::V_VAR, var.v);
             // EM covers step 1; its time here is the whole method's.
@@ -157,6 +161,7 @@ pub fn fit(
             Fit {
                 layers,
                 prior_dynamic,
+                selection,
                 em,
                 mrf: None,
                 grf: Some(r),
