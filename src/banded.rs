@@ -23,6 +23,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use crate::error::{Error, Result};
+use crate::eval::DigestBuilder;
 use crate::evidence::{self, Accumulator, Backend, Counts, Survey};
 use crate::grid::{GridGeometry, LayerSet, RowBand};
 use crate::mapping::{StaticConfig, geometry_for};
@@ -436,9 +437,14 @@ pub struct BandSink {
     geometry: GridGeometry,
     estimates_every_cell: bool,
     exr: Option<ExrBandWriter>,
+    /// `digest.json`'s fingerprint of `map.exr`, built from the bands as they are written.
+    digest: Option<DigestBuilder>,
     ros: RosMapWriter,
     preview: Preview,
 }
+
+/// Rows per band of the `digest.json` a banded run writes (`fieldmap digest`'s default).
+pub const DIGEST_BAND_ROWS: u32 = 512;
 
 /// Add a band's beam-cell visits and observed cells (from its `hits`, `misses` and `observed`
 /// layers) to the run's totals in `rep`.
@@ -456,6 +462,7 @@ impl BandSink {
             geometry: *geometry,
             estimates_every_cell: cfg.method.estimates_every_cell(),
             exr: None,
+            digest: None,
             ros: RosMapWriter::create(dir, "map", geometry, ros_occupied, ros_free)?,
             preview: Preview::new(geometry),
         })
@@ -479,24 +486,33 @@ impl BandSink {
         let shown = (!self.estimates_every_cell).then_some(observed);
         self.preview
             .add(band.row0, prob, shown, self.geometry.width);
-        let writer = match self.exr.as_mut() {
-            Some(x) => x,
-            None => {
-                let names: Vec<&str> = layers.layers.iter().map(|l| l.name.as_str()).collect();
-                self.exr.insert(ExrBandWriter::create(
-                    &self.dir.join("map.exr"),
-                    &self.geometry,
-                    &names,
-                )?)
-            }
-        };
-        writer.push_band(band.row0, layers)
+        if self.exr.is_none() {
+            let names: Vec<&str> = layers.layers.iter().map(|l| l.name.as_str()).collect();
+            self.exr = Some(ExrBandWriter::create(
+                &self.dir.join("map.exr"),
+                &self.geometry,
+                &names,
+            )?);
+            self.digest = Some(DigestBuilder::new(self.geometry, &names, DIGEST_BAND_ROWS)?);
+        }
+        if let Some(d) = self.digest.as_mut() {
+            d.push_band(band.row0, layers)?;
+        }
+        self.exr
+            .as_mut()
+            .expect("created above")
+            .push_band(band.row0, layers)
     }
 
     /// Finish every file; returns the preview's cells per pixel side.
     pub fn finish(self) -> Result<u32> {
         if let Some(x) = self.exr {
             x.finish()?;
+        }
+        if let Some(d) = self.digest {
+            // The map beside it: the digest stays true when the folder moves.
+            let digest = d.finish("map.exr".into())?;
+            output::report::write_json(&self.dir.join("digest.json"), &digest)?;
         }
         self.ros.finish()?;
         self.preview.write(&self.dir.join("probability.png"))?;

@@ -87,13 +87,25 @@ fn assert_same_outputs(dir: &Path) {
         table.lines().skip(2).all(|l| l.trim_end().ends_with(" 0")),
         "{table}"
     );
-    for f in ["map.pgm", "map.yaml", "probability.png"] {
+    for f in ["map.pgm", "map.yaml", "probability.png", "digest.json"] {
         assert_eq!(
             std::fs::read(dir.join("single").join(f)).unwrap(),
             std::fs::read(dir.join("merged").join(f)).unwrap(),
             "{f} byte for byte"
         );
     }
+    // The digest the run wrote beside its map is the map's (`fieldmap digest` of map.exr).
+    let pb = indicatif::ProgressBar::hidden();
+    let mut read = fieldmap::eval::digest_map(&dir.join("merged/map.exr"), 512, &pb).unwrap();
+    read.source = "map.exr".into();
+    let written = fieldmap::eval::read_digest(&dir.join("merged/digest.json"))
+        .unwrap()
+        .unwrap();
+    assert_eq!(written, read, "digest.json against the map's digest");
+    ok(
+        &fieldmap(dir, &["compare", "single", "merged/digest.json", "--quiet"]),
+        "compare with the written digest",
+    );
 }
 
 #[test]

@@ -17,6 +17,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use crate::error::{Error, Location, Result};
+use crate::grid::{GridGeometry, LayerSet};
 use crate::output::exr_blocks::{ExrBlock, ExrBlocks};
 
 /// One layer of one band.
@@ -140,64 +141,15 @@ pub fn digest_map(
         progress.inc(1);
     }
     // Fold the blocks of each band in row order; a missing or overlapping row is a broken file.
-    let empty = LayerDigest {
-        crc32: 0,
-        nan: 0,
-        min: None,
-        max: None,
-        sum: 0.0,
-    };
-    let mut bands: Vec<BandDigest> = Vec::new();
-    let mut crcs: Vec<Vec<crc32fast::Hasher>> = Vec::new();
-    let mut next_row = 0usize;
+    let mut folder = Folder::new(names.len(), band);
     for (top, b) in blocks {
-        if top != next_row {
-            return Err(Error::parse(
-                &path,
-                Location::File,
-                format!("image rows {next_row}..{top} are in no block"),
-            ));
-        }
-        next_row = top + b.rows;
-        let i = top / band;
-        if bands.len() <= i {
-            bands.push(BandDigest {
-                top: (i * band) as u32,
-                rows: 0,
-                layers: vec![empty.clone(); names.len()],
-            });
-            crcs.push(vec![crc32fast::Hasher::new(); names.len()]);
-        }
-        bands[i].rows += b.rows as u32;
-        for ((o, crc), (h, d)) in bands[i].layers.iter_mut().zip(&mut crcs[i]).zip(b.layers) {
-            crc.combine(&h);
-            o.nan += d.nan;
-            o.min = match (o.min, d.min) {
-                (Some(a), Some(b)) => Some(a.min(b)),
-                (a, b) => a.or(b),
-            };
-            o.max = match (o.max, d.max) {
-                (Some(a), Some(b)) => Some(a.max(b)),
-                (a, b) => a.or(b),
-            };
-            o.sum += d.sum;
-        }
+        folder
+            .add(top, b)
+            .map_err(|msg| Error::parse(&path, Location::File, msg))?;
     }
-    for (band, crcs) in bands.iter_mut().zip(crcs) {
-        for (l, crc) in band.layers.iter_mut().zip(crcs) {
-            l.crc32 = crc.finalize();
-        }
-    }
-    if next_row != g.height as usize {
-        return Err(Error::parse(
-            &path,
-            Location::File,
-            format!(
-                "the blocks end at image row {next_row}, the image has {} rows",
-                g.height
-            ),
-        ));
-    }
+    let bands = folder
+        .finish(g.height as usize)
+        .map_err(|msg| Error::parse(&path, Location::File, msg))?;
     Ok(MapDigest {
         fieldmap_digest: DIGEST_VERSION,
         source: path,
@@ -210,6 +162,195 @@ pub fn digest_map(
         band_rows,
         bands,
     })
+}
+
+/// Blocks folded into bands, in row order.
+struct Folder {
+    layers: usize,
+    band: usize,
+    bands: Vec<BandDigest>,
+    crcs: Vec<Vec<crc32fast::Hasher>>,
+    next_row: usize,
+}
+
+impl Folder {
+    fn new(layers: usize, band: usize) -> Self {
+        Folder {
+            layers,
+            band,
+            bands: Vec::new(),
+            crcs: Vec::new(),
+            next_row: 0,
+        }
+    }
+
+    /// The block of image rows from `top`, the next in row order.
+    fn add(&mut self, top: usize, b: BlockDigest) -> std::result::Result<(), String> {
+        if top != self.next_row {
+            return Err(format!(
+                "image rows {}..{top} are in no block",
+                self.next_row
+            ));
+        }
+        self.next_row = top + b.rows;
+        let i = top / self.band;
+        if self.bands.len() <= i {
+            let empty = LayerDigest {
+                crc32: 0,
+                nan: 0,
+                min: None,
+                max: None,
+                sum: 0.0,
+            };
+            self.bands.push(BandDigest {
+                top: (i * self.band) as u32,
+                rows: 0,
+                layers: vec![empty; self.layers],
+            });
+            self.crcs.push(vec![crc32fast::Hasher::new(); self.layers]);
+        }
+        let band = &mut self.bands[i];
+        band.rows += b.rows as u32;
+        for ((o, crc), (h, d)) in band.layers.iter_mut().zip(&mut self.crcs[i]).zip(b.layers) {
+            crc.combine(&h);
+            o.nan += d.nan;
+            o.min = match (o.min, d.min) {
+                (Some(a), Some(b)) => Some(a.min(b)),
+                (a, b) => a.or(b),
+            };
+            o.max = match (o.max, d.max) {
+                (Some(a), Some(b)) => Some(a.max(b)),
+                (a, b) => a.or(b),
+            };
+            o.sum += d.sum;
+        }
+        Ok(())
+    }
+
+    /// The bands of an image of `height` rows (all of them folded).
+    fn finish(self, height: usize) -> std::result::Result<Vec<BandDigest>, String> {
+        if self.next_row != height {
+            return Err(format!(
+                "the blocks end at image row {}, the image has {height} rows",
+                self.next_row
+            ));
+        }
+        let mut bands = self.bands;
+        for (band, crcs) in bands.iter_mut().zip(self.crcs) {
+            for (l, crc) in band.layers.iter_mut().zip(crcs) {
+                l.crc32 = crc.finalize();
+            }
+        }
+        Ok(bands)
+    }
+}
+
+/// Image rows per block of the maps fieldmap writes (ZIP16).
+const BLOCK_ROWS: usize = 16;
+
+/// The digest of a map built from its bands as a run writes them (north first), instead of
+/// reading the file back: equal to [`digest_map`] of the file written (tested). A banded run and a
+/// merge write it beside `map.exr` (`digest.json`), so a 25 GB map is fingerprinted for free.
+pub struct DigestBuilder {
+    geometry: GridGeometry,
+    /// Layer names in the file's (sorted) order, and each one's index in the bands' layers.
+    names: Vec<String>,
+    order: Vec<usize>,
+    band_rows: u32,
+    /// The rows of the block being filled, per layer in `names`' order.
+    pending: Vec<Vec<f32>>,
+    pending_rows: usize,
+    /// Image row of that block's first row.
+    top: usize,
+    folder: Folder,
+}
+
+impl DigestBuilder {
+    /// For a map of `geometry` with the layers `names` (in the bands' order), in bands of
+    /// `band_rows` image rows (a multiple of 16).
+    pub fn new(geometry: GridGeometry, names: &[&str], band_rows: u32) -> Result<Self> {
+        if band_rows == 0 || !(band_rows as usize).is_multiple_of(BLOCK_ROWS) {
+            return Err(Error::Param(format!(
+                "digest bands of {band_rows} rows: a positive multiple of {BLOCK_ROWS}"
+            )));
+        }
+        let mut order: Vec<usize> = (0..names.len()).collect();
+        order.sort_by(|&a, &b| names[a].cmp(names[b]));
+        Ok(DigestBuilder {
+            geometry,
+            names: order.iter().map(|&i| names[i].to_string()).collect(),
+            pending: vec![Vec::new(); names.len()],
+            order,
+            band_rows,
+            pending_rows: 0,
+            top: 0,
+            folder: Folder::new(names.len(), band_rows as usize),
+        })
+    }
+
+    /// Add the grid rows `row0 .. row0 + band.geometry.height` (row 0 south) of every layer: the
+    /// next band south of those already added.
+    pub fn push_band(&mut self, row0: u32, band: &LayerSet) -> Result<()> {
+        let (w, h) = (self.geometry.width as usize, self.geometry.height as usize);
+        let rows = band.geometry.height as usize;
+        let first_image_row = h.checked_sub(row0 as usize + rows);
+        if first_image_row != Some(self.top + self.pending_rows)
+            || band.layers.len() != self.order.len()
+        {
+            return Err(Error::Param(format!(
+                "digest: rows {row0}..{} out of order or with other layers",
+                row0 as usize + rows
+            )));
+        }
+        for k in (0..rows).rev() {
+            for (j, &li) in self.order.iter().enumerate() {
+                self.pending[j].extend_from_slice(&band.layers[li].data[k * w..(k + 1) * w]);
+            }
+            self.pending_rows += 1;
+            if self.pending_rows == BLOCK_ROWS {
+                self.flush();
+            }
+        }
+        Ok(())
+    }
+
+    fn flush(&mut self) {
+        let block = ExrBlock {
+            top: self.top,
+            rows: self.pending_rows,
+            data: std::mem::replace(&mut self.pending, vec![Vec::new(); self.order.len()]),
+        };
+        let d = digest_block(&block);
+        self.folder
+            .add(self.top, d)
+            .expect("blocks are added in row order");
+        self.top += self.pending_rows;
+        self.pending_rows = 0;
+    }
+
+    /// The digest, once every row is in (`source`: the map it describes).
+    pub fn finish(mut self, source: PathBuf) -> Result<MapDigest> {
+        if self.pending_rows > 0 {
+            self.flush();
+        }
+        let g = self.geometry;
+        let bands = self
+            .folder
+            .finish(g.height as usize)
+            .map_err(|msg| Error::Param(format!("digest of {}: {msg}", source.display())))?;
+        Ok(MapDigest {
+            fieldmap_digest: DIGEST_VERSION,
+            source,
+            width: g.width,
+            height: g.height,
+            origin_x: g.origin_x,
+            origin_y: g.origin_y,
+            resolution: g.resolution,
+            layers: self.names,
+            band_rows: self.band_rows,
+            bands,
+        })
+    }
 }
 
 /// Read a digest written by `fieldmap digest`, or `None` when `path` is not one (a map).
@@ -391,6 +532,46 @@ mod tests {
         assert!(digest_map(&d.join("a.exr"), 24, &pb).is_err());
         let d16 = digest_map(&d.join("a.exr"), 16, &pb).unwrap();
         assert!(matches!(compare_digests(&da, &d16), Err(Error::Differ(_))));
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    /// The digest built from bands as a run writes them (north first, layers in the run's order,
+    /// not the file's) equals the digest of the file written, including a NaN, a short last block
+    /// and band pushes that split blocks; pushes out of order are refused.
+    #[test]
+    fn a_digest_built_from_the_bands_equals_the_files() {
+        let d = dir();
+        let (w, h) = (37u32, 77u32);
+        let mut set = map(w, h, 5);
+        set.layers.reverse(); // "variance" before "probability": the file sorts them
+        set.layers[1].data[100] = f32::NAN;
+        write_exr(&d.join("m.exr"), &set).unwrap();
+        let pb = indicatif::ProgressBar::hidden();
+        let want = digest_map(&d.join("m.exr"), 32, &pb).unwrap();
+        let names: Vec<&str> = set.layers.iter().map(|l| l.name.as_str()).collect();
+        let band = |row0: u32, rows: u32| {
+            let mut b = LayerSet::new(
+                GridGeometry::new(0.0, 0.0, set.geometry.resolution, w, rows).unwrap(),
+            );
+            for l in &set.layers {
+                let r = (row0 * w) as usize..((row0 + rows) * w) as usize;
+                b.push(&l.name, l.data[r].to_vec());
+            }
+            b
+        };
+        let mut builder = DigestBuilder::new(set.geometry, &names, 32).unwrap();
+        // Grid rows from the north edge down: 70..77, 45..70, 13..45, 0..13.
+        for (row0, rows) in [(70, 7), (45, 25), (13, 32), (0, 13)] {
+            builder.push_band(row0, &band(row0, rows)).unwrap();
+        }
+        let got = builder.finish(d.join("m.exr")).unwrap();
+        assert_eq!(got, want);
+        let mut b = DigestBuilder::new(set.geometry, &names, 32).unwrap();
+        assert!(
+            b.push_band(0, &band(0, 13)).is_err(),
+            "the south edge first"
+        );
+        assert!(DigestBuilder::new(set.geometry, &names, 24).is_err());
         std::fs::remove_dir_all(&d).unwrap();
     }
 }

@@ -24,7 +24,8 @@ mod truth;
 pub use baselines::{Baseline, baselines};
 pub use compare::{CompareReport, LayerDiff, compare_maps, map_exr};
 pub use digest::{
-    BandDigest, DigestDiff, LayerDigest, MapDigest, compare_digests, digest_map, read_digest,
+    BandDigest, DigestBuilder, DigestDiff, LayerDigest, MapDigest, compare_digests, digest_map,
+    read_digest,
 };
 pub use dynamic::{
     DetectionMetrics, DynamicMetrics, eval_detection, eval_dynamic, eval_dynamic_between,
