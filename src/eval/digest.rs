@@ -16,6 +16,8 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use rayon::prelude::*;
+
 use crate::error::{Error, Location, Result};
 use crate::grid::{GridGeometry, LayerSet};
 use crate::output::exr_blocks::{ExrBlock, ExrBlocks};
@@ -65,9 +67,10 @@ struct BlockDigest {
 }
 
 fn digest_block(b: &ExrBlock) -> BlockDigest {
+    // Layers in parallel (each one's hashing and sums in order: the same bits on any threads).
     let layers = b
         .data
-        .iter()
+        .par_iter()
         .map(|samples| {
             let mut h = crc32fast::Hasher::new();
             let mut d = LayerDigest {
