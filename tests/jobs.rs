@@ -398,10 +398,10 @@ fn a_tiled_grf_job_matches_the_whole_grid_run_on_fr079() {
     check_iterated(FR079, "48", "grf");
 }
 
-/// A banded `map dynamic` fits its emission and its prior share of dynamic cells to the whole grid
-/// (issue 17: both were the first band's with data: q_free 0.22 and κ 1, π 1e-4 on this scene):
-/// the same emission, prior, classes and map, bit for bit, as the run that holds every cell at
-/// once.
+/// A banded `map dynamic` (`hmm`, and `hmm-grf`, which refused to band before) fits its emission
+/// and its prior share of dynamic cells to the whole grid (issue 17: both were the first band's
+/// with data: q_free 0.22 and κ 1, π 1e-4 on this scene): the same emission, prior, classes and
+/// map, bit for bit, as the run that holds every cell at once.
 #[test]
 fn a_banded_dynamic_run_fits_the_whole_grids_emission_and_prior() {
     let dir = tempfile::tempdir().unwrap();
@@ -410,59 +410,56 @@ fn a_banded_dynamic_run_fits_the_whole_grids_emission_and_prior() {
         &fieldmap(d, &["simulate", "dynamic", "--out", "sim", "-q"]),
         "simulate dynamic",
     );
-    let run = |out: &'static str, extra: &[&'static str]| {
-        let mut a = vec![
-            "map",
-            "dynamic",
-            "--input",
-            "sim/sim.log",
-            "--step",
-            "38.4s",
-        ];
-        a.extend(["--backend", "cpu", "-q", "--out", out]);
-        a.extend_from_slice(extra);
-        ok(&fieldmap(d, &a), out);
-        let r: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(d.join(out).join("report.json")).unwrap())
-                .unwrap();
-        r
-    };
-    let (whole, banded) = (
-        run("whole", &[]),
-        run("banded", &["--codes-budget-mib", "1"]),
-    );
-    assert_eq!(whole["bands"].as_u64(), Some(1));
-    assert!(
-        banded["bands"].as_u64().unwrap() >= 3,
-        "{}",
-        banded["bands"]
-    );
-    let (mut ew, mut eb) = (whole["emission"].clone(), banded["emission"].clone());
-    // The fit's time is the run's own.
-    ew["seconds"] = 0.into();
-    eb["seconds"] = 0.into();
-    assert_eq!(ew, eb, "the banded run's emission");
-    let bands = banded["bands"].as_u64().unwrap() as usize;
-    let pw = whole["prior_dynamic"][0].as_f64().unwrap();
-    assert_eq!(
-        banded["prior_dynamic"],
-        serde_json::json!(vec![pw; bands]),
-        "the prior"
-    );
-    assert_eq!(whole["classes"], banded["classes"], "the classes");
-    assert_same_bits(
-        &read_exr(&d.join("whole/map.exr")).unwrap(),
-        &read_exr(&d.join("banded/map.exr")).unwrap(),
-        "the banded map",
-    );
+    // hmm-grf bands too: EM band by band, its GRF step on the whole grid, the layers band by band.
+    for method in ["hmm", "hmm-grf"] {
+        let run = |out: String, extra: &[&str]| {
+            let mut a = vec![
+                "map",
+                "dynamic",
+                "--method",
+                method,
+                "--input",
+                "sim/sim.log",
+            ];
+            a.extend(["--step", "38.4s", "--backend", "cpu", "-q", "--out", &out]);
+            a.extend_from_slice(extra);
+            ok(&fieldmap(d, &a), &out);
+            let r: serde_json::Value =
+                serde_json::from_slice(&std::fs::read(d.join(&out).join("report.json")).unwrap())
+                    .unwrap();
+            r
+        };
+        let (w, b) = (format!("{method}-whole"), format!("{method}-banded"));
+        let whole = run(w.clone(), &[]);
+        let banded = run(b.clone(), &["--codes-budget-mib", "1"]);
+        assert_eq!(whole["bands"].as_u64(), Some(1), "{method}");
+        let bands = banded["bands"].as_u64().unwrap() as usize;
+        assert!(bands >= 3, "{method}: {bands} bands");
+        let (mut ew, mut eb) = (whole["emission"].clone(), banded["emission"].clone());
+        // The fit's time is the run's own.
+        ew["seconds"] = 0.into();
+        eb["seconds"] = 0.into();
+        assert_eq!(ew, eb, "{method}: the banded run's emission");
+        let pw = whole["prior_dynamic"][0].as_f64().unwrap();
+        assert_eq!(
+            banded["prior_dynamic"],
+            serde_json::json!(vec![pw; bands]),
+            "{method}: the prior"
+        );
+        assert_eq!(whole["classes"], banded["classes"], "{method}: the classes");
+        assert_same_bits(
+            &read_exr(&d.join(&w).join("map.exr")).unwrap(),
+            &read_exr(&d.join(&b).join("map.exr")).unwrap(),
+            &format!("{method}: the banded map"),
+        );
+    }
 }
 
 /// `map dynamic` (method hmm, the emission and the prior share of dynamic cells fitted) on the
 /// simulated dynamic scene in bands of rows (a 1 MiB codes budget: 100 steps × 327 cells a row
-/// give 30 bands of 10 rows), and the same arguments as a dynamic job. The southernmost bands see
-/// too little to fit the prior share of dynamic cells to, so both fit it on a band north of them: plan writes that
-/// band as its tile; that tile, deleted, is rerun from the manifest's fixed values to the same layers;
-/// the merged outputs equal the single run's bit for bit.
+/// give 30 bands of 10 rows), and the same arguments as a dynamic job: both fit the emission and
+/// the prior share of dynamic cells to the whole grid; a tile, deleted, is rerun from the manifest
+/// to the same layers; the merged outputs equal the single run's bit for bit.
 #[test]
 fn a_tiled_hmm_job_merges_to_the_single_dynamic_run() {
     let dir = tempfile::tempdir().unwrap();
@@ -598,6 +595,13 @@ fn a_tiled_hmm_job_merges_to_the_single_dynamic_run() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
         err.contains("couples every cell") && err.contains("one process"),
+        "{err}"
+    );
+    let o = fieldmap(d, &with(&plan, "m3", "hmm-grf"));
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("GRF step couples") && err.contains("one process"),
         "{err}"
     );
     // A dynamic job's tiles are the single run's bands: --tile-rows is refused.

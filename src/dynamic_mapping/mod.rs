@@ -32,6 +32,9 @@ pub fn run_dynamic(
     check_memory(cfg, &plan.geometry, plan.steps, plan.band_cells)?;
     let whole_emission = whole_grid_emission(cfg, backend, &plan, progress)?;
     let banded = plan.bands.len() > 1;
+    if banded && cfg.method == DynamicMethod::HmmGrf {
+        return run_hmm_grf_banded(cfg, backend, &plan, whole_emission.as_ref(), t, progress);
+    }
     let mut layers: Option<LayerSet> = None;
     let (mut em, mut sequences_s) = (EmReport::default(), t.elapsed().as_secs_f64());
     let mut mrf_reports = Vec::new();
@@ -75,6 +78,113 @@ pub fn run_dynamic(
         bands: plan.bands.len(),
         mrf: mrf_reports,
         grf: grf_reports,
+    })
+}
+
+/// `hmm-grf` in bands of rows: EM band by band (step 1, cell by cell), the GRF step on the whole
+/// grid's training values (what couples cells across local maps; it holds ~90 B per cell beside the
+/// layers, [`HMM_GRF_BYTES_PER_CELL`], not the codes), then each band counted again for the chain's log-likelihood at the GRF's parameters
+/// and its layers (a second pass over the log per band). Every stage sees what the whole-grid run
+/// sees, so the map is the same bit for bit (tested).
+fn run_hmm_grf_banded(
+    cfg: &DynamicConfig,
+    backend: Backend,
+    plan: &DynamicBands,
+    emission: Option<&emission::EmissionReport>,
+    clock: Instant,
+    progress: &indicatif::ProgressBar,
+) -> Result<DynamicRun> {
+    cfg.grf.validate()?;
+    let mut sequences_s = clock.elapsed().as_secs_f64();
+    let band_seqs = |band: RowBand| -> Result<(Sequences, emission::EmissionReport, f64)> {
+        let t = Instant::now();
+        let counts = steps::step_counts(
+            &cfg.source.input,
+            &cfg.source.read,
+            &cfg.source.sensor,
+            cfg.source.max_tile_cells,
+            cfg.step,
+            backend,
+            progress,
+            &plan.survey,
+            plan.geometry,
+            band,
+        )?;
+        let e = match emission {
+            Some(e) => e.clone(),
+            None => emission::choose(cfg.emission, &counts)?,
+        };
+        let seqs = Sequences::from_counts(&counts, &e.emission);
+        progress.reset();
+        Ok((seqs, e, t.elapsed().as_secs_f64()))
+    };
+    let t_method = Instant::now();
+    let n = plan.geometry.len();
+    let (mut cells, mut counts) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    let mut em = EmReport::default();
+    let (mut em_s, mut counts_s) = (0.0, 0.0);
+    let mut emission_used = None;
+    for &band in &plan.bands {
+        let (seqs, e, s) = band_seqs(band)?;
+        sequences_s += s;
+        let st = hmm_grf::em_stage(&seqs, &cfg.hmm, backend, progress)?;
+        cells.extend(st.cells);
+        counts.extend(st.counts);
+        em.merge(&st.report);
+        em_s += st.em_s;
+        counts_s += st.counts_s;
+        emission_used.get_or_insert(e);
+    }
+    let (var, u, v) = hmm_grf::grf_stage(&plan.geometry, &mut cells, &counts, &cfg.grf, backend)?;
+    drop(counts);
+    let w = plan.geometry.width as usize;
+    let mut layers: Option<LayerSet> = None;
+    let mut selection = hmm::Selection::default();
+    let mut last = None;
+    for &band in &plan.bands {
+        let (seqs, _, s) = band_seqs(band)?;
+        sequences_s += s;
+        let r = band.row0 as usize * w..(band.row0 + band.rows) as usize * w;
+        hmm_grf::loglik_stage(&seqs, &mut cells[r.clone()]);
+        let (mut part, _, sel) = hmm::layers(&seqs, &cells[r.clone()], &cfg.hmm, true);
+        part.push(hmm_grf::U_VAR, var.u[r.clone()].to_vec());
+        part.push(hmm_grf::V_VAR, var.v[r].to_vec());
+        let whole = layers.get_or_insert_with(|| empty_layers(plan.geometry, &part));
+        place_band(whole, band, &part);
+        selection.extend(&sel);
+        last = Some(seqs);
+    }
+    let mut layers = layers.expect("at least one band");
+    let prior = cfg
+        .hmm
+        .prior_dynamic
+        .unwrap_or_else(|| selection.fit_prior());
+    reselect(&mut layers, &selection, prior, cfg.hmm.p_dynamic_threshold);
+    let seconds = t_method.elapsed().as_secs_f64();
+    let sequences = last.expect("at least one band");
+    let report = hmm_grf::HmmGrfReport {
+        u,
+        v,
+        em_s,
+        counts_s,
+        seconds,
+        em: em.clone(),
+    };
+    Ok(DynamicRun {
+        steps: sequences.stats(),
+        sequences: Some(sequences),
+        layers,
+        // EM covers step 1; its time here is the whole method's, as for one band.
+        em: EmReport {
+            em_s: seconds,
+            ..em
+        },
+        sequences_s,
+        emission: emission_used.expect("at least one band"),
+        prior_dynamic: vec![prior; plan.bands.len()],
+        bands: plan.bands.len(),
+        mrf: Vec::new(),
+        grf: vec![report],
     })
 }
 
@@ -142,7 +252,9 @@ pub fn couples(method: DynamicMethod) -> Option<&'static str> {
     match method {
         DynamicMethod::Hmm => None,
         DynamicMethod::HmmMrf => Some("hmm-mrf couples every cell"),
-        DynamicMethod::HmmGrf => Some("hmm-grf couples cells across local maps"),
+        // The GRF step runs on the whole grid's training values between two passes over the
+        // bands (`run_hmm_grf_banded`).
+        DynamicMethod::HmmGrf => None,
     }
 }
 
@@ -298,6 +410,10 @@ pub const CODES_BUDGET_BYTES: u64 = 2 << 30;
 /// cell (18 B, [`hmm::Selection`]).
 pub const BYTES_PER_CELL: u64 = 134;
 
+/// What `hmm-grf` holds per cell beyond [`BYTES_PER_CELL`] for its GRF step on the whole grid:
+/// the expected counts (24 B), the two variances (8 B) and the step's training values (24 B).
+pub const HMM_GRF_BYTES_PER_CELL: u64 = 56;
+
 /// Refuse, before allocating, a run that needs more memory than the machine has available
 /// (`/proc/meminfo`'s `MemAvailable`; no check where it cannot be read): the whole-grid layers
 /// ([`BYTES_PER_CELL`]) plus one band's counts and codes. The error names the grid, the bytes and
@@ -309,7 +425,13 @@ fn check_memory(
     band_cells: u64,
 ) -> Result<()> {
     let cells = geometry.len() as u64;
-    let need = cells.saturating_mul(BYTES_PER_CELL).saturating_add(
+    let per_cell = BYTES_PER_CELL
+        + if cfg.method == DynamicMethod::HmmGrf {
+            HMM_GRF_BYTES_PER_CELL
+        } else {
+            0
+        };
+    let need = cells.saturating_mul(per_cell).saturating_add(
         band_cells
             .min(cells)
             .saturating_mul(BYTES_PER_CELL_STEP * steps),

@@ -8,8 +8,10 @@
 //! [`Selection`]), from which `merge` fits the prior share of dynamic cells to the whole grid and
 //! rewrites `p_dynamic` and `class` ([`reselect`]), as the single run does after its last band.
 //!
-//! `hmm-mrf` and `hmm-grf` couple every cell through their priors: `plan` refuses them (they need
-//! an iteration across tiles, as `mrf-predict`'s Schwarz rounds, which is not built).
+//! `hmm-mrf` couples every cell through its prior (it would need an iteration across tiles, as
+//! `mrf-predict`'s Schwarz rounds) and `hmm-grf` through its GRF step (waves for EM, the whole
+//! grid's GRF step, and the layers); `plan` refuses both (not built). `map dynamic` bands
+//! `hmm-grf` in one process.
 //!
 //! The merge holds the whole grid's layers (~28 B per cell, as `map dynamic` does) and writes the
 //! outputs of [`crate::dynamic_mapping::write_dynamic_outputs`].
@@ -75,6 +77,15 @@ pub fn plan(
             "{what}: its tiles would need an iteration across tiles, which fieldmap does not \
              build; run map dynamic in one process (dynamic jobs run --method hmm)"
         )));
+    }
+    if cfg.method == DynamicMethod::HmmGrf {
+        return Err(Error::Param(
+            "hmm-grf's GRF step couples cells across local maps: its tiles would need a wave \
+             for EM, the GRF step on the whole grid, and a wave for the layers, which fieldmap \
+             does not build; run map dynamic in one process, which bands it (dynamic jobs run \
+             --method hmm)"
+                .into(),
+        ));
     }
     let input = stamp(&cfg.source.input)?;
     let bands = dynamic_bands(cfg)?;

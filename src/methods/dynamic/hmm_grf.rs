@@ -47,6 +47,7 @@ use rayon::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::evidence::Backend;
+use crate::grid::GridGeometry;
 use crate::methods::dynamic::hmm::{self, EmReport, HmmConfig};
 use crate::methods::dynamic::sequence::Sequences;
 use crate::methods::static_map::grf::{self, GrfConfig, GrfKernel, GrfReport};
@@ -210,7 +211,9 @@ pub fn logit_noise(n: f64, p: f64) -> Option<f64> {
 /// Run `hmm-grf` on `seqs`: EM on the observed cells on `backend` (step 1), the expected counts at
 /// the final parameters (CPU), then the GP posterior of both log-odds maps at every cell on
 /// `backend` (step 2). Cells come back with every parameter set (unobserved ones predicted, still
-/// flagged [`hmm_flag::UNOBSERVED`]), with the posterior variances.
+/// flagged [`hmm_flag::UNOBSERVED`]), with the posterior variances. A banded run calls the three
+/// stages itself: [`em_stage`] band by band, [`grf_stage`] on the whole grid, [`loglik_stage`]
+/// band by band.
 pub fn run_hmm_grf(
     seqs: &Sequences,
     hmm_cfg: &HmmConfig,
@@ -220,7 +223,44 @@ pub fn run_hmm_grf(
 ) -> Result<(Vec<HmmCell>, HmmGrfVariances, HmmGrfReport)> {
     cfg.validate()?;
     let clock = Instant::now();
-    let (mut cells, em) = hmm::run_em(seqs, hmm_cfg, backend, progress)?;
+    let mut em = em_stage(seqs, hmm_cfg, backend, progress)?;
+    let (var, u, v) = grf_stage(&seqs.geometry, &mut em.cells, &em.counts, cfg, backend)?;
+    loglik_stage(seqs, &mut em.cells);
+    let rep = HmmGrfReport {
+        u,
+        v,
+        em_s: em.em_s,
+        counts_s: em.counts_s,
+        seconds: clock.elapsed().as_secs_f64(),
+        em: em.report,
+    };
+    Ok((em.cells, var, rep))
+}
+
+/// What step 1 leaves: EM's cells and, per observed cell, the expected transitions out of each
+/// state at its final parameters.
+pub struct EmStage {
+    /// EM's cells.
+    pub cells: Vec<HmmCell>,
+    /// `[N0·, N1·]` per observed cell.
+    pub counts: Vec<Option<[f64; 2]>>,
+    /// EM's report.
+    pub report: EmReport,
+    /// Seconds of EM.
+    pub em_s: f64,
+    /// Seconds of the expected counts.
+    pub counts_s: f64,
+}
+
+/// Step 1 on `seqs` (the whole grid or one band: cell by cell).
+pub fn em_stage(
+    seqs: &Sequences,
+    hmm_cfg: &HmmConfig,
+    backend: Backend,
+    progress: &indicatif::ProgressBar,
+) -> Result<EmStage> {
+    let clock = Instant::now();
+    let (cells, report) = hmm::run_em(seqs, hmm_cfg, backend, progress)?;
     let em_s = clock.elapsed().as_secs_f64();
     // Expected transition counts at EM's final parameters.
     let t = Instant::now();
@@ -237,18 +277,36 @@ pub fn run_hmm_grf(
             Some([st.n[0][0] + st.n[0][1], st.n[1][0] + st.n[1][1]])
         })
         .collect();
-    let counts_s = t.elapsed().as_secs_f64();
-    let g = seqs.geometry;
+    Ok(EmStage {
+        cells,
+        counts,
+        report,
+        em_s,
+        counts_s: t.elapsed().as_secs_f64(),
+    })
+}
+
+/// Step 2 on the whole grid `g` (`cells` and `counts` of every cell, row 0 first): the GP
+/// posterior of both maps sets every cell's `a`, `b` (and an unobserved cell's `ρ₁`).
+pub fn grf_stage(
+    g: &GridGeometry,
+    cells: &mut [HmmCell],
+    counts: &[Option<[f64; 2]>],
+    cfg: &HmmGrfConfig,
+    backend: Backend,
+) -> Result<(HmmGrfVariances, HmmGrfField, HmmGrfField)> {
+    cfg.validate()?;
+    let g = *g;
     let gcfg = cfg.grf();
     let (ell, margin) = (
         gcfg.ell_cells(g.resolution),
         gcfg.margin_cells(g.resolution),
     );
-    let field = |k: usize| -> Result<(Vec<f32>, Vec<f32>, HmmGrfField)> {
+    let field = |k: usize, cells: &[HmmCell]| -> Result<(Vec<f32>, Vec<f32>, HmmGrfField)> {
         let t = Instant::now();
         let data: Vec<Option<(f64, f64)>> = cells
             .iter()
-            .zip(&counts)
+            .zip(counts)
             .map(|(c, n)| {
                 let p = if k == 0 { c.a } else { c.b } as f64;
                 let n = (*n)?[k];
@@ -288,8 +346,8 @@ pub fn run_hmm_grf(
         };
         Ok((mean, var, f))
     };
-    let (mean_u, var_u, rep_u) = field(0)?;
-    let (mean_v, var_v, rep_v) = field(1)?;
+    let (mean_u, var_u, rep_u) = field(0, cells)?;
+    let (mean_v, var_v, rep_v) = field(1, cells)?;
     let clamp = |x: f32| sigmoid(x as f64).clamp(EPS_P, 1.0 - EPS_P);
     for (i, c) in cells.iter_mut().enumerate() {
         let (a, b) = (clamp(mean_u[i]), clamp(mean_v[i]));
@@ -299,8 +357,13 @@ pub fn run_hmm_grf(
             c.rho1 = (a / (a + b)) as f32;
         }
     }
-    // The chain's log-likelihood at the parameters the GRF set: model selection (`p_dynamic`)
-    // compares the chain the map reports, not EM's.
+    Ok((HmmGrfVariances { u: var_u, v: var_v }, rep_u, rep_v))
+}
+
+/// Step 3 on `seqs` (the whole grid or one band) and its `cells`: the chain's log-likelihood at
+/// the parameters the GRF set. Model selection (`p_dynamic`) compares the chain the map reports,
+/// not EM's.
+pub fn loglik_stage(seqs: &Sequences, cells: &mut [HmmCell]) {
     cells.par_iter_mut().enumerate().for_each(|(i, c)| {
         if c.flags & hmm_flag::UNOBSERVED == 0 {
             let st = stats_gaps(c.a as f64, c.b as f64, c.rho1 as f64, seqs.n_steps, |t| {
@@ -309,15 +372,6 @@ pub fn run_hmm_grf(
             c.loglik = st.loglik as f32;
         }
     });
-    let rep = HmmGrfReport {
-        u: rep_u,
-        v: rep_v,
-        em_s,
-        counts_s,
-        seconds: clock.elapsed().as_secs_f64(),
-        em,
-    };
-    Ok((cells, HmmGrfVariances { u: var_u, v: var_v }, rep))
 }
 
 #[cfg(test)]
