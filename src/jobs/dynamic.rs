@@ -62,7 +62,8 @@ pub struct DynamicTileReport {
 }
 
 /// Plan `cfg` (a `map dynamic` configuration) into the job folder `job`: the tiles are the single
-/// run's bands; the one that fits the emission is fitted here and written as its tile.
+/// run's bands, the emission the whole grid's (with one band, or a given emission, the first band
+/// is fitted here and written as its tile).
 pub fn plan(
     cfg: &DynamicConfig,
     backend: Backend,
