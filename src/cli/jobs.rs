@@ -111,15 +111,20 @@ struct MapArgsOnly {
 }
 
 fn parse_map_args(args: &[String]) -> Result<MapStaticArgs> {
-    let m = MapArgsOnly::command()
+    parse_job_args::<MapArgsOnly>("static", args).map(|m| m.a)
+}
+
+/// A job's `map VERB` arguments parsed by `P`, refused (naming them) where the method would
+/// ignore flags, as on the command line (`super::unused`).
+fn parse_job_args<P: CommandFactory + FromArgMatches>(verb: &str, args: &[String]) -> Result<P> {
+    let what = format!("the job's map {verb} arguments");
+    let m = P::command()
         .try_get_matches_from(args)
-        .map_err(|e| anyhow::anyhow!("the job's map static arguments: {e}"))?;
-    if let Some(msg) = super::unused::unused_flags("static", &m) {
-        anyhow::bail!("the job's map static arguments: {msg}");
+        .map_err(|e| anyhow::anyhow!("{what}: {e}"))?;
+    if let Some(msg) = super::unused::unused_flags(verb, &m) {
+        anyhow::bail!("{what}: {msg}");
     }
-    MapArgsOnly::from_arg_matches(&m)
-        .map(|m| m.a)
-        .map_err(|e| anyhow::anyhow!("the job's map static arguments: {e}"))
+    P::from_arg_matches(&m).map_err(|e| anyhow::anyhow!("{what}: {e}"))
 }
 
 /// `map dynamic`'s parser, for a dynamic job's arguments.
@@ -131,15 +136,7 @@ struct MapDynamicArgsOnly {
 }
 
 fn parse_dynamic_args(args: &[String]) -> Result<MapDynamicArgs> {
-    let m = MapDynamicArgsOnly::command()
-        .try_get_matches_from(args)
-        .map_err(|e| anyhow::anyhow!("the job's map dynamic arguments: {e}"))?;
-    if let Some(msg) = super::unused::unused_flags("dynamic", &m) {
-        anyhow::bail!("the job's map dynamic arguments: {msg}");
-    }
-    MapDynamicArgsOnly::from_arg_matches(&m)
-        .map(|m| m.a)
-        .map_err(|e| anyhow::anyhow!("the job's map dynamic arguments: {e}"))
+    parse_job_args::<MapDynamicArgsOnly>("dynamic", args).map(|m| m.a)
 }
 
 /// A dynamic job's configuration and backend, its relative paths resolved in the plan's folder.

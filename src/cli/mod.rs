@@ -714,7 +714,7 @@ pub struct DigestArgs {
     pub out: PathBuf,
     /// Rows per band (from the north edge; a multiple of 16, the EXR block height). The default
     /// is the tile and band height of 65 536-wide grids.
-    #[arg(long, default_value_t = 512)]
+    #[arg(long, default_value_t = crate::banded::DIGEST_BAND_ROWS)]
     pub band_rows: u32,
     /// Quiet: no progress bar.
     #[arg(long)]

@@ -96,28 +96,7 @@ fn run_hmm_grf_banded(
 ) -> Result<DynamicRun> {
     cfg.grf.validate()?;
     let mut sequences_s = clock.elapsed().as_secs_f64();
-    let band_seqs = |band: RowBand| -> Result<(Sequences, emission::EmissionReport, f64)> {
-        let t = Instant::now();
-        let counts = steps::step_counts(
-            &cfg.source.input,
-            &cfg.source.read,
-            &cfg.source.sensor,
-            cfg.source.max_tile_cells,
-            cfg.step,
-            backend,
-            progress,
-            &plan.survey,
-            plan.geometry,
-            band,
-        )?;
-        let e = match emission {
-            Some(e) => e.clone(),
-            None => emission::choose(cfg.emission, &counts)?,
-        };
-        let seqs = Sequences::from_counts(&counts, &e.emission);
-        progress.reset();
-        Ok((seqs, e, t.elapsed().as_secs_f64()))
-    };
+    let band_seqs = |band| band_sequences(cfg, backend, plan, band, emission, progress);
     let t_method = Instant::now();
     let n = plan.geometry.len();
     let (mut cells, mut counts) = (Vec::with_capacity(n), Vec::with_capacity(n));
@@ -280,6 +259,50 @@ pub struct BandFit {
     pub sequences_s: f64,
 }
 
+/// One band's per-step counts: a pass over the log for its rows.
+fn band_counts(
+    cfg: &DynamicConfig,
+    backend: Backend,
+    plan: &DynamicBands,
+    band: RowBand,
+    progress: &indicatif::ProgressBar,
+) -> Result<StepCounts> {
+    let counts = steps::step_counts(
+        &cfg.source.input,
+        &cfg.source.read,
+        &cfg.source.sensor,
+        cfg.source.max_tile_cells,
+        cfg.step,
+        backend,
+        progress,
+        &plan.survey,
+        plan.geometry,
+        band,
+    );
+    progress.reset();
+    counts
+}
+
+/// One band's sequences coded with `emission` (`None`: the one `--emission` chooses on the band's
+/// counts), the emission used and the seconds counting and coding took.
+fn band_sequences(
+    cfg: &DynamicConfig,
+    backend: Backend,
+    plan: &DynamicBands,
+    band: RowBand,
+    emission: Option<&emission::EmissionReport>,
+    progress: &indicatif::ProgressBar,
+) -> Result<(Sequences, emission::EmissionReport, f64)> {
+    let t = Instant::now();
+    let counts = band_counts(cfg, backend, plan, band, progress)?;
+    let e = match emission {
+        Some(e) => e.clone(),
+        None => emission::choose(cfg.emission, &counts)?,
+    };
+    let seqs = Sequences::from_counts(&counts, &e.emission);
+    Ok((seqs, e, t.elapsed().as_secs_f64()))
+}
+
 /// Count, code and fit one band of `plan` with `emission` (a banded run's
 /// [`whole_grid_emission`], or `None`: the band chooses it by `--emission`, as a run of one band
 /// does). Its `p_dynamic` and `class` are at the band's own prior share of dynamic cells until
@@ -292,27 +315,8 @@ pub fn fit_band(
     emission: Option<&emission::EmissionReport>,
     progress: &indicatif::ProgressBar,
 ) -> Result<BandFit> {
-    let t = Instant::now();
-    let counts = steps::step_counts(
-        &cfg.source.input,
-        &cfg.source.read,
-        &cfg.source.sensor,
-        cfg.source.max_tile_cells,
-        cfg.step,
-        backend,
-        progress,
-        &plan.survey,
-        plan.geometry,
-        band,
-    )?;
-    let em_choice = match emission {
-        Some(e) => e.clone(),
-        None => emission::choose(cfg.emission, &counts)?,
-    };
-    let seqs = Sequences::from_counts(&counts, &em_choice.emission);
-    drop(counts);
-    let sequences_s = t.elapsed().as_secs_f64();
-    progress.reset();
+    let (seqs, em_choice, sequences_s) =
+        band_sequences(cfg, backend, plan, band, emission, progress)?;
     let f = fit(&seqs, cfg, backend, &[], progress)?;
     Ok(BandFit {
         layers: f.layers,
@@ -344,22 +348,7 @@ pub fn whole_grid_emission(
         return Ok(None);
     }
     let t = Instant::now();
-    let counts_of = |band: RowBand| {
-        let c = steps::step_counts(
-            &cfg.source.input,
-            &cfg.source.read,
-            &cfg.source.sensor,
-            cfg.source.max_tile_cells,
-            cfg.step,
-            backend,
-            progress,
-            &plan.survey,
-            plan.geometry,
-            band,
-        );
-        progress.reset();
-        c
-    };
+    let counts_of = |band| band_counts(cfg, backend, plan, band, progress);
     let mut hist = Vec::new();
     let mut weight = 1.0;
     for &band in &plan.bands {

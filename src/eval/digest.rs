@@ -249,7 +249,7 @@ impl Folder {
 }
 
 /// Image rows per block of the maps fieldmap writes (ZIP16).
-const BLOCK_ROWS: usize = 16;
+const BLOCK_ROWS: usize = crate::output::exr::EXR_BLOCK_LINES as usize;
 
 /// The digest of a map built from its bands as a run writes them (north first), instead of
 /// reading the file back: equal to [`digest_map`] of the file written (tested). A banded run and a

@@ -374,16 +374,6 @@ impl Selection {
         self.fallback.extend_from_slice(&other.fallback);
     }
 
-    /// The cells `range` (of a whole grid's selection).
-    pub fn slice(&self, range: std::ops::Range<usize>) -> Selection {
-        Selection {
-            log_bf: self.log_bf[range.clone()].to_vec(),
-            occ: self.occ[range.clone()].to_vec(),
-            est: self.est[range.clone()].to_vec(),
-            fallback: self.fallback[range].to_vec(),
-        }
-    }
-
     /// Bytes per cell of [`Self::to_bytes`].
     pub const CELL_BYTES: usize = 18;
 
