@@ -10,8 +10,9 @@ fieldmap binary (--fieldmap; default the one on PATH). Tiles are idempotent (`fi
 skips a tile already done and writes atomically), so a retried task never merges a half-written
 tile. Needs the `ray` package (pip install ray).
 
-A `mrf-predict` job iterates (Schwarz rounds): the driver runs wave after wave of tiles until
-`fieldmap merge` stops answering 75 ("another round pending"), at most the manifest's rounds + 1.
+A job of several waves (`mrf-predict` and `grf`'s Schwarz rounds, `hmm-grf`'s EM then its GRF
+step) runs wave after wave of tiles until `fieldmap merge` stops answering 75 ("another wave
+pending"), at most the manifest's `waves`.
 
 Testing: FIELDMAP_RAY_KILL_TILE=I makes the first attempt of tile I kill its fieldmap process
 mid-run with SIGKILL, to show the retry (scripts/ray-test).
@@ -58,7 +59,7 @@ def main():
     ap.add_argument("--retries", type=int, default=3, help="retries per tile (default 3)")
     ap.add_argument("--cpus-per-tile", type=float, default=1.0)
     ap.add_argument("--gpus-per-tile", type=float, default=0.0)
-    ap.add_argument("--no-merge", action="store_true", help="run the tiles only (one wave; not for mrf-predict jobs, whose merge decides the next round)")
+    ap.add_argument("--no-merge", action="store_true", help="run the tiles only (one wave; not for jobs of several waves, whose merge decides the next)")
     args = ap.parse_args()
 
     job = os.path.abspath(args.job)
@@ -75,8 +76,7 @@ def main():
         num_cpus=args.cpus_per_tile,
         num_gpus=args.gpus_per_tile,
     )
-    schwarz = manifest.get("schwarz")
-    waves = schwarz["max_rounds"] + 1 if schwarz else 1
+    waves = manifest.get("waves", 1)
     for wave in range(waves):
         refs = [task.remote(fieldmap, job, t["index"], kill_tile) for t in tiles]
         pending, failed = list(refs), []
@@ -90,9 +90,9 @@ def main():
             ray.shutdown()
             print(f"{len(failed)} tiles failed:\n" + "\n".join(failed), file=sys.stderr)
             return 1
-        if args.no_merge and not schwarz:
+        if args.no_merge and waves == 1:
             break
-        # Exit 75: the Schwarz iteration needs another wave before the layers.
+        # Exit 75: the job needs another wave before the layers.
         rc = subprocess.run([fieldmap, "merge", job, "--quiet"]).returncode
         if rc == 0:
             print(f"merged {len(tiles)} tiles after {wave + 1} wave(s)", file=sys.stderr)
@@ -102,7 +102,7 @@ def main():
             print(f"fieldmap merge exited with {rc}", file=sys.stderr)
             return 1
     else:
-        if schwarz:
+        if waves > 1:
             ray.shutdown()
             print(f"not merged after {waves} waves", file=sys.stderr)
             return 1

@@ -589,19 +589,12 @@ fn a_tiled_hmm_job_merges_to_the_single_dynamic_run() {
         "EM's cells"
     );
     assert_eq!(rm["extra"]["tiled"]["tiles"].as_u64(), Some(tiles as u64));
-    // The spatial priors couple every cell: refused, naming what to do.
+    // hmm-mrf's prior couples every cell: refused, naming what to do.
     let o = fieldmap(d, &with(&plan, "m2", "hmm-mrf"));
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
         err.contains("couples every cell") && err.contains("one process"),
-        "{err}"
-    );
-    let o = fieldmap(d, &with(&plan, "m3", "hmm-grf"));
-    assert!(!o.status.success());
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        err.contains("GRF step couples") && err.contains("one process"),
         "{err}"
     );
     // A dynamic job's tiles are the single run's bands: --tile-rows is refused.
@@ -623,6 +616,143 @@ fn a_tiled_hmm_job_merges_to_the_single_dynamic_run() {
     );
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("--tile-rows"));
+}
+
+/// `map dynamic --method hmm-grf` in 30 bands of rows and the same arguments as a dynamic job of
+/// two waves (EM, then the GRF step and the layers, whose local maps read the neighbouring tiles'
+/// EM cells): a tile waits until every tile has done EM, `merge` answers 75 until every tile has
+/// its layers, a tile deleted is rerun to the same layers, and the merged outputs equal the single
+/// run's bit for bit, the GRF step's report (μ₀, s_f², training cells, median noise, local maps
+/// and their work) included.
+#[test]
+fn a_tiled_hmm_grf_job_merges_to_the_single_dynamic_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    ok(
+        &fieldmap(d, &["simulate", "dynamic", "--out", "sim", "-q"]),
+        "simulate dynamic",
+    );
+    let map = |head: &[&'static str], out: &'static str| {
+        let mut a = head.to_vec();
+        a.extend([
+            "--method",
+            "hmm-grf",
+            "--input",
+            "sim/sim.log",
+            "--step",
+            "38.4s",
+            "--codes-budget-mib",
+            "1",
+            "--backend",
+            "cpu",
+            "-q",
+            "--out",
+            out,
+        ]);
+        a
+    };
+    ok(
+        &fieldmap(d, &map(&["map", "dynamic"], "single")),
+        "map dynamic",
+    );
+    let plan = [
+        "plan",
+        "--job",
+        "job",
+        "--dynamic",
+        "--slurm",
+        "--quiet",
+        "--",
+    ];
+    ok(&fieldmap(d, &map(&plan, "merged")), "plan --dynamic");
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(d.join("job/manifest.json")).unwrap()).unwrap();
+    let tiles = manifest["tiles"].as_array().unwrap().len();
+    assert!(tiles >= 3, "{tiles} tiles");
+    assert_eq!(manifest["waves"].as_u64(), Some(2));
+    // The Slurm merge job submits the next wave when merge answers 75.
+    let merge_sh = std::fs::read_to_string(d.join("job/slurm/merge.sbatch")).unwrap();
+    assert!(merge_sh.contains("-eq 75"), "{merge_sh}");
+    // Tile 0 alone: EM, then it waits for the others; merge answers 75.
+    for _ in 0..2 {
+        ok(
+            &fieldmap(d, &["tile", "job", "--index", "0", "--quiet"]),
+            "tile 0",
+        );
+    }
+    assert!(d.join("job/hmm-grf/00000.json").exists());
+    assert!(
+        !d.join("job/tiles/00000.json").exists(),
+        "tile 0 ran its GRF wave early"
+    );
+    let o = fieldmap(d, &["merge", "job", "--quiet"]);
+    assert_eq!(
+        o.status.code(),
+        Some(75),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    ok(
+        &fieldmap(d, &["tile", "job", "--all", "--jobs", "2", "--quiet"]),
+        "tile --all",
+    );
+    // A tile rerun (its record deleted) from the EM files: the same layers and selection.
+    let k = tiles / 2;
+    let (exr, json) = (
+        d.join(format!("job/tiles/{k:05}.exr")),
+        d.join(format!("job/tiles/{k:05}.json")),
+    );
+    let sel = d.join(format!("job/tiles/{k:05}.sel"));
+    let (first, first_sel) = (read_exr(&exr).unwrap(), std::fs::read(&sel).unwrap());
+    std::fs::remove_file(&json).unwrap();
+    let o = fieldmap(d, &["merge", "job", "--quiet"]);
+    assert_eq!(o.status.code(), Some(75), "merge with tile {k} missing");
+    ok(
+        &fieldmap(d, &["tile", "job", "--index", &k.to_string(), "--quiet"]),
+        "tile --index",
+    );
+    assert_same_bits(&first, &read_exr(&exr).unwrap(), "the tile rerun");
+    assert_eq!(
+        first_sel,
+        std::fs::read(&sel).unwrap(),
+        "the rerun's selection"
+    );
+    ok(&fieldmap(d, &["merge", "job", "--quiet"]), "merge");
+    assert_same_bits(
+        &read_exr(&d.join("single/map.exr")).unwrap(),
+        &read_exr(&d.join("merged/map.exr")).unwrap(),
+        "the merged map",
+    );
+    for f in ["class.png", "p01.png", "logit_p10_var.png"] {
+        assert_eq!(
+            std::fs::read(d.join("single").join(f)).unwrap(),
+            std::fs::read(d.join("merged").join(f)).unwrap(),
+            "{f} byte for byte"
+        );
+    }
+    let report = |dir: &str| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(d.join(dir).join("report.json")).unwrap()).unwrap()
+    };
+    let (rs, rm) = (report("single"), report("merged"));
+    assert_eq!(rs["bands"].as_u64(), Some(tiles as u64));
+    for k in ["bands", "prior_dynamic", "classes", "steps", "beams_used"] {
+        assert_eq!(rs[k], rm[k], "report.json {k}");
+    }
+    assert_eq!(rs["em"]["cells_estimated"], rm["em"]["cells_estimated"]);
+    // The GRF step's figures, its times aside.
+    let untimed = |r: &serde_json::Value| {
+        let mut g = r["hmm_grf"][0].clone();
+        for m in ["u", "v"] {
+            g[m]["seconds"] = 0.into();
+            g[m]["grf"]["kernel_s"] = 0.into();
+        }
+        for t in ["seconds", "em_s", "counts_s"] {
+            g[t] = 0.into();
+        }
+        g
+    };
+    assert!(rs["hmm_grf"][0]["u"]["training"].as_u64().unwrap() > 0);
+    assert_eq!(untimed(&rs), untimed(&rm), "report.json hmm_grf");
 }
 
 /// Same grid, same layers in the same order, every cell's bits equal (NaN included); else the

@@ -12,6 +12,7 @@ use clap::{Args, CommandFactory, FromArgMatches, Parser};
 use super::config::{in_input, map_dynamic_config, map_static_config, progress, resolve_backend};
 use super::{MapDynamicArgs, MapStaticArgs};
 use crate::evidence::Backend;
+use crate::jobs::dynamic::DynamicStep;
 use crate::jobs::{self, Manifest};
 use crate::mapping::StaticConfig;
 use crate::methods::dynamic::DynamicConfig;
@@ -330,11 +331,24 @@ fn tile_dynamic(dir: &Path, m: &Manifest, index: usize, quiet: bool) -> Result<(
     let (cfg, backend) = dynamic_job_config(m, quiet)?;
     let pb = progress(quiet, &format!("tile {index}: scans"));
     let input = cfg.source.input.clone();
-    let done = jobs::dynamic::run_tile(m, dir, &cfg, backend, index, &pb)
+    let step = jobs::dynamic::run_tile(m, dir, &cfg, backend, index, &pb)
         .map_err(|e| in_input(e, &input))
         .with_context(|| format!("tile {index} of {}", dir.display()))?;
     pb.finish_and_clear();
-    tile_summary(index, done, quiet);
+    match step {
+        DynamicStep::Skipped => tile_summary(index, None, quiet),
+        DynamicStep::Done(r) => tile_summary(index, Some(*r), quiet),
+        DynamicStep::Waiting if !quiet => eprintln!(
+            "tile {index}: EM done, waiting for the other tiles' (run them, then this again)"
+        ),
+        DynamicStep::Em(r) if !quiet => eprintln!(
+            "tile {index}: EM on rows {}..{} in {:.1} s; its GRF step and layers run in the next wave",
+            r.tile.row0,
+            r.tile.row0 + r.tile.rows,
+            r.seconds
+        ),
+        _ => {}
+    }
     Ok(())
 }
 
@@ -358,28 +372,38 @@ fn tile_summary(index: usize, done: Option<jobs::TileRecord>, quiet: bool) {
 }
 
 /// Every tile not done yet, `jobs` child processes at a time (`fieldmap tile JOB --index I`); for
-/// a Schwarz job (`mrf-predict`), wave after wave until every tile has written its layers.
+/// a job of several waves (a Schwarz job's rounds, `hmm-grf`'s EM then GRF step), wave after wave
+/// until every tile has written its layers.
 fn tile_all(dir: &Path, m: &Manifest, jobs: usize, quiet: bool) -> Result<()> {
-    let Some(opts) = m.schwarz else {
+    if m.waves <= 1 {
         return tile_wave(dir, m, jobs, quiet);
-    };
-    for _ in 0..opts.max_rounds + 1 {
-        if m.tiles.iter().all(|t| jobs::tile_done(dir, t.index)) {
+    }
+    let all_done = || m.tiles.iter().all(|t| jobs::tile_done(dir, t.index));
+    for _ in 0..m.waves {
+        if all_done() {
             break;
         }
         tile_wave(dir, m, jobs, true)?;
         if !quiet {
-            eprintln!(
-                "Schwarz: {} round(s) done",
-                jobs::schwarz::complete_rounds(m, dir)
-            );
+            if m.schwarz.is_some() {
+                eprintln!(
+                    "Schwarz: {} round(s) done",
+                    jobs::schwarz::complete_rounds(m, dir)
+                );
+            } else {
+                eprintln!(
+                    "hmm-grf: EM done in {} of {} tiles",
+                    jobs::hmm_grf::em_done(m, dir),
+                    m.tiles.len()
+                );
+            }
         }
     }
-    if !m.tiles.iter().all(|t| jobs::tile_done(dir, t.index)) {
+    if !all_done() {
         bail!(
             "{}: tiles still without layers after {} waves",
             dir.display(),
-            opts.max_rounds + 1
+            m.waves
         );
     }
     if !quiet {

@@ -285,7 +285,7 @@ fn band_counts(
 
 /// One band's sequences coded with `emission` (`None`: the one `--emission` chooses on the band's
 /// counts), the emission used and the seconds counting and coding took.
-fn band_sequences(
+pub fn band_sequences(
     cfg: &DynamicConfig,
     backend: Backend,
     plan: &DynamicBands,

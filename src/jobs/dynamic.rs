@@ -1,17 +1,17 @@
-//! A dynamic map (`map dynamic`, method `hmm`) as tile jobs. The tiles are the bands of rows the
-//! single run processes one after another (its `--codes-budget-mib`): each band's HMMs are fitted
-//! cell by cell, so a tile is exact, and the merged outputs equal the single run's bit for bit
-//! (`tests/jobs.rs`). What the single run fits to the whole grid, the jobs fit the same way:
-//! `plan` fits the count emission to every band's counts ([`whole_grid_emission`]; with one band,
-//! or a given emission, it fits that band and writes it as its tile) and fixes it in the manifest;
-//! each tile writes, beside its layers, its cells' model-selection record (`NNNNN.sel`,
-//! [`Selection`]), from which `merge` fits the prior share of dynamic cells to the whole grid and
-//! rewrites `p_dynamic` and `class` ([`reselect`]), as the single run does after its last band.
+//! A dynamic map (`map dynamic`) as tile jobs. The tiles are the bands of rows the single run
+//! processes one after another (its `--codes-budget-mib`). For `hmm` each band's HMMs are fitted
+//! cell by cell, so a tile is exact; `hmm-grf` runs in two waves of the same tiles, EM and then
+//! its GRF step and layers ([`super::hmm_grf`]). The merged outputs equal the single run's bit
+//! for bit (`tests/jobs.rs`). What the single run fits to the whole grid, the jobs fit the same
+//! way: `plan` fits the count emission to every band's counts ([`whole_grid_emission`]; with one
+//! band, or a given emission, it fits that band, and for `hmm` writes it as its tile) and fixes
+//! it in the manifest; each tile writes, beside its layers, its cells' model-selection record
+//! (`NNNNN.sel`, [`Selection`]), from which `merge` fits the prior share of dynamic cells to the
+//! whole grid and rewrites `p_dynamic` and `class` ([`reselect`]), as the single run does after
+//! its last band.
 //!
-//! `hmm-mrf` couples every cell through its prior (it would need an iteration across tiles, as
-//! `mrf-predict`'s Schwarz rounds) and `hmm-grf` through its GRF step (waves for EM, the whole
-//! grid's GRF step, and the layers); `plan` refuses both (not built). `map dynamic` bands
-//! `hmm-grf` in one process.
+//! `hmm-mrf` couples every cell through its prior (it would need MAP-EM rounds across tiles, as
+//! `mrf-predict`'s Schwarz rounds, and does not band even in one process); `plan` refuses it.
 //!
 //! The merge holds the whole grid's layers (~28 B per cell, as `map dynamic` does) and writes the
 //! outputs of [`crate::dynamic_mapping::write_dynamic_outputs`].
@@ -22,8 +22,8 @@ use std::time::Instant;
 use super::{FORMAT, MANIFEST, Manifest, TileRecord, TileSpec, check_input, stamp, tile_files};
 use crate::banded::{self, BandedReport};
 use crate::dynamic_mapping::{
-    BandFit, DynamicBands, couples, dynamic_bands, empty_layers, fit_band, place_band, reselect,
-    whole_grid_emission,
+    BandFit, DynamicBands, band_sequences, couples, dynamic_bands, empty_layers, fit_band,
+    place_band, reselect, whole_grid_emission,
 };
 use crate::error::{Error, Location, Result};
 use crate::evidence::{AccumulateReport, Backend};
@@ -38,7 +38,7 @@ use crate::output;
 /// What `plan` fixed for every tile of a dynamic job.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct DynamicFitted {
-    /// The method (`hmm`).
+    /// The method (`hmm` or `hmm-grf`).
     pub method: DynamicMethod,
     /// The tile whose band fitted the emission, which plan wrote (one band, or a given
     /// emission); `None`: the emission is the whole grid's, fitted by plan band by band.
@@ -59,6 +59,9 @@ pub struct DynamicTileReport {
     /// The prior share of dynamic cells of its layers (the band's own fit unless given; the
     /// merge refits it to the whole grid).
     pub prior_dynamic: f64,
+    /// An `hmm-grf` tile's GRF work and EM times.
+    #[serde(default)]
+    pub hmm_grf: Option<super::hmm_grf::HmmGrfTile>,
 }
 
 /// Plan `cfg` (a `map dynamic` configuration) into the job folder `job`: the tiles are the single
@@ -76,25 +79,27 @@ pub fn plan(
     if let Some(what) = couples(cfg.method) {
         return Err(Error::Param(format!(
             "{what}: its tiles would need an iteration across tiles, which fieldmap does not \
-             build; run map dynamic in one process (dynamic jobs run --method hmm)"
+             build; run map dynamic in one process (dynamic jobs run --method hmm or hmm-grf)"
         )));
     }
-    if cfg.method == DynamicMethod::HmmGrf {
-        return Err(Error::Param(
-            "hmm-grf's GRF step couples cells across local maps: its tiles would need a wave \
-             for EM, the GRF step on the whole grid, and a wave for the layers, which fieldmap \
-             does not build; run map dynamic in one process, which bands it (dynamic jobs run \
-             --method hmm)"
-                .into(),
-        ));
-    }
+    cfg.grf.validate()?;
+    let grf = cfg.method == DynamicMethod::HmmGrf;
     let input = stamp(&cfg.source.input)?;
     let bands = dynamic_bands(cfg)?;
     let clock = Instant::now();
     let (emission, fitted) = match whole_grid_emission(cfg, backend, &bands, progress)? {
         Some(e) => (e, None),
+        // One band, or an emission given: the first band's own. hmm-grf's tiles start from
+        // EM, so only the emission is kept.
+        None if grf => {
+            let b = bands.bands[0];
+            (
+                band_sequences(cfg, backend, &bands, b, None, progress)?.1,
+                None,
+            )
+        }
         None => {
-            // One band, or an emission given: the first band's own (it is then written here).
+            // hmm: the band is fitted whole, and written here as its tile.
             let f = fit_band(cfg, backend, &bands, bands.bands[0], None, progress)?;
             (f.emission.clone(), Some(f))
         }
@@ -113,6 +118,7 @@ pub fn plan(
         mrf: None,
         grf: None,
         schwarz: None,
+        waves: if grf { 2 } else { 1 },
         dynamic: Some(DynamicFitted {
             method: cfg.method,
             fitted_tile: fitted.as_ref().map(|_| 0),
@@ -145,8 +151,21 @@ pub fn fitted(m: &Manifest) -> Result<&DynamicFitted> {
     })
 }
 
-/// Run tile `index` of the dynamic job `m` (folder `job`; `cfg` parsed from its `map_args`).
-/// `Ok(None)` if it was already done (skipped), else its record.
+/// What a dynamic tile job did.
+#[derive(Debug, Clone)]
+pub enum DynamicStep {
+    /// Its layers were already written.
+    Skipped,
+    /// `hmm-grf`: it has done its EM wave; other tiles have not yet.
+    Waiting,
+    /// `hmm-grf`: it ran its EM wave.
+    Em(Box<super::hmm_grf::EmRecord>),
+    /// It wrote its layers.
+    Done(Box<TileRecord>),
+}
+
+/// Run tile `index` of the dynamic job `m` (folder `job`; `cfg` parsed from its `map_args`): its
+/// layers, or for `hmm-grf` its next wave.
 pub fn run_tile(
     m: &Manifest,
     job: &Path,
@@ -154,15 +173,18 @@ pub fn run_tile(
     backend: Backend,
     index: usize,
     progress: &indicatif::ProgressBar,
-) -> Result<Option<TileRecord>> {
+) -> Result<DynamicStep> {
     let clock = Instant::now();
     let d = fitted(m)?;
     let tile = m.tile(index)?;
     if super::tile_done(job, index) {
-        return Ok(None);
+        return Ok(DynamicStep::Skipped);
     }
     check_input(m, &cfg.source)?;
     let bands = same_bands(m, cfg)?;
+    if d.method == DynamicMethod::HmmGrf {
+        return super::hmm_grf::step(m, job, cfg, backend, &bands, index, progress);
+    }
     // The manifest's emission for every tile (the fitted one included, when it is rerun: the
     // emission it fitted gives it the same codes).
     let f = fit_band(
@@ -173,7 +195,7 @@ pub fn run_tile(
         Some(&d.emission),
         progress,
     )?;
-    write_tile(job, tile, &f, clock).map(Some)
+    write_tile(job, tile, &f, clock).map(|r| DynamicStep::Done(Box::new(r)))
 }
 
 /// The configuration's bands must be the manifest's tiles.
@@ -217,6 +239,7 @@ fn write_tile(job: &Path, tile: TileSpec, f: &BandFit, clock: Instant) -> Result
             steps,
             sequences_s: f.sequences_s,
             prior_dynamic: f.prior_dynamic,
+            hmm_grf: None,
         }),
     };
     output::report::write_json(&json, &record)?;
@@ -232,6 +255,20 @@ pub fn merge(
     cfg: &DynamicConfig,
 ) -> Result<(DynamicRun, f64, Option<u64>)> {
     let d = fitted(m)?;
+    if m.waves > 1 && !m.tiles.iter().all(|t| super::tile_done(job, t.index)) {
+        return Err(Error::Pending(format!(
+            "{}: {} of {} tiles have done EM, {} have their layers: run the tiles again \
+             (`fieldmap tile {} --all`, or another array) and merge after them",
+            job.display(),
+            super::hmm_grf::em_done(m, job),
+            m.tiles.len(),
+            m.tiles
+                .iter()
+                .filter(|t| super::tile_done(job, t.index))
+                .count(),
+            job.display()
+        )));
+    }
     super::require_tiles(m, job)?;
     // The prior share of dynamic cells is the whole grid's, as the single run fits it after its
     // last band (one tile: its own already).
@@ -241,6 +278,7 @@ pub fn merge(
     let mut layers: Option<LayerSet> = None;
     let (mut em, mut sequences_s) = (EmReport::default(), 0.0);
     let mut steps = StepStats::default();
+    let mut grf_tiles = Vec::new();
     let (mut seconds_max, mut rss_max) = (0.0f64, None::<u64>);
     for t in &m.tiles {
         let (record, part) = super::read_tile(m, job, t)?;
@@ -283,6 +321,7 @@ pub fn merge(
             selection.extend(&part);
         }
         priors.push(r.prior_dynamic);
+        grf_tiles.extend(r.hmm_grf);
         em.merge(&r.em);
         sequences_s += r.sequences_s;
         steps = r.steps;
@@ -295,6 +334,21 @@ pub fn merge(
         reselect(&mut layers, &selection, prior, cfg.hmm.p_dynamic_threshold);
         priors = vec![prior; m.tiles.len()];
     }
+    let mut grf = Vec::new();
+    if d.method == DynamicMethod::HmmGrf {
+        if grf_tiles.len() != m.tiles.len() {
+            return Err(Error::Param(format!(
+                "{}: {} of {} tile records have no hmm-grf figures: plan the job again",
+                job.display(),
+                m.tiles.len() - grf_tiles.len(),
+                m.tiles.len()
+            )));
+        }
+        let r = super::hmm_grf::report(m, job, cfg, &grf_tiles, &em)?;
+        // EM covers step 1; its time is the whole method's, as in the single run.
+        em.em_s = r.seconds;
+        grf.push(r);
+    }
     let run = DynamicRun {
         sequences: None,
         steps,
@@ -305,7 +359,7 @@ pub fn merge(
         prior_dynamic: priors,
         bands: m.tiles.len(),
         mrf: Vec::new(),
-        grf: Vec::new(),
+        grf,
     };
     Ok((run, seconds_max, rss_max))
 }

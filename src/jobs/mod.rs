@@ -24,6 +24,7 @@
 //! before they start.
 
 pub mod dynamic;
+pub mod hmm_grf;
 pub mod schwarz;
 
 use std::io::Read;
@@ -47,7 +48,7 @@ use crate::output;
 pub const MANIFEST: &str = "manifest.json";
 
 /// The manifest's format tag (checked when a job is loaded).
-pub const FORMAT: &str = "fieldmap-job/2";
+pub const FORMAT: &str = "fieldmap-job/3";
 
 /// What `plan` fixed for every tile and for `merge`.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -81,6 +82,9 @@ pub struct Manifest {
     /// The Schwarz iteration of a `mrf-predict` or `grf` job (`None`: one wave of tiles, no rounds).
     #[serde(default)]
     pub schwarz: Option<SchwarzOptions>,
+    /// Waves of tiles, at most, before every tile has its layers: 1, a Schwarz job's rounds + 1,
+    /// an `hmm-grf` job's 2. A job of more waves answers `merge` with exit 75 until its last.
+    pub waves: usize,
     /// A dynamic job's method and what its first band fixed (`None`: a static job; its
     /// `map_args` are then `map static`'s, else `map dynamic`'s).
     #[serde(default)]
@@ -325,6 +329,11 @@ pub fn plan(
         mrf,
         grf,
         schwarz: iterated.then_some(schwarz_opts),
+        waves: if iterated {
+            schwarz_opts.max_rounds + 1
+        } else {
+            1
+        },
         dynamic: None,
         out,
         tiles: bands
@@ -345,7 +354,7 @@ pub fn plan(
 /// Create `job/tiles`, empty: a new plan invalidates every tile (and round) of the old one.
 fn fresh_job_folder(job: &Path) -> Result<()> {
     let tiles = job.join("tiles");
-    for old in [&tiles, &job.join("schwarz")] {
+    for old in [&tiles, &job.join("schwarz"), &job.join("hmm-grf")] {
         if old.exists() {
             std::fs::remove_dir_all(old).map_err(|e| Error::io(old, e))?;
         }
@@ -663,9 +672,10 @@ pub fn write_slurm(
         q(exe),
         q(&job)
     );
-    // A Schwarz job's merge finds the next round pending (exit 75) until the iteration ends:
+    // A job of several waves (Schwarz rounds, hmm-grf's EM then GRF) has its merge find the
+    // next wave pending (exit 75) until the last:
     // it then submits the next wave of tiles and itself after them.
-    let run_merge = if m.schwarz.is_some() {
+    let run_merge = if m.waves > 1 {
         format!(
             "set -uo pipefail\nrc=0\n{} merge {} --quiet || rc=$?\nif [ \"$rc\" -eq 75 ]; then\n  \
              cd {}\n  array=$(sbatch --parsable tiles.sbatch) || exit 1\n  \

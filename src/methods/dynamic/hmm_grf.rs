@@ -47,7 +47,7 @@ use rayon::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::evidence::Backend;
-use crate::grid::GridGeometry;
+use crate::grid::{GridGeometry, RowBand};
 use crate::methods::dynamic::hmm::{self, EmReport, HmmConfig};
 use crate::methods::dynamic::sequence::Sequences;
 use crate::methods::static_map::grf::{self, GrfConfig, GrfKernel, GrfReport};
@@ -286,6 +286,161 @@ pub fn em_stage(
     })
 }
 
+/// The training values of map `k` (0: `u = logit(p01)`, 1: `v = logit(p10)`) per cell: the
+/// corrected log odds and its noise ([`corrected_logit`], [`logit_noise`]) of an observed cell
+/// with enough expected transitions out of the state, `None` elsewhere.
+pub fn training_data(
+    cells: &[HmmCell],
+    counts: &[Option<[f64; 2]>],
+    k: usize,
+) -> Vec<Option<(f64, f64)>> {
+    cells
+        .iter()
+        .zip(counts)
+        .map(|(c, n)| {
+            let p = if k == 0 { c.a } else { c.b } as f64;
+            let n = (*n)?[k];
+            logit_noise(n, p).map(|s2| (corrected_logit(n, p), s2))
+        })
+        .collect()
+}
+
+/// Count, mean and sum of squared deviations of training values (Welford), so that a grid's
+/// moments are those of its rows combined in order ([`Moments::merge`], Chan et al.): the same
+/// bits whether one process holds every row or each tile job its own ([`row_moments`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Moments {
+    /// Values.
+    pub n: u64,
+    /// Their mean.
+    pub mean: f64,
+    /// Their sum of squared deviations from the mean.
+    pub m2: f64,
+}
+
+impl Moments {
+    fn push(&mut self, x: f64) {
+        self.n += 1;
+        let d = x - self.mean;
+        self.mean += d / self.n as f64;
+        self.m2 += d * (x - self.mean);
+    }
+
+    /// Add the values of `o` (which come after this one's).
+    pub fn merge(&mut self, o: &Moments) {
+        if o.n == 0 {
+            return;
+        }
+        if self.n == 0 {
+            *self = *o;
+            return;
+        }
+        let n = self.n + o.n;
+        let d = o.mean - self.mean;
+        self.mean += d * (o.n as f64 / n as f64);
+        self.m2 += o.m2 + d * d * (self.n as f64 * o.n as f64 / n as f64);
+        self.n = n;
+    }
+
+    /// The moments of `rows`, combined in order.
+    pub fn of_rows(rows: &[Moments]) -> Moments {
+        let mut m = Moments::default();
+        for r in rows {
+            m.merge(r);
+        }
+        m
+    }
+}
+
+/// The moments of the training values of each row of `data` (`width` cells a row).
+pub fn row_moments(data: &[Option<(f64, f64)>], width: usize) -> Vec<Moments> {
+    data.chunks(width.max(1))
+        .map(|row| {
+            let mut m = Moments::default();
+            for (y, _) in row.iter().flatten() {
+                m.push(*y);
+            }
+            m
+        })
+        .collect()
+}
+
+/// What fixes one map's GP regression, from the whole grid's training values (their moments).
+#[derive(Debug, Clone, Copy)]
+pub struct FieldPlan {
+    /// Kernel, ℓ, `s_f²` and μ₀.
+    pub params: GrfParams,
+    /// Core side of a local map, cells.
+    pub tile: u32,
+    /// Margin, cells.
+    pub margin: u32,
+    /// Training cells of the whole grid.
+    pub training: u64,
+    /// μ₀ (log odds; `params` holds it in f32).
+    pub mu0: f64,
+    /// `s_f²` (`params` holds it in f32).
+    pub sf2: f64,
+}
+
+impl FieldPlan {
+    /// The plan of a map whose training values over the grid `g` have `moments`: μ₀ their mean
+    /// unless `cfg.prior_mean` (logit(0.05) with no training value), `s_f²` `max(1, var)` unless
+    /// given, the tile [`grf::auto_tile`] of the training share unless given.
+    pub fn new(cfg: &HmmGrfConfig, g: &GridGeometry, moments: &Moments) -> FieldPlan {
+        let gcfg = cfg.grf();
+        let (ell, margin) = (
+            gcfg.ell_cells(g.resolution),
+            gcfg.margin_cells(g.resolution),
+        );
+        let n = moments.n;
+        let mu0 = match (cfg.prior_mean, n) {
+            (Some(p), _) => logit(p),
+            (None, 0) => logit(0.05),
+            (None, _) => moments.mean,
+        };
+        // `grf::default_sf2`'s population variance, from the moments.
+        let var = if n == 0 { 0.0 } else { moments.m2 / n as f64 };
+        let sf2 = cfg.sf2.unwrap_or(var.max(1.0));
+        let tile = cfg
+            .tile
+            .unwrap_or_else(|| grf::auto_tile(n as f64 / g.len().max(1) as f64, margin, 1));
+        FieldPlan {
+            params: GrfParams {
+                n_tiles: 0,
+                kernel: cfg.kernel.code(),
+                ell: ell as f32,
+                sf2: sf2 as f32,
+                mu0: mu0 as f32,
+                ..GrfParams::default()
+            },
+            tile,
+            margin,
+            training: n,
+            mu0,
+            sf2,
+        }
+    }
+
+    /// The report of this map's regression, given the median noise of its training values and
+    /// the work.
+    pub fn report(&self, noise_median: f64, grf: GrfReport, seconds: f64) -> HmmGrfField {
+        HmmGrfField {
+            training: self.training,
+            mu0: self.mu0,
+            sf2: self.sf2,
+            noise_median,
+            grf,
+            seconds,
+        }
+    }
+}
+
+/// The median of `noise` (the element at `len / 2` of the sorted values; NaN if empty).
+pub fn median(mut noise: Vec<f64>) -> f64 {
+    noise.sort_by(f64::total_cmp);
+    noise.get(noise.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
 /// Step 2 on the whole grid `g` (`cells` and `counts` of every cell, row 0 first): the GP
 /// posterior of both maps sets every cell's `a`, `b` (and an unobserved cell's `ρ₁`).
 pub fn grf_stage(
@@ -296,58 +451,64 @@ pub fn grf_stage(
     backend: Backend,
 ) -> Result<(HmmGrfVariances, HmmGrfField, HmmGrfField)> {
     cfg.validate()?;
-    let g = *g;
-    let gcfg = cfg.grf();
-    let (ell, margin) = (
-        gcfg.ell_cells(g.resolution),
-        gcfg.margin_cells(g.resolution),
-    );
     let field = |k: usize, cells: &[HmmCell]| -> Result<(Vec<f32>, Vec<f32>, HmmGrfField)> {
         let t = Instant::now();
-        let data: Vec<Option<(f64, f64)>> = cells
-            .iter()
-            .zip(counts)
-            .map(|(c, n)| {
-                let p = if k == 0 { c.a } else { c.b } as f64;
-                let n = (*n)?[k];
-                logit_noise(n, p).map(|s2| (corrected_logit(n, p), s2))
-            })
-            .collect();
-        let train: Vec<(f64, f64)> = data.iter().flatten().copied().collect();
-        let mu0 = match (cfg.prior_mean, train.len()) {
-            (Some(p), _) => logit(p),
-            (None, 0) => logit(0.05),
-            (None, n) => train.iter().map(|d| d.0).sum::<f64>() / n as f64,
-        };
-        let sf2 = cfg
-            .sf2
-            .unwrap_or_else(|| grf::default_sf2(train.iter().map(|d| d.0)));
-        let mut noise: Vec<f64> = train.iter().map(|d| d.1).collect();
-        noise.sort_by(f64::total_cmp);
-        let params = GrfParams {
-            n_tiles: 0,
-            kernel: cfg.kernel.code(),
-            ell: ell as f32,
-            sf2: sf2 as f32,
-            mu0: mu0 as f32,
-            ..GrfParams::default()
-        };
-        let tile = cfg.tile.unwrap_or_else(|| {
-            grf::auto_tile(train.len() as f64 / g.len().max(1) as f64, margin, 1)
-        });
-        let (mean, var, rep) = grf::grf_field(&g, &data, params, tile, margin, backend)?;
-        let f = HmmGrfField {
-            training: train.len() as u64,
-            mu0,
-            sf2,
-            noise_median: noise.get(noise.len() / 2).copied().unwrap_or(f64::NAN),
-            grf: rep,
-            seconds: t.elapsed().as_secs_f64(),
-        };
+        let data = training_data(cells, counts, k);
+        let moments = Moments::of_rows(&row_moments(&data, g.width as usize));
+        let plan = FieldPlan::new(cfg, g, &moments);
+        let noise = median(data.iter().flatten().map(|d| d.1).collect());
+        let (mean, var, rep) =
+            grf::grf_field(g, &data, plan.params, plan.tile, plan.margin, backend)?;
+        let f = plan.report(noise, rep, t.elapsed().as_secs_f64());
         Ok((mean, var, f))
     };
     let (mean_u, var_u, rep_u) = field(0, cells)?;
     let (mean_v, var_v, rep_v) = field(1, cells)?;
+    set_parameters(cells, &mean_u, &mean_v);
+    Ok((HmmGrfVariances { u: var_u, v: var_v }, rep_u, rep_v))
+}
+
+/// Step 2 on the rows `rows` of the whole grid `g` only (a tile job's band): `cells` and `counts`
+/// are those of the rows `window` (at least [`grf::field_window`] of `rows` for both plans),
+/// `plans` the two maps' [`FieldPlan`]s of the whole grid. Returns the cells of `rows` with their
+/// parameters set, the variances there and the work of both maps' local maps that start in
+/// `rows` ([`grf::grf_field_rows`]): each cell the same bits as [`grf_stage`] gives it.
+pub fn grf_stage_rows(
+    g: &GridGeometry,
+    window: RowBand,
+    cells: &[HmmCell],
+    counts: &[Option<[f64; 2]>],
+    rows: RowBand,
+    plans: &[FieldPlan; 2],
+    backend: Backend,
+) -> Result<(Vec<HmmCell>, HmmGrfVariances, [GrfReport; 2])> {
+    let w = g.width as usize;
+    let mut out = Vec::new();
+    for (k, plan) in plans.iter().enumerate() {
+        let data = training_data(cells, counts, k);
+        out.push(grf::grf_field_rows(
+            g,
+            &data,
+            window,
+            rows,
+            plan.params,
+            plan.tile,
+            plan.margin,
+            backend,
+        )?);
+    }
+    let (mean_v, var_v, rep_v) = out.pop().expect("two maps");
+    let (mean_u, var_u, rep_u) = out.pop().expect("two maps");
+    let own =
+        (rows.row0 - window.row0) as usize * w..(rows.row0 - window.row0 + rows.rows) as usize * w;
+    let mut band = cells[own].to_vec();
+    set_parameters(&mut band, &mean_u, &mean_v);
+    Ok((band, HmmGrfVariances { u: var_u, v: var_v }, [rep_u, rep_v]))
+}
+
+/// The GP posterior means `mean_u`, `mean_v` (log odds) as the cells' parameters: `a`, `b`
+/// clamped as EM's, and an unobserved cell's `ρ₁ = a/(a + b)`.
+fn set_parameters(cells: &mut [HmmCell], mean_u: &[f32], mean_v: &[f32]) {
     let clamp = |x: f32| sigmoid(x as f64).clamp(EPS_P, 1.0 - EPS_P);
     for (i, c) in cells.iter_mut().enumerate() {
         let (a, b) = (clamp(mean_u[i]), clamp(mean_v[i]));
@@ -357,7 +518,6 @@ pub fn grf_stage(
             c.rho1 = (a / (a + b)) as f32;
         }
     }
-    Ok((HmmGrfVariances { u: var_u, v: var_v }, rep_u, rep_v))
 }
 
 /// Step 3 on `seqs` (the whole grid or one band) and its `cells`: the chain's log-likelihood at
@@ -378,6 +538,99 @@ pub fn loglik_stage(seqs: &Sequences, cells: &mut [HmmCell]) {
 mod tests {
     use super::*;
     use kernels_ref::rng::SplitMix64;
+
+    /// Step 2 of a band of rows ([`grf_stage_rows`], what a tile job computes, from the rows its
+    /// local maps train on) gives its cells the same bits as the whole grid's [`grf_stage`], on
+    /// seeded random cells of a 41 × 53 grid (not a multiple of any tile side) cut into bands of
+    /// 1, 7 and 19 rows; the bands' work adds up to the whole grid's.
+    #[test]
+    fn a_band_of_rows_gets_the_whole_grids_gp_step_bit_for_bit() {
+        let g = GridGeometry::new(0.0, 0.0, 0.1, 41, 53).unwrap();
+        let mut rng = SplitMix64::new(17);
+        let n = g.len();
+        let (mut cells, mut counts) = (Vec::with_capacity(n), Vec::with_capacity(n));
+        for _ in 0..n {
+            let mut c = HmmCell::start(rng.uniform() as f32 * 0.3, rng.uniform() as f32 * 0.6);
+            if rng.uniform() < 0.35 {
+                c.flags |= hmm_flag::UNOBSERVED;
+                counts.push(None);
+            } else {
+                counts.push(Some([rng.uniform() * 80.0, rng.uniform() * 20.0]));
+            }
+            cells.push(c);
+        }
+        let cfg = HmmGrfConfig::default();
+        let mut whole = cells.clone();
+        let (var, u, v) = grf_stage(&g, &mut whole, &counts, &cfg, Backend::Cpu).unwrap();
+        let w = g.width as usize;
+        let plans: [FieldPlan; 2] = std::array::from_fn(|k| {
+            let data = training_data(&cells, &counts, k);
+            FieldPlan::new(&cfg, &g, &Moments::of_rows(&row_moments(&data, w)))
+        });
+        assert_eq!((plans[0].mu0, plans[1].sf2), (u.mu0, v.sf2));
+        for band_rows in [1u32, 7, 19] {
+            let mut work = [0.0f64; 2];
+            for row0 in (0..g.height).step_by(band_rows as usize) {
+                let rows = RowBand {
+                    row0,
+                    rows: band_rows.min(g.height - row0),
+                };
+                let win = plans.iter().fold(rows, |a, p| {
+                    let b = grf::field_window(&g, rows, p.tile, p.margin);
+                    let lo = a.row0.min(b.row0);
+                    let hi = (a.row0 + a.rows).max(b.row0 + b.rows);
+                    RowBand {
+                        row0: lo,
+                        rows: hi - lo,
+                    }
+                });
+                let r = win.row0 as usize * w..(win.row0 + win.rows) as usize * w;
+                let (band, bv, reps) = grf_stage_rows(
+                    &g,
+                    win,
+                    &cells[r.clone()],
+                    &counts[r],
+                    rows,
+                    &plans,
+                    Backend::Cpu,
+                )
+                .unwrap();
+                let own = row0 as usize * w..(row0 + rows.rows) as usize * w;
+                for (i, (a, b)) in band.iter().zip(&whole[own.clone()]).enumerate() {
+                    assert_eq!(
+                        bytemuck::bytes_of(a),
+                        bytemuck::bytes_of(b),
+                        "band {rows:?} cell {i}"
+                    );
+                }
+                assert!(
+                    bv.u.iter()
+                        .zip(&var.u[own.clone()])
+                        .all(|(a, b)| a.to_bits() == b.to_bits())
+                );
+                assert!(
+                    bv.v.iter()
+                        .zip(&var.v[own])
+                        .all(|(a, b)| a.to_bits() == b.to_bits())
+                );
+                work[0] += reps[0].element_updates;
+                work[1] += reps[1].flops;
+            }
+            assert_eq!(
+                work,
+                [u.grf.element_updates, v.grf.flops],
+                "{band_rows} rows a band"
+            );
+        }
+        // The moments of rows combined in order match the two-pass ones.
+        let data = training_data(&cells, &counts, 0);
+        let ys: Vec<f64> = data.iter().flatten().map(|d| d.0).collect();
+        let m = Moments::of_rows(&row_moments(&data, w));
+        let mean = ys.iter().sum::<f64>() / ys.len() as f64;
+        let var2 = ys.iter().map(|y| (y - mean).powi(2)).sum::<f64>() / ys.len() as f64;
+        assert_eq!(m.n, ys.len() as u64);
+        assert!((m.mean - mean).abs() < 1e-12 && (m.m2 / m.n as f64 - var2).abs() < 1e-10);
+    }
 
     /// The noise is the binomial MLE's variance in log odds: over many samples of `n` Bernoulli(p)
     /// trials, the empirical variance of `logit(k/n)` matches `logit_noise(n, p)`.

@@ -38,7 +38,7 @@ use rayon::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::evidence::{Backend, Counts};
-use crate::grid::{GridGeometry, LayerSet};
+use crate::grid::{GridGeometry, LayerSet, RowBand};
 use crate::methods::static_map::beam_model::{EvidenceModel, SensorRates};
 use crate::methods::static_map::grf_solve::{GrfSolver, Layout, grf_update_cholesky};
 use crate::methods::static_map::mrf::{FitMode, NoiseModel, observations};
@@ -506,30 +506,115 @@ pub fn grf_field(
             geometry.len()
         )));
     }
-    let mut rep = GrfReport {
+    let mut rep = field_report(params, tile, margin);
+    let (mean, var) = predict_tiles(
+        geometry,
+        data,
+        params,
+        &field_plan(tile, margin, backend),
+        &mut rep,
+        &indicatif::ProgressBar::hidden(),
+        true,
+    )?;
+    Ok((mean, var, rep))
+}
+
+/// The report [`grf_field`] starts from: its plan, no work yet.
+pub fn field_report(params: GrfParams, tile: u32, margin: u32) -> GrfReport {
+    GrfReport {
         margin_cells: margin,
         ell_cells: params.ell as f64,
         sf2: params.sf2 as f64,
         refine: 1,
         tile,
         ..GrfReport::default()
-    };
-    let plan = TilePlan {
+    }
+}
+
+fn field_plan(tile: u32, margin: u32, backend: Backend) -> TilePlan {
+    TilePlan {
         tile,
         rho: 1,
         margin,
         backend,
         solver: GrfSolver::Recursive,
-    };
-    let (mean, var) = predict_tiles(
-        geometry,
-        data,
-        params,
-        &plan,
-        &mut rep,
-        &indicatif::ProgressBar::hidden(),
-        true,
-    )?;
+    }
+}
+
+/// The rows [`grf_field_rows`] needs the observations of to predict `rows` of `geometry`: the
+/// rows of the local maps that reach into `rows` (their tile rows count from row 0), with `margin`
+/// rows around them, clipped to the grid.
+pub fn field_window(geometry: &GridGeometry, rows: RowBand, tile: u32, margin: u32) -> RowBand {
+    let lo = (rows.row0 / tile * tile).saturating_sub(margin);
+    let hi = ((rows.row0 + rows.rows).div_ceil(tile) * tile + margin).min(geometry.height);
+    RowBand {
+        row0: lo,
+        rows: hi - lo,
+    }
+}
+
+/// [`grf_field`] on the rows `rows` of `geometry` only, from the observations of the rows `window`
+/// (`data`, row-major from `window.row0`; at least [`field_window`] of `rows`): the local maps
+/// that reach into `rows`, each exactly as the whole-grid call computes it, so their values are
+/// the same bits. Returns the mean and variance of the cells of `rows`; the report counts the work
+/// of the local maps whose tile row starts in `rows` only, so that the reports of a grid's bands
+/// add up to the whole grid's (a tile row across two bands is computed by both).
+#[expect(
+    clippy::too_many_arguments,
+    reason = "grf_field's arguments and the two row ranges"
+)]
+pub fn grf_field_rows(
+    geometry: &GridGeometry,
+    data: &[Option<(f64, f64)>],
+    window: RowBand,
+    rows: RowBand,
+    params: GrfParams,
+    tile: u32,
+    margin: u32,
+    backend: Backend,
+) -> Result<(Vec<f32>, Vec<f32>, GrfReport)> {
+    let w = geometry.width as usize;
+    let need = field_window(geometry, rows, tile.max(1), margin);
+    let covers = window.row0 <= need.row0 && need.row0 + need.rows <= window.row0 + window.rows;
+    if tile == 0 || data.len() != window.rows as usize * w || !covers {
+        return Err(Error::Param(format!(
+            "grf_field_rows: {} data for rows {window:?} of width {w}, rows {rows:?} need \
+             {need:?}, tile {tile}",
+            data.len()
+        )));
+    }
+    let mut rep = field_report(params, tile, margin);
+    let plan = field_plan(tile, margin, backend);
+    let n = rows.rows as usize * w;
+    let (mut mean, mut var) = (vec![0.0f32; n], vec![0.0f32; n]);
+    let end = rows.row0 + rows.rows;
+    for tr in rows.row0 / tile..end.div_ceil(tile) {
+        let owned = (rows.row0..end).contains(&(tr * tile));
+        let mut shared = GrfReport::default();
+        let r = if owned { &mut rep } else { &mut shared };
+        let (batch, m, v) = solve_tile_row(
+            geometry,
+            data,
+            window.row0,
+            (tile, 1),
+            tr,
+            params,
+            &plan,
+            true,
+            r,
+        )?;
+        for (t, &(c0, r0, cw, ch)) in batch.tiles.iter().zip(&batch.cores) {
+            let first = (t.point0 + t.n_train) as usize;
+            for k in 0..(cw * ch) as usize {
+                let r = r0 + (k / cw as usize) as u32;
+                if (rows.row0..end).contains(&r) {
+                    let ix = (r - rows.row0) as usize * w + c0 as usize + k % cw as usize;
+                    mean[ix] = m[first + k];
+                    var[ix] = v[first + k];
+                }
+            }
+        }
+    }
     Ok((mean, var, rep))
 }
 
@@ -561,7 +646,7 @@ pub(crate) fn predict_tiles(
     progress: &indicatif::ProgressBar,
     variance: bool,
 ) -> Result<(Vec<f32>, Vec<f32>)> {
-    let (t, rho, margin) = (plan.tile, plan.rho, plan.margin);
+    let (t, rho) = (plan.tile, plan.rho);
     let qw = g.width as usize * rho as usize;
     let q_len = qw * g.height as usize * rho as usize;
     let mut mean_q = vec![0.0f32; q_len];
@@ -569,45 +654,8 @@ pub(crate) fn predict_tiles(
     let tile_rows = g.height.div_ceil(t);
     progress.set_length(tile_rows as u64);
     for tr in 0..tile_rows {
-        let batch = tile_row(g, data, (t, rho), tr, margin, rep);
-        let mut mean = vec![0.0f32; batch.points.len()];
-        let mut var = vec![0.0f32; batch.points.len()];
-        let p = GrfParams {
-            n_tiles: batch.tiles.len() as u32,
-            ..params
-        };
-        let clock = std::time::Instant::now();
-        match (plan.backend, plan.solver) {
-            (Backend::Cpu, GrfSolver::Recursive) => kernels_ref::grf_update(
-                &p,
-                &batch.tiles,
-                &batch.points,
-                &batch.obs,
-                &mut mean,
-                &mut var,
-            ),
-            (Backend::Cpu, GrfSolver::Cholesky) => grf_update_cholesky(
-                &p,
-                &batch.tiles,
-                &batch.points,
-                &batch.obs,
-                &mut mean,
-                &mut var,
-                Some(rho),
-                Layout::Auto,
-                variance,
-            ),
-            (Backend::Gpu(gpu), _) => crate::gpu::grf::grf_update_gpu(
-                gpu,
-                &p,
-                &batch.tiles,
-                &batch.points,
-                &batch.obs,
-                &mut mean,
-                &mut var,
-            )?,
-        }
-        rep.kernel_s += clock.elapsed().as_secs_f64();
+        let (batch, mean, var) =
+            solve_tile_row(g, data, 0, (t, rho), tr, params, plan, variance, rep)?;
         // Scatter the test points (core cells × ρ², row-major over the core's query cells).
         for (tile, &(c0, r0, cw, ch)) in batch.tiles.iter().zip(&batch.cores) {
             let first = (tile.point0 + tile.n_train) as usize;
@@ -733,7 +781,7 @@ pub fn local_maps(
         report: GrfReport::default(),
     };
     for tr in (rows / 3..rows).chain(0..rows / 3) {
-        let b = tile_row(&g, &data, (tile, cfg.refine), tr, margin, &mut rep);
+        let b = tile_row(&g, &data, 0, (tile, cfg.refine), tr, margin, &mut rep);
         for t in b.tiles.iter().filter(|t| t.n_train > 0) {
             if out.tiles.len() >= min_tiles {
                 break;
@@ -767,10 +815,70 @@ pub(crate) fn too_big() -> Error {
     Error::Grid("the refined query grid is larger than 2³² cells a side".into())
 }
 
-/// Build the local maps of tile row `tr`.
+/// Tile row `tr` of `g` (`plan`'s local maps) through the update kernel: the batch and the
+/// posterior mean and variance of its points. `data` holds the rows from `data_row0` on.
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the tile row, its data and the plan"
+)]
+fn solve_tile_row(
+    g: &GridGeometry,
+    data: &[Option<(f64, f64)>],
+    data_row0: u32,
+    (t, rho): (u32, u32),
+    tr: u32,
+    params: GrfParams,
+    plan: &TilePlan,
+    variance: bool,
+    rep: &mut GrfReport,
+) -> Result<(TileBatch, Vec<f32>, Vec<f32>)> {
+    let batch = tile_row(g, data, data_row0, (t, rho), tr, plan.margin, rep);
+    let mut mean = vec![0.0f32; batch.points.len()];
+    let mut var = vec![0.0f32; batch.points.len()];
+    let p = GrfParams {
+        n_tiles: batch.tiles.len() as u32,
+        ..params
+    };
+    let clock = std::time::Instant::now();
+    match (plan.backend, plan.solver) {
+        (Backend::Cpu, GrfSolver::Recursive) => kernels_ref::grf_update(
+            &p,
+            &batch.tiles,
+            &batch.points,
+            &batch.obs,
+            &mut mean,
+            &mut var,
+        ),
+        (Backend::Cpu, GrfSolver::Cholesky) => grf_update_cholesky(
+            &p,
+            &batch.tiles,
+            &batch.points,
+            &batch.obs,
+            &mut mean,
+            &mut var,
+            Some(rho),
+            Layout::Auto,
+            variance,
+        ),
+        (Backend::Gpu(gpu), _) => crate::gpu::grf::grf_update_gpu(
+            gpu,
+            &p,
+            &batch.tiles,
+            &batch.points,
+            &batch.obs,
+            &mut mean,
+            &mut var,
+        )?,
+    }
+    rep.kernel_s += clock.elapsed().as_secs_f64();
+    Ok((batch, mean, var))
+}
+
+/// Build the local maps of tile row `tr` (`data` holds the rows from `data_row0` on).
 fn tile_row(
     g: &GridGeometry,
     data: &[Option<(f64, f64)>],
+    data_row0: u32,
     (t, rho): (u32, u32),
     tr: u32,
     margin: u32,
@@ -793,7 +901,7 @@ fn tile_row(
         let mut train: Vec<([f32; 2], [f32; 2])> = Vec::new();
         for r in rlo..rhi {
             for c in clo..chi {
-                if let Some((y, s2)) = data[(r * g.width + c) as usize] {
+                if let Some((y, s2)) = data[((r - data_row0) * g.width + c) as usize] {
                     let s = [c as f32 - c0 as f32 + 0.5, r as f32 - r0 as f32 + 0.5];
                     train.push((s, [y as f32, s2 as f32]));
                 }
