@@ -28,10 +28,11 @@ pub struct PlanArgs {
     /// else tiles of about 32 Mi cells (as banded runs).
     #[arg(long)]
     pub tile_rows: Option<u32>,
-    /// The map arguments are `map dynamic`'s (method hmm). The tiles are the bands of rows that
-    /// map dynamic would process one after another (set by its --codes-budget-mib); plan fits
-    /// the band that fixes the emission and the prior for the others (the first with counts
-    /// enough, from the south) and writes it as its tile.
+    /// The map arguments are `map dynamic`'s (method hmm or hmm-grf). The tiles are the bands of
+    /// rows that map dynamic would process one after another (set by its --codes-budget-mib);
+    /// plan fits the emission to every band's counts, and merge the prior share of dynamic cells
+    /// to every tile's cells. hmm-grf runs two waves of tiles (EM, then the GRF step and the
+    /// layers): merge exits 75 until the second is done.
     #[arg(long, conflicts_with = "tile_rows")]
     pub dynamic: bool,
     /// Also write Slurm scripts: JOB/slurm/tiles.sbatch (a job array over the tiles),
