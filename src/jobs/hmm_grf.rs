@@ -252,11 +252,7 @@ pub fn plans(m: &Manifest, cfg: &DynamicConfig, records: &[EmRecord]) -> [FieldP
 }
 
 /// The cells and expected counts of rows `rows`, from the EM files of the tiles they cross.
-fn read_cells(
-    m: &Manifest,
-    job: &Path,
-    rows: RowBand,
-) -> Result<CellsAndCounts> {
+fn read_cells(m: &Manifest, job: &Path, rows: RowBand) -> Result<CellsAndCounts> {
     let w = m.geometry.width as usize;
     let (mut cells, mut counts) = (Vec::new(), Vec::new());
     let end = rows.row0 + rows.rows;
