@@ -13,8 +13,9 @@
 //! whole grid (the calibrated filter's μ₀, from the first band's window) are fixed in the manifest
 //! by `plan`, so every tile uses the same value.
 //!
-//! A dynamic job (`plan --dynamic`, method `hmm`: [`dynamic`]) tiles the bands of rows `map
-//! dynamic` processes one after another; its cells are independent, so its tiles are exact too.
+//! A dynamic job (`plan --dynamic`: [`dynamic`]) tiles the bands of rows `map dynamic` processes
+//! one after another; `hmm`'s cells are independent, so its tiles are exact too, and `hmm-grf`
+//! runs two waves of them ([`hmm_grf`]: EM, then the GRF step and the layers), exact as well.
 //!
 //! Job folder: `manifest.json` (the `map static` arguments, the input's size and CRC-32, the grid,
 //! the tiles with their halos, the fitted parameters), `tiles/NNNNN.exr` (a tile's layers) and
