@@ -315,14 +315,7 @@ fn grf_wave(
     let plans = plans(m, cfg, &records);
     let band = tile.band();
     let g = m.geometry;
-    let window = plans.iter().fold(band, |a, p| {
-        let b = grf::field_window(&g, band, p.tile, p.margin);
-        let (lo, hi) = (a.row0.min(b.row0), (a.row0 + a.rows).max(b.row0 + b.rows));
-        RowBand {
-            row0: lo,
-            rows: hi - lo,
-        }
-    });
+    let window = hmm_grf::stage_window(&g, band, &plans);
     let (cells, counts) = read_cells(m, job, window)?;
     let t = Instant::now();
     let (mut own, var, reps) =

@@ -435,6 +435,19 @@ impl FieldPlan {
     }
 }
 
+/// The rows [`grf_stage_rows`] needs the cells of to set those of `rows`: the union of both
+/// plans' [`grf::field_window`].
+pub fn stage_window(g: &GridGeometry, rows: RowBand, plans: &[FieldPlan; 2]) -> RowBand {
+    plans.iter().fold(rows, |a, p| {
+        let b = grf::field_window(g, rows, p.tile, p.margin);
+        let (lo, hi) = (a.row0.min(b.row0), (a.row0 + a.rows).max(b.row0 + b.rows));
+        RowBand {
+            row0: lo,
+            rows: hi - lo,
+        }
+    })
+}
+
 /// The median of `noise` (the element at `len / 2` of the sorted values; NaN if empty).
 pub fn median(mut noise: Vec<f64>) -> f64 {
     noise.sort_by(f64::total_cmp);
@@ -575,15 +588,7 @@ mod tests {
                     row0,
                     rows: band_rows.min(g.height - row0),
                 };
-                let win = plans.iter().fold(rows, |a, p| {
-                    let b = grf::field_window(&g, rows, p.tile, p.margin);
-                    let lo = a.row0.min(b.row0);
-                    let hi = (a.row0 + a.rows).max(b.row0 + b.rows);
-                    RowBand {
-                        row0: lo,
-                        rows: hi - lo,
-                    }
-                });
+                let win = stage_window(&g, rows, &plans);
                 let r = win.row0 as usize * w..(win.row0 + win.rows) as usize * w;
                 let (band, bv, reps) = grf_stage_rows(
                     &g,

@@ -592,17 +592,8 @@ pub fn grf_field_rows(
         let owned = (rows.row0..end).contains(&(tr * tile));
         let mut shared = GrfReport::default();
         let r = if owned { &mut rep } else { &mut shared };
-        let (batch, m, v) = solve_tile_row(
-            geometry,
-            data,
-            window.row0,
-            (tile, 1),
-            tr,
-            params,
-            &plan,
-            true,
-            r,
-        )?;
+        let (batch, m, v) =
+            solve_tile_row(geometry, data, window.row0, tr, params, &plan, true, r)?;
         for (t, &(c0, r0, cw, ch)) in batch.tiles.iter().zip(&batch.cores) {
             let first = (t.point0 + t.n_train) as usize;
             for k in 0..(cw * ch) as usize {
@@ -654,8 +645,7 @@ pub(crate) fn predict_tiles(
     let tile_rows = g.height.div_ceil(t);
     progress.set_length(tile_rows as u64);
     for tr in 0..tile_rows {
-        let (batch, mean, var) =
-            solve_tile_row(g, data, 0, (t, rho), tr, params, plan, variance, rep)?;
+        let (batch, mean, var) = solve_tile_row(g, data, 0, tr, params, plan, variance, rep)?;
         // Scatter the test points (core cells × ρ², row-major over the core's query cells).
         for (tile, &(c0, r0, cw, ch)) in batch.tiles.iter().zip(&batch.cores) {
             let first = (tile.point0 + tile.n_train) as usize;
@@ -825,13 +815,13 @@ fn solve_tile_row(
     g: &GridGeometry,
     data: &[Option<(f64, f64)>],
     data_row0: u32,
-    (t, rho): (u32, u32),
     tr: u32,
     params: GrfParams,
     plan: &TilePlan,
     variance: bool,
     rep: &mut GrfReport,
 ) -> Result<(TileBatch, Vec<f32>, Vec<f32>)> {
+    let (t, rho) = (plan.tile, plan.rho);
     let batch = tile_row(g, data, data_row0, (t, rho), tr, plan.margin, rep);
     let mut mean = vec![0.0f32; batch.points.len()];
     let mut var = vec![0.0f32; batch.points.len()];
