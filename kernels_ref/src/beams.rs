@@ -106,6 +106,12 @@ pub fn prepare_beam(
     let (step_x, t_max_x, t_delta_x) = axis(px, cx, dx);
     let (step_y, t_max_y, t_delta_y) = axis(py, cy, dy);
     let n_cells = ((ex - cx).abs() + (ey - cy).abs()) as u32 + 2;
+    // The walk steps in f32 (`t_max += t_delta`), so on a long beam at a fine resolution it can
+    // end rows away from the f64 end cell `ey`: each addition is off by at most 2⁻²⁴ of `t`, and
+    // `t` stays within about `t_end`. The row range that culls beams (per tile, per thread band)
+    // must cover that drift, or a band starting just past it loses the beam's last cells (its
+    // hit): the campus at 4.65 mm lost one hit in 2 of 128 bands on two threads.
+    let drift = (n_cells as f64 * (t_end + r) * f32::EPSILON as f64 / r).ceil() as i32;
     Some(Beam {
         cell_x: cx as i32,
         cell_y: cy as i32,
@@ -118,11 +124,92 @@ pub fn prepare_beam(
         t_end: t_end as f32,
         t_hit2: clamp_far(t_hit2),
         n_cells,
-        row_min: cy.min(ey) as i32 - 1,
-        row_max: cy.max(ey) as i32 + 1,
+        row_min: cy.min(ey) as i32 - 1 - drift,
+        row_max: cy.max(ey) as i32 + 1 + drift,
     })
 }
 
 fn clamp_far(t: f64) -> f32 {
     if t >= T_FAR as f64 { T_FAR } else { t as f32 }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::beam_evidence::traverse;
+    use crate::types::EvidenceParams;
+
+    /// The rows `b`'s walk visits, on a grid `65536 × 32000` with the row cull switched off.
+    fn walked_rows(b: &Beam) -> (i32, i32) {
+        let p = EvidenceParams {
+            width: 65536,
+            row0: 0,
+            rows: 32000,
+            n_beams: 1,
+        };
+        let open = Beam {
+            row_min: i32::MIN / 2,
+            row_max: i32::MAX / 2,
+            ..*b
+        };
+        let (mut lo, mut hi) = (i32::MAX, i32::MIN);
+        traverse(&p, &open, |ix, _| {
+            let row = (ix / 65536) as i32;
+            lo = lo.min(row);
+            hi = hi.max(row);
+        });
+        (lo, hi)
+    }
+
+    /// Long beams at the campus's 4.65 mm: every row the f32 walk visits lies in the beam's
+    /// `row_min..=row_max`. The first beam walked a row past the bounds of the f64 end cell ± 1
+    /// (found among 200 000 random ones); the random ones check the bound on 2 000 more.
+    #[test]
+    fn the_row_bounds_cover_the_f32_walk_of_long_beams() {
+        let r = 0.00465;
+        let frame = BeamFrame {
+            origin_x: -43.5,
+            origin_y: -218.5,
+            resolution: r,
+        };
+        let model = BeamModel {
+            alpha: r,
+            no_return: 80.0,
+            max_range_is_free: false,
+            free_range: 0.0,
+            usable_range: f64::INFINITY,
+        };
+        let b = prepare_beam(
+            &frame,
+            &model,
+            150.3792021156254,
+            -139.90909369883192,
+            4.434841541921784,
+            48.86636568854537,
+        )
+        .unwrap();
+        let (lo, hi) = walked_rows(&b);
+        assert_eq!(lo, 6792, "the walk's last row (the case this test keeps)");
+        assert!(
+            b.row_min <= lo && hi <= b.row_max,
+            "rows {lo}..={hi} outside {}..={}",
+            b.row_min,
+            b.row_max
+        );
+        let mut rng = crate::rng::SplitMix64::new(7);
+        for _ in 0..2000 {
+            let sx = 50.0 + 200.0 * rng.uniform();
+            let sy = -158.0 + 70.0 * rng.uniform();
+            let a = std::f64::consts::TAU * rng.uniform();
+            let z = 1.0 + 49.0 * rng.uniform();
+            let b = prepare_beam(&frame, &model, sx, sy, a, z).unwrap();
+            let (lo, hi) = walked_rows(&b);
+            assert!(
+                b.row_min <= lo && hi <= b.row_max,
+                "beam from ({sx}, {sy}) at {a}: rows {lo}..={hi} outside {}..={}",
+                b.row_min,
+                b.row_max
+            );
+        }
+    }
 }
