@@ -111,7 +111,10 @@ pub fn prepare_beam(
     // `t` stays within about `t_end`. The row range that culls beams (per tile, per thread band)
     // must cover that drift, or a band starting just past it loses the beam's last cells (its
     // hit): the campus at 4.65 mm lost one hit in 2 of 128 bands on two threads.
-    let drift = (n_cells as f64 * (t_end + r) * f32::EPSILON as f64 / r).ceil() as i32;
+    // At most 2²⁴ rows, so that with the cells' limit above the bounds stay inside i32.
+    let drift = (n_cells as f64 * (t_end + r) * f32::EPSILON as f64 / r)
+        .ceil()
+        .min((1 << 24) as f64) as i32;
     Some(Beam {
         cell_x: cx as i32,
         cell_y: cy as i32,
