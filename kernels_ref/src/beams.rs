@@ -157,7 +157,7 @@ mod tests {
         };
         let (mut lo, mut hi) = (i32::MAX, i32::MIN);
         traverse(&p, &open, |ix, _| {
-            let row = (ix / 65536) as i32;
+            let row = (ix / p.width as usize) as i32;
             lo = lo.min(row);
             hi = hi.max(row);
         });
